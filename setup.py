@@ -1,0 +1,39 @@
+"""ament_python build script for diffdesign_ros."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'diffdesign_ros'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', sorted(glob('config/*.yaml'))),
+    ],
+    python_requires='>=3.11',
+    install_requires=[
+        'setuptools',
+        'torch==2.13.0',
+        'warp-lang==1.19.0',
+        'numpy==2.4.6',
+        'matplotlib==3.11.2',
+        'pillow==13.0.0',
+        'pyyaml==6.0.4',
+        'tqdm==4.70.1',
+    ],
+    zip_safe=True,
+    maintainer='diffdesign maintainers',
+    maintainer_email='diffdesign@example.com',
+    description='Diffusion generative inverse design of fluid-shaping tools on ROS 2.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'diffdesign = diffdesign_ros.cli:main',
+        ],
+    },
+)
