@@ -99,7 +99,7 @@ tasks:
     sigma: 0.1
     # Tool i has its left end at anchor + i * spacing before its shift, so the flat design
     # (all shifts 0) lays the 16 tools, overlapping by half, as one flat tool from x = 0.15 to
-    # x = 0.95 at y = 0.35, like the flat tool of Contain.
+    # x = 1.0 (the right wall) at y = 0.35, like the flat tool of Contain.
     tool: {kind: multi, n_tools: 16, segments: 1, length: 0.1, anchor: [0.15, 0.35],
            spacing: [0.05, 0.0]}
     shift: true

@@ -84,7 +84,7 @@ def closest_on_segment(p: wp.vec2, a: wp.vec2, b: wp.vec2) -> wp.vec2:
     """Closest point to ``p`` on segment ``ab``."""
     ab = b - a
     den = wp.dot(ab, ab)
-    t = 0.0
+    t = float(0.0)  # noqa: UP018 - Warp: a mutable (dynamic) local
     if den > 0.0:
         t = wp.clamp(wp.dot(p - a, ab) / den, 0.0, 1.0)
     return a + t * ab
@@ -96,7 +96,7 @@ def _node_field(seg_a: wp.array2d(dtype=wp.vec2), seg_b: wp.array2d(dtype=wp.vec
                 node_n: wp.array3d(dtype=wp.vec2)):
     s, i, j = wp.tid()
     p = wp.vec2(float(i) * dx, float(j) * dx)
-    best = 1.0e6
+    best = float(1.0e6)  # noqa: UP018 - Warp: a mutable (dynamic) local
     normal = wp.vec2(0.0, 0.0)
     for k in range(n_seg):
         c = closest_on_segment(p, seg_a[s, k], seg_b[s, k])
