@@ -4,7 +4,8 @@ Both engines run the same batched 2D MLS-MPM water substep (mpm88-style weakly c
 fluid, J-based pressure, APIC affine velocity, quadratic B-spline weights) on ``B`` independent
 scenes at once: particle arrays are flat ``[B*N]`` (the scene index is ``p // N``), grids are
 ``[B, n_grid, n_grid]``, and every stage (clear grid, P2G, grid update, G2P + advect) is one
-kernel launch over all scenes.
+kernel launch over all scenes. Walls follow mpm88: a grid node with ``i < 3`` / ``i > n_grid - 3``
+(same for ``j``) loses its outward velocity component.
 
 Variants measured:
 
@@ -15,18 +16,24 @@ Variants measured:
   replayed with ``wp.capture_launch`` (Warp >= 1.19 replays CPU graphs in C++).
 * ``taichi``      -- one ``@ti.kernel`` per stage.
 * ``taichi-fused`` -- one ``@ti.kernel`` per substep holding the four stages as top-level loops
-  (Taichi runs them as four offloaded tasks in order; the idiomatic Taichi form).
+  (Taichi runs them as four parallel offloaded tasks in order; the idiomatic Taichi form).
+* ``taichi-serial`` -- the fused kernel with every loop serialised
+  (``ti.loop_config(serialize=True)``): single-threaded like Warp, no thread-pool dispatch.
+* ``taichi-frame`` -- serial, and one launch runs a whole frame (25 substeps) in a serial outer
+  loop: Taichi's counterpart of ``warp-graph``.
 
 Throughput is particle-substeps per second (``B * N * substeps / seconds``), timed after a
 warm-up so kernel compilation is excluded; the compile / first-launch time is reported
-separately. An agreement check runs both engines from the same state and compares the final
-particle positions. Warp CPU kernels run on one thread; Taichi uses ``--taichi-threads``
-(default 2, this machine's core count).
+separately (``--fresh-cache`` points both engines at empty caches to see cold compiles). Each
+timed run is repeated (``--repeats``, interleaved across variants) and the fastest is kept,
+since a shared 2-core machine is noisy. An agreement check runs the variants from the same
+state and compares particle positions and ``J`` with plain Warp. Warp CPU kernels run on one
+thread; Taichi's parallel loops use ``--taichi-threads`` (default 2, this machine's cores).
 
 Usage::
 
-    python bench/engine_choice.py [--json] [--substeps N] [--batches 1,16]
-        [--taichi-threads 2] [--check-substeps 200] [--fresh-cache]
+    python bench/engine_choice.py [--json] [--substeps N] [--repeats 3] [--batches 1,16]
+        [--variants warp,...] [--taichi-threads 2] [--check-substeps 200,1000] [--fresh-cache]
 
 Taichi is optional and imported only here; either engine may be absent, which is reported.
 """
@@ -98,18 +105,26 @@ def _warp_module(cache_dir: str | None):
 
     if cache_dir is not None:
         wp.config.kernel_cache_dir = cache_dir
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING  # Warp 1.19: replaces ``wp.config.quiet``
     t0 = time.perf_counter()
     wp.init()
     t_init = time.perf_counter() - t0
     # Forward only, like the Taichi side (Taichi compiles no adjoint unless asked).
     wp.set_module_options({"enable_backward": False})
 
+    # The grid stages run as 1D launches over a flat view of the [B, n_grid, n_grid] grid:
+    # Warp's CPU backend decodes a 3D ``wp.tid()`` with two 64-bit divisions per element,
+    # which made these launches 2-6x slower. (i, j) come from shifts by compile-time
+    # constants (n_grid is a power of two).
+    ng_shift = N_GRID.bit_length() - 1
+    ng_mask = N_GRID - 1
+    assert 1 << ng_shift == N_GRID, "n_grid must be a power of two"
+
     @wp.kernel
-    def clear_grid(grid_v: wp.array3d(dtype=wp.vec2), grid_m: wp.array3d(dtype=float)):
-        b, i, j = wp.tid()
-        grid_v[b, i, j] = wp.vec2(0.0, 0.0)
-        grid_m[b, i, j] = 0.0
+    def clear_grid(grid_v: wp.array(dtype=wp.vec2), grid_m: wp.array(dtype=float)):
+        t = wp.tid()
+        grid_v[t] = wp.vec2(0.0, 0.0)
+        grid_m[t] = 0.0
 
     @wp.kernel
     def p2g(
@@ -153,28 +168,29 @@ def _warp_module(cache_dir: str | None):
 
     @wp.kernel
     def grid_update(
-        grid_v: wp.array3d(dtype=wp.vec2),
-        grid_m: wp.array3d(dtype=float),
-        n_grid: int,
+        grid_v: wp.array(dtype=wp.vec2),
+        grid_m: wp.array(dtype=float),
         bound: int,
         dt_gravity: float,
     ):
-        b, i, j = wp.tid()
-        m = grid_m[b, i, j]
-        gv = grid_v[b, i, j]
+        t = wp.tid()
+        i = (t >> ng_shift) & ng_mask
+        j = t & ng_mask
+        m = grid_m[t]
+        gv = grid_v[t]
         if m > 0.0:
             gv = gv / m
         gx = gv[0]
         gy = gv[1] - dt_gravity
         if i < bound and gx < 0.0:
             gx = 0.0
-        if i > n_grid - bound and gx > 0.0:
+        if i > N_GRID - bound and gx > 0.0:
             gx = 0.0
         if j < bound and gy < 0.0:
             gy = 0.0
-        if j > n_grid - bound and gy > 0.0:
+        if j > N_GRID - bound and gy > 0.0:
             gy = 0.0
-        grid_v[b, i, j] = wp.vec2(gx, gy)
+        grid_v[t] = wp.vec2(gx, gy)
 
     @wp.kernel
     def g2p(
@@ -252,6 +268,8 @@ class WarpSim:
         self.J = wp.zeros(n, dtype=float, device=dev)
         self.grid_v = wp.zeros((batch, N_GRID, N_GRID), dtype=wp.vec2, device=dev)
         self.grid_m = wp.zeros((batch, N_GRID, N_GRID), dtype=float, device=dev)
+        self.grid_v_flat = self.grid_v.flatten()  # views sharing the grids' memory
+        self.grid_m_flat = self.grid_m.flatten()
         self._records = None
         self._graph = None
 
@@ -263,9 +281,10 @@ class WarpSim:
     def _launch_args(self):
         ns = self.ns
         n = self.batch * N_PER_SCENE
-        gdim = (self.batch, N_GRID, N_GRID)
+        gdim = self.batch * N_GRID * N_GRID
+        gv, gm = self.grid_v_flat, self.grid_m_flat
         return [
-            (ns["clear_grid"], gdim, [self.grid_v, self.grid_m]),
+            (ns["clear_grid"], gdim, [gv, gm]),
             (
                 ns["p2g"],
                 n,
@@ -283,7 +302,7 @@ class WarpSim:
                     P_MASS,
                 ],
             ),
-            (ns["grid_update"], gdim, [self.grid_v, self.grid_m, N_GRID, BOUND, DT * GRAVITY]),
+            (ns["grid_update"], gdim, [gv, gm, BOUND, DT * GRAVITY]),
             (
                 ns["g2p"],
                 n,
@@ -383,161 +402,188 @@ def _taichi_module(threads: int, cache_dir: str | None):
     return _TAICHI
 
 
-def _make_taichi_sim_class(ti):
-    """Define the Taichi simulator class (needs the imported ``ti`` module)."""
+def _make_taichi_kernels(ti, f: dict, batch: int, serial: bool) -> dict:
+    """Compile-time specialise the Taichi stage kernels on the fields in ``f``.
 
-    @ti.data_oriented
-    class _TaichiSim:
-        def __init__(self, batch: int, fused: bool):
-            self.batch = batch
-            self.fused = fused
-            n = batch * N_PER_SCENE
-            self.x = ti.Vector.field(2, ti.f32, shape=n)
-            self.v = ti.Vector.field(2, ti.f32, shape=n)
-            self.C = ti.Matrix.field(2, 2, ti.f32, shape=n)
-            self.J = ti.field(ti.f32, shape=n)
-            self.grid_v = ti.Vector.field(2, ti.f32, shape=(batch, N_GRID, N_GRID))
-            self.grid_m = ti.field(ti.f32, shape=(batch, N_GRID, N_GRID))
+    The fields are captured by closure, so the kernels take no arguments (a ``data_oriented``
+    ``self`` template argument costs tens of microseconds per launch in Taichi 1.7). With
+    ``serial`` every top-level loop runs on the calling thread, like Warp's CPU backend.
+    """
+    x, v, cm, jv, grid_v, grid_m = f["x"], f["v"], f["C"], f["J"], f["grid_v"], f["grid_m"]
+    n = batch * N_PER_SCENE
+    stress_coef = STRESS_COEF  # a Python float: Taichi bakes it in as an f32 constant
 
-        @ti.func
-        def _clear(self):
-            for b, i, j in self.grid_m:
-                self.grid_v[b, i, j] = ti.Vector([0.0, 0.0])
-                self.grid_m[b, i, j] = 0.0
+    @ti.func
+    def clear():
+        ti.loop_config(serialize=serial)
+        for b, i, j in ti.ndrange(batch, N_GRID, N_GRID):
+            grid_v[b, i, j] = ti.Vector([0.0, 0.0])
+            grid_m[b, i, j] = 0.0
 
-        @ti.func
-        def _p2g(self):
-            for p in self.x:
-                b = p // N_PER_SCENE
-                xp = self.x[p] * INV_DX
-                base = ti.cast(xp - 0.5, ti.i32)
-                fx = xp - ti.cast(base, ti.f32)
-                w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
-                stress = ti.cast(STRESS_COEF, ti.f32) * (self.J[p] - 1.0)
-                affine = ti.Matrix([[stress, 0.0], [0.0, stress]]) + P_MASS * self.C[p]
-                mv = P_MASS * self.v[p]
-                for i, j in ti.static(ti.ndrange(3, 3)):
-                    offset = ti.Vector([i, j])
-                    dpos = (ti.cast(offset, ti.f32) - fx) * DX
-                    weight = w[i][0] * w[j][1]
-                    gi = base + offset
-                    self.grid_v[b, gi[0], gi[1]] += weight * (mv + affine @ dpos)
-                    self.grid_m[b, gi[0], gi[1]] += weight * P_MASS
+    @ti.func
+    def p2g():
+        ti.loop_config(serialize=serial)
+        for p in range(n):
+            b = p // N_PER_SCENE
+            xp = x[p] * INV_DX
+            base = ti.cast(xp - 0.5, ti.i32)
+            fx = xp - ti.cast(base, ti.f32)
+            w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
+            stress = stress_coef * (jv[p] - 1.0)
+            affine = ti.Matrix([[stress, 0.0], [0.0, stress]]) + P_MASS * cm[p]
+            mv = P_MASS * v[p]
+            for i, j in ti.static(ti.ndrange(3, 3)):
+                dpos = (ti.Vector([float(i), float(j)]) - fx) * DX
+                weight = w[i][0] * w[j][1]
+                grid_v[b, base[0] + i, base[1] + j] += weight * (mv + affine @ dpos)
+                grid_m[b, base[0] + i, base[1] + j] += weight * P_MASS
 
-        @ti.func
-        def _grid_update(self):
-            for b, i, j in self.grid_m:
-                m = self.grid_m[b, i, j]
-                gv = self.grid_v[b, i, j]
-                if m > 0:
-                    gv = gv / m
-                gv[1] -= ti.cast(DT * GRAVITY, ti.f32)
-                if i < BOUND and gv[0] < 0:
-                    gv[0] = 0.0
-                if i > N_GRID - BOUND and gv[0] > 0:
-                    gv[0] = 0.0
-                if j < BOUND and gv[1] < 0:
-                    gv[1] = 0.0
-                if j > N_GRID - BOUND and gv[1] > 0:
-                    gv[1] = 0.0
-                self.grid_v[b, i, j] = gv
+    @ti.func
+    def grid_update():
+        ti.loop_config(serialize=serial)
+        for b, i, j in ti.ndrange(batch, N_GRID, N_GRID):
+            m = grid_m[b, i, j]
+            gv = grid_v[b, i, j]
+            if m > 0:
+                gv = gv / m
+            gv[1] -= DT * GRAVITY
+            if i < BOUND and gv[0] < 0:
+                gv[0] = 0.0
+            if i > N_GRID - BOUND and gv[0] > 0:
+                gv[0] = 0.0
+            if j < BOUND and gv[1] < 0:
+                gv[1] = 0.0
+            if j > N_GRID - BOUND and gv[1] > 0:
+                gv[1] = 0.0
+            grid_v[b, i, j] = gv
 
-        @ti.func
-        def _g2p(self):
-            for p in self.x:
-                b = p // N_PER_SCENE
-                xp = self.x[p] * INV_DX
-                base = ti.cast(xp - 0.5, ti.i32)
-                fx = xp - ti.cast(base, ti.f32)
-                w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
-                new_v = ti.Vector.zero(ti.f32, 2)
-                new_c = ti.Matrix.zero(ti.f32, 2, 2)
-                for i, j in ti.static(ti.ndrange(3, 3)):
-                    offset = ti.Vector([i, j])
-                    dpos = (ti.cast(offset, ti.f32) - fx) * DX
-                    weight = w[i][0] * w[j][1]
-                    g_v = self.grid_v[b, base[0] + i, base[1] + j]
-                    new_v += weight * g_v
-                    new_c += (ti.cast(APIC_COEF, ti.f32) * weight) * g_v.outer_product(dpos)
-                self.v[p] = new_v
-                self.x[p] += ti.cast(DT, ti.f32) * new_v
-                self.J[p] *= 1.0 + ti.cast(DT, ti.f32) * new_c.trace()
-                self.C[p] = new_c
+    @ti.func
+    def g2p():
+        ti.loop_config(serialize=serial)
+        for p in range(n):
+            b = p // N_PER_SCENE
+            xp = x[p] * INV_DX
+            base = ti.cast(xp - 0.5, ti.i32)
+            fx = xp - ti.cast(base, ti.f32)
+            w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
+            new_v = ti.Vector.zero(ti.f32, 2)
+            new_c = ti.Matrix.zero(ti.f32, 2, 2)
+            for i, j in ti.static(ti.ndrange(3, 3)):
+                dpos = (ti.Vector([float(i), float(j)]) - fx) * DX
+                weight = w[i][0] * w[j][1]
+                g_v = grid_v[b, base[0] + i, base[1] + j]
+                new_v += weight * g_v
+                new_c += (APIC_COEF * weight) * g_v.outer_product(dpos)
+            v[p] = new_v
+            x[p] += DT * new_v
+            jv[p] *= 1.0 + DT * new_c.trace()
+            cm[p] = new_c
 
-        @ti.kernel
-        def k_clear(self):
-            self._clear()
+    @ti.kernel
+    def k_clear():
+        clear()
 
-        @ti.kernel
-        def k_p2g(self):
-            self._p2g()
+    @ti.kernel
+    def k_p2g():
+        p2g()
 
-        @ti.kernel
-        def k_grid_update(self):
-            self._grid_update()
+    @ti.kernel
+    def k_grid_update():
+        grid_update()
 
-        @ti.kernel
-        def k_g2p(self):
-            self._g2p()
+    @ti.kernel
+    def k_g2p():
+        g2p()
 
-        @ti.kernel
-        def k_substep(self):
-            self._clear()
-            self._p2g()
-            self._grid_update()
-            self._g2p()
+    @ti.kernel
+    def k_substep():
+        clear()
+        p2g()
+        grid_update()
+        g2p()
 
-    return _TaichiSim
+    @ti.kernel
+    def k_frame():
+        # A serial outer loop makes the stage loops inner (serial) loops: one launch per frame.
+        ti.loop_config(serialize=True)
+        for _ in range(SUBSTEPS_PER_FRAME):
+            clear()
+            p2g()
+            grid_update()
+            g2p()
+
+    return {
+        "frame": k_frame,
+        "clear": k_clear,
+        "p2g": k_p2g,
+        "grid_update": k_grid_update,
+        "g2p": k_g2p,
+        "substep": k_substep,
+    }
 
 
 class TaichiSim:
-    """Batched MPM scene on Taichi's CPU backend (``fused``: one kernel per substep)."""
+    """Batched MPM scene on Taichi's CPU backend.
 
-    _cls = None
+    ``mode`` is ``"stages"`` (one kernel per stage), ``"fused"`` (one kernel per substep whose
+    four top-level loops Taichi runs as four parallel tasks), ``"serial"`` (the fused kernel
+    with every loop serialised on the calling thread) or ``"frame"`` (serial, one kernel launch
+    per frame of ``SUBSTEPS_PER_FRAME`` substeps).
+    """
 
     def __init__(
-        self, batch: int, fused: bool = False, threads: int = 2, cache_dir: str | None = None
+        self, batch: int, mode: str = "stages", threads: int = 2, cache_dir: str | None = None
     ):
-        """Allocate Taichi fields for ``batch`` scenes."""
+        """Allocate Taichi fields for ``batch`` scenes and define their kernels."""
         self.ns = _taichi_module(threads, cache_dir)
         ti = self.ns["ti"]
         self.ti = ti
-        if TaichiSim._cls is None or TaichiSim._cls[0] is not ti or TaichiSim._cls[2] != threads:
-            TaichiSim._cls = (ti, _make_taichi_sim_class(ti), threads)
-        self.sim = TaichiSim._cls[1](batch, fused)
-        self.fused = fused
+        self.batch = batch
+        self.mode = mode
+        n = batch * N_PER_SCENE
+        self.f = {
+            "x": ti.Vector.field(2, ti.f32, shape=n),
+            "v": ti.Vector.field(2, ti.f32, shape=n),
+            "C": ti.Matrix.field(2, 2, ti.f32, shape=n),
+            "J": ti.field(ti.f32, shape=n),
+            "grid_v": ti.Vector.field(2, ti.f32, shape=(batch, N_GRID, N_GRID)),
+            "grid_m": ti.field(ti.f32, shape=(batch, N_GRID, N_GRID)),
+        }
+        self.k = _make_taichi_kernels(ti, self.f, batch, serial=mode in ("serial", "frame"))
 
     def reset(self, state: dict[str, np.ndarray]) -> None:
         """Copy a numpy state into the particle fields."""
-        s = self.sim
-        s.x.from_numpy(state["x"])
-        s.v.from_numpy(state["v"])
-        s.C.from_numpy(state["C"])
-        s.J.from_numpy(state["J"])
+        for key in ("x", "v", "C", "J"):
+            self.f[key].from_numpy(state[key])
 
     def step(self, substeps: int) -> None:
         """Advance all scenes by ``substeps`` substeps."""
-        s = self.sim
-        if self.fused:
-            k = s.k_substep
-            for _ in range(substeps):
-                k()
-        else:
-            k0, k1, k2, k3 = s.k_clear, s.k_p2g, s.k_grid_update, s.k_g2p
+        k = self.k
+        if self.mode == "stages":
+            k0, k1, k2, k3 = k["clear"], k["p2g"], k["grid_update"], k["g2p"]
             for _ in range(substeps):
                 k0()
                 k1()
                 k2()
                 k3()
+        else:
+            ks = k["substep"]
+            if self.mode == "frame":
+                kf = k["frame"]
+                frames, substeps = divmod(substeps, SUBSTEPS_PER_FRAME)
+                for _ in range(frames):
+                    kf()
+            for _ in range(substeps):
+                ks()
         self.ti.sync()
 
     def positions(self) -> np.ndarray:
         """Return particle positions, shape ``[B*N, 2]``."""
-        return self.sim.x.to_numpy().astype(np.float32)
+        return self.f["x"].to_numpy().astype(np.float32)
 
     def jacobians(self) -> np.ndarray:
         """Return particle volume ratios ``J``, shape ``[B*N]``."""
-        return self.sim.J.to_numpy().astype(np.float32)
+        return self.f["J"].to_numpy().astype(np.float32)
 
 
 # ------------------------------------------------------------------------------ benchmark
@@ -569,9 +615,13 @@ def _make(variant: str, batch: int, threads: int, cache_dir: str | None):
     if variant == "warp-graph":
         return WarpSim(batch, "graph", cache_dir)
     if variant == "taichi":
-        return TaichiSim(batch, False, threads, cache_dir)
+        return TaichiSim(batch, "stages", threads, cache_dir)
     if variant == "taichi-fused":
-        return TaichiSim(batch, True, threads, cache_dir)
+        return TaichiSim(batch, "fused", threads, cache_dir)
+    if variant == "taichi-serial":
+        return TaichiSim(batch, "serial", threads, cache_dir)
+    if variant == "taichi-frame":
+        return TaichiSim(batch, "frame", threads, cache_dir)
     raise ValueError(variant)
 
 
@@ -609,40 +659,57 @@ def time_once(sim, batch: int, substeps: int) -> float:
     return wall
 
 
+AGREEMENT_VARIANTS = ("warp-graph", "taichi", "taichi-frame")
+
+
 def agreement(
     batch: int, checkpoints: list[int], threads: int, caches: tuple[str | None, str | None]
 ) -> list[dict]:
-    """Run both engines from the same state; compare positions and ``J`` at each checkpoint."""
+    """Run the variants from the same state; compare them with plain Warp at each checkpoint.
+
+    Reports, per checkpoint, the max / mean absolute position difference and the max ``J``
+    difference of each variant in ``AGREEMENT_VARIANTS`` against the ``warp`` variant, plus
+    physical context (displacement, lowest particle, max ``|J - 1|``) and the spread between
+    the (identical) scenes of one batch.
+    """
     state = initial_state(batch)
-    w = WarpSim(batch, "launch", caches[0])
-    t = TaichiSim(batch, False, threads, caches[1])
-    w.reset(state)
-    t.reset(state)
+    ref = WarpSim(batch, "launch", caches[0])
+    others = {
+        v: _make(v, batch, threads, caches[0] if v.startswith("warp") else caches[1])
+        for v in AGREEMENT_VARIANTS
+    }
+    ref.reset(state)
+    for sim in others.values():
+        sim.reset(state)
     out = []
     done = 0
     for n in sorted(checkpoints):
-        w.step(n - done)
-        t.step(n - done)
+        ref.step(n - done)
+        for sim in others.values():
+            sim.step(n - done)
         done = n
-        xw, xt = w.positions(), t.positions()
-        jw, jt = w.jacobians(), t.jacobians()
-        # Scenes are identical, so every scene should match scene 0 (up to atomic-add order).
+        xw, jw = ref.positions(), ref.jacobians()
         xw3 = xw.reshape(batch, N_PER_SCENE, 2)
-        xt3 = xt.reshape(batch, N_PER_SCENE, 2)
-        out.append(
-            {
-                "batch": batch,
-                "substeps": n,
-                "max_abs_dx_warp_vs_taichi": float(np.abs(xw - xt).max()),
-                "mean_abs_dx_warp_vs_taichi": float(np.abs(xw - xt).mean()),
-                "max_abs_dJ_warp_vs_taichi": float(np.abs(jw - jt).max()),
-                "max_displacement": float(np.abs(xw - state["x"]).max()),
-                "min_y": float(xw[:, 1].min()),
-                "max_abs_J_minus_1": float(np.abs(jw - 1.0).max()),
-                "warp_scene_spread": float(np.abs(xw3 - xw3[:1]).max()),
-                "taichi_scene_spread": float(np.abs(xt3 - xt3[:1]).max()),
+        row = {
+            "batch": batch,
+            "substeps": n,
+            "max_displacement": float(np.abs(xw - state["x"]).max()),
+            "min_y": float(xw[:, 1].min()),
+            "max_abs_J_minus_1": float(np.abs(jw - 1.0).max()),
+            # Scenes are identical, so every scene should match scene 0.
+            "scene_spread": {"warp": float(np.abs(xw3 - xw3[:1]).max())},
+            "vs_warp": {},
+        }
+        for v, sim in others.items():
+            x, j = sim.positions(), sim.jacobians()
+            x3 = x.reshape(batch, N_PER_SCENE, 2)
+            row["scene_spread"][v] = float(np.abs(x3 - x3[:1]).max())
+            row["vs_warp"][v] = {
+                "max_abs_dx": float(np.abs(x - xw).max()),
+                "mean_abs_dx": float(np.abs(x - xw).mean()),
+                "max_abs_dJ": float(np.abs(j - jw).max()),
             }
-        )
+        out.append(row)
     return out
 
 
@@ -683,7 +750,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument(
         "--variants",
-        default="warp,warp-rec,warp-graph,taichi,taichi-fused",
+        default="warp,warp-rec,warp-graph,taichi,taichi-fused,taichi-serial,taichi-frame",
         help="comma-separated subset of variants to time",
     )
     ap.add_argument(
@@ -760,7 +827,7 @@ def run(args: argparse.Namespace) -> dict:
         tol = 1e-4
         check = {
             "tolerance": tol,
-            "ok": all(r["max_abs_dx_warp_vs_taichi"] <= tol for r in rows),
+            "ok": all(d["max_abs_dx"] <= tol for r in rows for d in r["vs_warp"].values()),
             "checkpoints": rows,
         }
 
@@ -838,12 +905,14 @@ def _print_table(out: dict, args: argparse.Namespace) -> None:
         print(line)
     if check:
         for c in check["checkpoints"]:
+            diffs = ", ".join(
+                f"{v} {d['max_abs_dx']:.1e}/{d['max_abs_dJ']:.1e}" for v, d in c["vs_warp"].items()
+            )
+            spread = max(c["scene_spread"].values())
             print(
-                f"agreement B={c['batch']} after {c['substeps']:>5} substeps: max|dx| "
-                f"{c['max_abs_dx_warp_vs_taichi']:.2e}, "
-                f"max|dJ| {c['max_abs_dJ_warp_vs_taichi']:.2e}"
-                f" (min y {c['min_y']:.3f}, max|J-1| {c['max_abs_J_minus_1']:.3f}, scene spread "
-                f"warp {c['warp_scene_spread']:.0e} / taichi {c['taichi_scene_spread']:.0e})"
+                f"agreement B={c['batch']} @{c['substeps']:>5} substeps, max|dx|/max|dJ| vs warp: "
+                f"{diffs} (min y {c['min_y']:.3f}, max|J-1| {c['max_abs_J_minus_1']:.3f}, "
+                f"max scene spread {spread:.0e})"
             )
         print(f"agreement (tol {check['tolerance']:.0e}): {'OK' if check['ok'] else 'MISMATCH'}")
 
