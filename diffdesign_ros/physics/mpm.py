@@ -75,7 +75,7 @@ class Colliders:
 
     @property
     def n_segments(self) -> int:
-        """Number of segments K per scene."""
+        """Number of segment slots per scene (1 far-away placeholder when K = 0)."""
         return self.seg_a.shape[1]
 
 
@@ -141,29 +141,31 @@ def _grid_update(grid_v: wp.array3d(dtype=wp.vec2), grid_m: wp.array3d(dtype=flo
                  node_d: wp.array3d(dtype=float), node_n: wp.array3d(dtype=wp.vec2),
                  dt: float, gravity: float, bound: int, n_grid: int, band: float,
                  friction: float):
-    s, i, j = wp.tid()
-    m = grid_m[s, i, j]
-    if m > 0.0:
-        vel = grid_v[s, i, j] / m + wp.vec2(0.0, -dt * gravity)
-        if node_d[s, i, j] < band:
-            n = node_n[s, i, j]
-            if wp.dot(n, n) < 0.25:
-                vel = wp.vec2(0.0, 0.0)
-            else:
-                vn = wp.dot(vel, n)
-                if vn < 0.0:  # approaching: remove the normal part, Coulomb friction on the rest
-                    vt = vel - vn * n
-                    lt = wp.length(vt)
+    # One thread per grid row: a 3D launch index costs integer divisions per node on the CPU.
+    s, i = wp.tid()
+    for j in range(n_grid):
+        m = grid_m[s, i, j]
+        if m > 0.0:
+            vel = grid_v[s, i, j] / m + wp.vec2(0.0, -dt * gravity)
+            if node_d[s, i, j] < band:
+                n = node_n[s, i, j]
+                if wp.dot(n, n) < 0.25:
                     vel = wp.vec2(0.0, 0.0)
-                    if lt > -friction * vn:
-                        vel = vt * (1.0 + friction * vn / lt)
-        vx = vel[0]
-        vy = vel[1]
-        if (i < bound and vx < 0.0) or (i >= n_grid - bound and vx > 0.0):
-            vx = 0.0
-        if (j < bound and vy < 0.0) or (j >= n_grid - bound and vy > 0.0):
-            vy = 0.0
-        grid_v[s, i, j] = wp.vec2(vx, vy)
+                else:
+                    vn = wp.dot(vel, n)
+                    if vn < 0.0:  # approaching: drop the normal part, Coulomb friction on the rest
+                        vt = vel - vn * n
+                        lt = wp.length(vt)
+                        vel = wp.vec2(0.0, 0.0)
+                        if lt > -friction * vn:
+                            vel = vt * (1.0 + friction * vn / lt)
+            vx = vel[0]
+            vy = vel[1]
+            if (i < bound and vx < 0.0) or (i > n_grid - bound and vx > 0.0):
+                vx = 0.0
+            if (j < bound and vy < 0.0) or (j > n_grid - bound and vy > 0.0):
+                vy = 0.0
+            grid_v[s, i, j] = wp.vec2(vx, vy)
 
 
 @wp.kernel
@@ -271,11 +273,11 @@ class MPMSolver:
         if (pos < self.lo).any() or (pos > self.hi).any():
             raise ValueError(f'initial positions must lie in [{self.lo}, {self.hi}]^2')
         shape = (self.batch, self.n_particles)
-        ident = np.zeros((*shape, 2, 2), np.float32)
+        zero_c = np.zeros((*shape, 2, 2), np.float32)
         return MPMState(
             x=wp.array(pos, dtype=wp.vec2, device=DEVICE),
             v=wp.zeros(shape, dtype=wp.vec2, device=DEVICE),
-            C=wp.array(ident, dtype=wp.mat22, device=DEVICE),
+            C=wp.array(zero_c, dtype=wp.mat22, device=DEVICE),
             J=wp.array(np.ones(shape, np.float32), dtype=float, device=DEVICE))
 
     def colliders(self, segments: np.ndarray) -> Colliders:
@@ -304,12 +306,11 @@ class MPMSolver:
         g = sim.n_grid
         inv_dx = float(g)
         dims_p = (self.batch, self.n_particles)
-        dims_g = (self.batch, g, g)
         band = sim.tool_radius + sim.dx
         p2g = wp.launch(_p2g, dim=dims_p, inputs=[
             state.x, state.v, state.C, state.J, self.grid_v, self.grid_m, inv_dx, sim.dt,
             self.p_vol, self.p_mass, sim.bulk_modulus], device=DEVICE, record_cmd=True)
-        upd = wp.launch(_grid_update, dim=dims_g, inputs=[
+        upd = wp.launch(_grid_update, dim=(self.batch, g), inputs=[
             self.grid_v, self.grid_m, col.node_d, col.node_n, sim.dt, sim.gravity,
             sim.wall_cells, g, band, sim.tool_friction], device=DEVICE, record_cmd=True)
         g2p = wp.launch(_g2p, dim=dims_p, inputs=[

@@ -6,17 +6,21 @@ j)`` of the grids at flat index ``(s * G + i) * G + j``):
 
 * P2G: quadratic B-spline weights over the 3 x 3 nodes around each particle, J-based pressure
   stress, APIC affine momentum; the scatter is ``np.add.at`` in float32, in the order the
-  single-threaded Warp CPU launch adds (particle by particle, node ``(i, j)`` row by row);
-* grid update: momentum / mass, gravity, the collider band (slip with Coulomb friction, stop on
-  a centre line), the wall bands;
+  single-threaded Warp CPU launch adds (particle by particle, node ``(i, j)`` row by row).
+  Measured at B = 16 (36864 contributions per field), the three scatters of a substep take
+  0.14 ms with ``np.add.at`` and 0.24 ms with ``np.bincount`` (which also sums in float64);
+* grid update (on the nodes that received mass; the kernel skips the others): momentum / mass,
+  gravity, the collider band (slip with Coulomb friction, stop on a centre line), the walls;
 * G2P: velocity and affine matrix gathered in the kernel's summation order, J update, speed cap
   ``vmax``, advection, capsule projection sweeps (``COLLIDER_PASSES`` over the segments in
   order), wall clamp.
 
 It exists to check the Warp solver and to benchmark it against; it is not used by the
-simulator. Float32 rounding matches the kernels operation by operation, except where Warp's
-compiler fuses a multiply-add (FMA), so the two agree to rounding at first and drift apart
-like any chaotic system later on.
+simulator. The float32 arithmetic follows the kernels operation by operation (same operand
+order, same summation order in the scatter and in the gathers, float32 constants), so where
+Warp's compiler fuses no multiply-adds the two solvers agree bit for bit (they do on the
+development machine, x86-64, over full 3750-substep rollouts). Where it does fuse, they agree
+to rounding at first and drift apart slowly, as any chaotic system does.
 """
 
 from __future__ import annotations
@@ -86,9 +90,9 @@ def closest_on_segment(px, py, ax, ay, bx, by):
     abx = bx - ax
     aby = by - ay
     den = abx * abx + aby * aby
-    with np.errstate(divide='ignore', invalid='ignore'):
-        t = np.minimum(np.maximum(f32(0), ((px - ax) * abx + (py - ay) * aby) / den), f32(1))
-    t = np.where(den > 0, t, f32(0))
+    some = den > 0
+    t = ((px - ax) * abx + (py - ay) * aby) / np.where(some, den, f32(1))
+    t = np.where(some, np.minimum(np.maximum(f32(0), t), f32(1)), f32(0))
     return ax + t * abx, ay + t * aby
 
 
@@ -182,10 +186,10 @@ class NumpyMPMSolver:
             ex, ey = px - cx, py - cy
             d = np.sqrt(ex * ex + ey * ey)
             closer = d < best
-            with np.errstate(divide='ignore', invalid='ignore'):
-                off = d > f32(1.0e-9)
-                nx = np.where(closer, np.where(off, ex / d, f32(0)), nx)
-                ny = np.where(closer, np.where(off, ey / d, f32(0)), ny)
+            off = d > f32(1.0e-9)
+            safe = np.where(off, d, f32(1))
+            nx = np.where(closer, np.where(off, ex / safe, f32(0)), nx)
+            ny = np.where(closer, np.where(off, ey / safe, f32(0)), ny)
             best = np.where(closer, d, best)
         return best, np.stack([nx, ny], axis=-1)
 
@@ -226,9 +230,9 @@ class NumpyMPMSolver:
             bx, by = col.seg_b[:, k, 0], col.seg_b[:, k, 1]
             qx, qy = ay - by, bx - ax
             ln = np.sqrt(qx * qx + qy * qy)
-            with np.errstate(divide='ignore', invalid='ignore'):
-                nx = np.where(ln > 0, qx / ln, f32(0))
-                ny = np.where(ln > 0, qy / ln, f32(0))
+            safe = np.where(ln > 0, ln, f32(1))
+            nx = np.where(ln > 0, qx / safe, f32(0))
+            ny = np.where(ln > 0, qy / safe, f32(0))
             table.append((ax, ay, bx, by, nx, ny))
         return table
 
@@ -258,9 +262,9 @@ class NumpyMPMSolver:
         a10 = p_mass * p['c10']
         a11 = stress + p_mass * p['c11']
         mv0, mv1 = p_mass * p['v0'], p_mass * p['v1']
-        col = lambda a: a[:, None, None]  # noqa: E731 - [M] -> [M, 1, 1]
-        mom0 = w * (col(mv0) + (col(a00) * dpos0 + col(a01) * dpos1))
-        mom1 = w * (col(mv1) + (col(a10) * dpos0 + col(a11) * dpos1))
+        a00, a01, a10, a11, mv0, mv1 = (a[:, None, None] for a in (a00, a01, a10, a11, mv0, mv1))
+        mom0 = w * (mv0 + (a00 * dpos0 + a01 * dpos1))  # w * (m v + affine @ dpos)
+        mom1 = w * (mv1 + (a10 * dpos0 + a11 * dpos1))
         node = (self._scene_base + base0 * g + base1)[:, None, None] + self._stencil
         flat = node.reshape(-1)
         n_nodes = self.batch * g * g
@@ -283,9 +287,8 @@ class NumpyMPMSolver:
             vn = s0 * n0 + s1 * n1
             t0, t1 = s0 - vn * n0, s1 - vn * n1
             lt = np.sqrt(t0 * t0 + t1 * t1)
-            with np.errstate(divide='ignore', invalid='ignore'):
-                scale = f32(1) + self.friction * vn / lt
-            slide = lt > -self.friction * vn
+            slide = lt > -self.friction * vn  # implies lt > 0 where it is used (vn < 0)
+            scale = f32(1) + self.friction * vn / np.where(lt > 0, lt, f32(1))
             approach = vn < 0
             stop = n0 * n0 + n1 * n1 < f32(0.25)  # on a centre line: no normal, stop
             s0 = np.where(approach, np.where(slide, t0 * scale, f32(0)), s0)
@@ -295,8 +298,8 @@ class NumpyMPMSolver:
         bound = self.sim.wall_cells
         gi = (act // g) % g
         gj = act % g
-        u0[((gi < bound) & (u0 < 0)) | ((gi >= g - bound) & (u0 > 0))] = 0
-        u1[((gj < bound) & (u1 < 0)) | ((gj >= g - bound) & (u1 > 0))] = 0
+        u0[((gi < bound) & (u0 < 0)) | ((gi > g - bound) & (u0 > 0))] = 0
+        u1[((gj < bound) & (u1 < 0)) | ((gj > g - bound) & (u1 > 0))] = 0
         grid_v0[act] = u0
         grid_v1[act] = u1
 
@@ -341,9 +344,9 @@ class NumpyMPMSolver:
         scene = sel // self.n_particles
         px, py, qx, qy = xn0[sel], xn1[sel], v0[sel], v1[sel]
         r = self.radius
+        local = [tuple(c[scene] for c in seg) for seg in segs]  # each segment, per particle
         for _sweep in range(COLLIDER_PASSES):
-            for ax, ay, bx, by, lx, ly in segs:
-                ax, ay, bx, by = ax[scene], ay[scene], bx[scene], by[scene]
+            for ax, ay, bx, by, lx, ly in local:
                 cx, cy = closest_on_segment(px, py, ax, ay, bx, by)
                 ex, ey = px - cx, py - cy
                 d = np.sqrt(ex * ex + ey * ey)
@@ -352,9 +355,9 @@ class NumpyMPMSolver:
                     continue
                 dh = d[hit]
                 off = dh > f32(1.0e-9)
-                with np.errstate(divide='ignore', invalid='ignore'):
-                    nx = np.where(off, ex[hit] / dh, lx[scene[hit]])
-                    ny = np.where(off, ey[hit] / dh, ly[scene[hit]])
+                safe = np.where(off, dh, f32(1))
+                nx = np.where(off, ex[hit] / safe, lx[hit])
+                ny = np.where(off, ey[hit] / safe, ly[hit])
                 px[hit] = cx[hit] + r * nx
                 py[hit] = cy[hit] + r * ny
                 vn = qx[hit] * nx + qy[hit] * ny

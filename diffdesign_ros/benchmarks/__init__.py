@@ -1,0 +1,1 @@
+"""Benchmarks of the package (``diffdesign bench ...``); see :mod:`.sim`."""
