@@ -19,6 +19,7 @@ setup(
     install_requires=[
         'setuptools',
         'torch==2.13.0',
+        'taichi==1.7.4',
         'warp-lang==1.19.0',
         'numpy==2.4.6',
         'matplotlib==3.11.2',

@@ -1,10 +1,11 @@
-"""Simulator throughput: the Warp MLS-MPM solver against its plain NumPy reference.
+"""Simulator throughput: the MLS-MPM engines (Taichi, Warp) against a plain NumPy reference.
 
 Measures particle-substeps per second (``B * N * substeps / wall seconds``) on the Contain task
 with a fixed random design batch (``task.random_design(16, seed=0)``; batch 1 uses its first
 design), so the tool colliders take part:
 
-* Warp, batch 1 and batch 16: full rollouts (``frames x substeps_per_frame`` substeps) through
+* each engine (Taichi, the default, and Warp), batch 1 and batch 16: full rollouts
+  (``frames x substeps_per_frame`` substeps) through
   ``GroundTruthSimulator.rollout``, timed after a one-frame warm-up rollout that compiles (or
   loads) the kernels and builds the solver; best of ``repeats``. The wall seconds of the batch
   16 rollout are reported as well.
@@ -33,14 +34,14 @@ import numpy as np
 from diffdesign_ros.physics.kinematics import collider_segments
 from diffdesign_ros.physics.mpm import COLLIDER_PASSES, MPMSolver, MPMState
 from diffdesign_ros.physics.mpm_numpy import NumpyMPMSolver, NumpyMPMState
-from diffdesign_ros.physics.simulator import GroundTruthSimulator
+from diffdesign_ros.physics.simulator import DEFAULT_ENGINE, ENGINES, GroundTruthSimulator
 from diffdesign_ros.physics.tasks import Task, load_task
 
 TASK = 'contain'
 BATCH = 16
 DESIGN_SEED = 0
 PHASES = 5  # NumPy chunks spread over the rollout
-TARGET_RATIO = 15.0  # the issue's target: Warp B=16 >= 15x the NumPy reference at B=16
+TARGET_RATIO = 15.0  # the issue's target: the simulator at B=16 >= 15x the NumPy reference at B=16
 TARGET_B16_ROLLOUT_S = 10.0  # and a B=16 full rollout in <= 10 s
 
 
@@ -61,17 +62,20 @@ def _versions() -> dict:
     import torch  # noqa: PLC0415 - already imported by the kinematics
     import warp  # noqa: PLC0415
 
+    from diffdesign_ros.physics.mpm_taichi import _ensure_taichi  # noqa: PLC0415
+
     return {'python': platform.python_version(), 'numpy': np.__version__,
-            'warp': warp.__version__, 'torch': torch.__version__}
+            'warp': warp.__version__, 'taichi': '.'.join(map(str, _ensure_taichi().__version__)),
+            'torch': torch.__version__}
 
 
 def _loadavg() -> float | None:
     return round(os.getloadavg()[0], 2) if hasattr(os, 'getloadavg') else None
 
 
-def _warp_rollouts(task: Task, designs: np.ndarray, repeats: int) -> dict:
+def _rollouts(task: Task, designs: np.ndarray, repeats: int, engine: str) -> dict:
     """Time full ``GroundTruthSimulator`` rollouts of ``designs`` ``[B, D]`` (best of repeats)."""
-    sim = GroundTruthSimulator()
+    sim = GroundTruthSimulator(engine)
     t0 = time.perf_counter()
     sim.rollout(task, designs, frames=1)  # compiles / loads the kernels, allocates the grids
     warmup = time.perf_counter() - t0
@@ -147,10 +151,11 @@ def run(substeps_numpy: int = 250, repeats: int = 3) -> dict:
     designs = task.random_design(BATCH, seed=DESIGN_SEED)
     sim = task.sim
     load_before = _loadavg()
-    warp_b1 = _warp_rollouts(task, designs[:1], repeats)
-    warp_b16 = _warp_rollouts(task, designs, repeats)
+    engines = {e: {'b1': _rollouts(task, designs[:1], repeats, e),
+                   'b16': _rollouts(task, designs, repeats, e)} for e in ENGINES}
     ref_b16 = _numpy_reference(task, designs, substeps_numpy, repeats)
-    ratio = warp_b16['particle_substeps_per_s'] / ref_b16['particle_substeps_per_s']
+    main_b16 = engines[DEFAULT_ENGINE]['b16']
+    ratio = main_b16['particle_substeps_per_s'] / ref_b16['particle_substeps_per_s']
     return {
         'benchmark': 'sim',
         'unit': 'particle-substeps per second = B * N * substeps / wall seconds (a rate)',
@@ -163,18 +168,25 @@ def run(substeps_numpy: int = 250, repeats: int = 3) -> dict:
                      'substeps_numpy': substeps_numpy, 'numpy_phases': len(ref_b16['chunks']),
                      'tool_segments': task.tool.n_segments, 'collider_passes': COLLIDER_PASSES,
                      'repeats': repeats, 'timing': 'best of repeats, after a warm-up'},
-        'warp': {'b1': warp_b1, 'b16': warp_b16},
+        'default_engine': DEFAULT_ENGINE,
+        **engines,
         'numpy_reference': {'b16': ref_b16},
-        'ratio_warp_b16_over_numpy_b16': ratio,
-        'b16_full_rollout_s': warp_b16['rollout_wall_s'],
+        'ratio_b16_over_numpy_b16': ratio,
+        'ratio_warp_b16_over_numpy_b16': (engines['warp']['b16']['particle_substeps_per_s']
+                                          / ref_b16['particle_substeps_per_s']),
+        'ratio_taichi_over_warp_b1': (engines['taichi']['b1']['particle_substeps_per_s']
+                                      / engines['warp']['b1']['particle_substeps_per_s']),
+        'ratio_taichi_over_warp_b16': (engines['taichi']['b16']['particle_substeps_per_s']
+                                       / engines['warp']['b16']['particle_substeps_per_s']),
+        'b16_full_rollout_s': main_b16['rollout_wall_s'],
         'targets': {'ratio_min': TARGET_RATIO, 'ratio_met': ratio >= TARGET_RATIO,
                     'b16_full_rollout_max_s': TARGET_B16_ROLLOUT_S,
-                    'b16_full_rollout_met': warp_b16['rollout_wall_s'] <= TARGET_B16_ROLLOUT_S},
+                    'b16_full_rollout_met': main_b16['rollout_wall_s'] <= TARGET_B16_ROLLOUT_S},
         'note': (f'the NumPy reference runs {substeps_numpy} substeps in chunks spread over the '
                  f'{sim.frames * sim.substeps_per_frame}-substep rollout instead of full '
                  'rollouts, as it is slow; particle-substeps/s is a rate, so the comparison '
-                 'with the full Warp rollouts is fair. Warp CPU kernels run on one thread, '
-                 'NumPy on one thread too.'),
+                 'with the full engine rollouts is fair. Taichi (serialized loops) and Warp '
+                 'CPU kernels run on one thread, NumPy on one thread too.'),
         'machine': {**_machine(), 'loadavg_1min_before': load_before,
                     'loadavg_1min_after': _loadavg()},
         'versions': _versions(),
@@ -182,21 +194,20 @@ def run(substeps_numpy: int = 250, repeats: int = 3) -> dict:
 
 
 def _summary(out: dict) -> str:
-    w1, w16 = out['warp']['b1'], out['warp']['b16']
     r16 = out['numpy_reference']['b16']
     m = out['machine']
-    return '\n'.join([
-        f"simulator benchmark, task {out['task']}, N = {out['settings']['n_particles']}, "
-        f"{m['cpu_count']} CPUs ({m['cpu_model'] or m['machine']})",
-        f"  warp  B=1 : {w1['particle_substeps_per_s']:12.4g} particle-substeps/s "
-        f"(full rollout {w1['rollout_wall_s']:.2f} s)",
-        f"  warp  B=16: {w16['particle_substeps_per_s']:12.4g} particle-substeps/s "
-        f"(full rollout {w16['rollout_wall_s']:.2f} s)",
-        f"  numpy B=16: {r16['particle_substeps_per_s']:12.4g} particle-substeps/s "
-        f"({r16['substeps']} substeps, {r16['wall_s']:.2f} s)",
-        f"  ratio warp/numpy at B=16: {out['ratio_warp_b16_over_numpy_b16']:.2f}x "
-        f"(target {out['targets']['ratio_min']:g}x)",
-    ])
+    lines = [f"simulator benchmark, task {out['task']}, N = {out['settings']['n_particles']}, "
+             f"{m['cpu_count']} CPUs ({m['cpu_model'] or m['machine']})"]
+    for engine in ENGINES:
+        for key in ('b1', 'b16'):
+            r = out[engine][key]
+            lines.append(f"  {engine:6s} B={r['batch']:<2d}: {r['particle_substeps_per_s']:12.4g}"
+                         f" particle-substeps/s (full rollout {r['rollout_wall_s']:.2f} s)")
+    lines += [f"  numpy  B=16: {r16['particle_substeps_per_s']:12.4g} particle-substeps/s "
+              f"({r16['substeps']} substeps, {r16['wall_s']:.2f} s)",
+              f"  ratio {out['default_engine']}/numpy at B=16: "
+              f"{out['ratio_b16_over_numpy_b16']:.2f}x (target {out['targets']['ratio_min']:g}x)"]
+    return '\n'.join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:

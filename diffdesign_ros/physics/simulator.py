@@ -1,6 +1,7 @@
 """Ground-truth simulator: ``rollout(task, designs[B, D]) -> Rollout``.
 
-Wraps the batched MLS-MPM solver (:mod:`diffdesign_ros.physics.mpm`): validates the designs,
+Wraps a batched MLS-MPM solver (Taichi by default, :mod:`diffdesign_ros.physics.mpm_taichi`;
+Warp in :mod:`diffdesign_ros.physics.mpm`): validates the designs,
 places tools by forward kinematics, runs ``frames x substeps_per_frame`` substeps for all B
 designs in single kernel launches, and returns final (optionally every frame's) positions.
 """
@@ -13,8 +14,24 @@ import numpy as np
 
 from diffdesign_ros.physics.energy import energy
 from diffdesign_ros.physics.kinematics import collider_segments
-from diffdesign_ros.physics.mpm import MPMSolver
 from diffdesign_ros.physics.tasks import Task
+
+#: Engines of the ground-truth MLS-MPM; all give bit-identical results (tested).
+ENGINES = ('taichi', 'warp')
+DEFAULT_ENGINE = 'taichi'  # ~1.5x faster than Warp on this scene (BENCHMARKS.md)
+
+
+def make_solver(engine: str, sim, batch: int, n_particles: int, particle_volume: float):
+    """Construct the MLS-MPM solver of ``engine`` (``'taichi'`` or ``'warp'``)."""
+    if engine == 'taichi':
+        from diffdesign_ros.physics.mpm_taichi import TaichiMPMSolver  # noqa: PLC0415
+
+        return TaichiMPMSolver(sim, batch, n_particles, particle_volume)
+    if engine == 'warp':
+        from diffdesign_ros.physics.mpm import MPMSolver  # noqa: PLC0415
+
+        return MPMSolver(sim, batch, n_particles, particle_volume)
+    raise ValueError(f'unknown MPM engine {engine!r}; known engines: {", ".join(ENGINES)}')
 
 
 @dataclass
@@ -41,15 +58,20 @@ class GroundTruthSimulator:
 
     name = 'ground_truth'
 
-    def __init__(self) -> None:
-        """Create a simulator; solvers are built lazily per (settings, batch, particles)."""
-        self._solvers: dict[tuple, MPMSolver] = {}
+    def __init__(self, engine: str = DEFAULT_ENGINE) -> None:
+        """Create a simulator on ``engine``; solvers are built lazily per (settings, batch)."""
+        if engine not in ENGINES:
+            raise ValueError(f'unknown MPM engine {engine!r}; known engines: '
+                             f'{", ".join(ENGINES)}')
+        self.engine = engine
+        self._solvers: dict[tuple, object] = {}
 
-    def _solver(self, task: Task, batch: int, n: int) -> MPMSolver:
+    def _solver(self, task: Task, batch: int, n: int):
         key = (task.sim, batch, n, task.particle_volume())
         if key not in self._solvers:
             self._solvers.clear()  # keep one set of grids; they are cheap to rebuild
-            self._solvers[key] = MPMSolver(task.sim, batch, n, task.particle_volume())
+            self._solvers[key] = make_solver(self.engine, task.sim, batch, n,
+                                             task.particle_volume())
         return self._solvers[key]
 
     def rollout(self, task: Task, designs: np.ndarray, *, return_frames: bool = False,
