@@ -5,8 +5,17 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.setup-stamp
 PYTEST_ARGS ?=
+# ROS 2 interface package (msg_defs/ -> diffdesign_msgs), built with colcon from the PyPI wheels.
+ROS_STAMP := $(VENV)/.ros-stamp
+ROS_BUILD ?= build
+ROS_INSTALL ?= install
+ROS_LOG ?= log
+INTERFACES_STAMP := $(ROS_INSTALL)/.diffdesign_msgs.stamp
+MSG_SRCS := $(wildcard msg_defs/msg/*.msg msg_defs/srv/*.srv msg_defs/action/*.action) \
+	msg_defs/CMakeLists.txt msg_defs/package.xml
+VENV_ABS = $(abspath $(VENV))
 
-.PHONY: help setup test lint run bench clean
+.PHONY: help setup test lint run bench clean ros interfaces
 
 help:  ## list targets
 	@grep -E '^[a-z]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-7s %s\n", $$1, $$2}'
@@ -34,6 +43,25 @@ run: setup  ## the main job: simulate the contain task with a flat tool
 
 bench: setup  ## simulator benchmark, JSON output
 	$(VENV)/bin/diffdesign bench sim --json
+
+ros: $(ROS_STAMP)  ## install the pinned ROS 2 wheels + rosbags into the venv (requirements-ros.txt)
+
+# All three files in one resolve, so the ROS closure honours the project's pins.
+$(ROS_STAMP): $(STAMP) requirements-ros.txt
+	$(PIP) install -q -r requirements.txt -r requirements-dev.txt -r requirements-ros.txt
+	touch $@
+
+interfaces: $(INTERFACES_STAMP)  ## build msg_defs/ (diffdesign_msgs) with colcon into ROS_INSTALL=install
+
+# The venv is the ROS underlay: the wheels install an ament prefix (share/, lib/, include/) at the
+# venv root. AMENT_PREFIX_PATH is needed at configure time (typesupport discovery); PATH puts the
+# venv's python first. Re-runs when a .msg/.srv/.action, CMakeLists.txt or package.xml changes.
+$(INTERFACES_STAMP): $(ROS_STAMP) $(MSG_SRCS)
+	PATH="$(VENV_ABS)/bin:$$PATH" AMENT_PREFIX_PATH="$(VENV_ABS)" CMAKE_PREFIX_PATH="$(VENV_ABS)" \
+	$(VENV)/bin/colcon --log-base $(ROS_LOG) build --base-paths msg_defs \
+		--build-base $(ROS_BUILD) --install-base $(ROS_INSTALL) \
+		--cmake-args -DBUILD_TESTING=OFF -DPython3_EXECUTABLE="$(VENV_ABS)/bin/python"
+	touch $@
 
 clean:  ## remove build outputs (keeps the venv)
 	rm -rf build install log out *.egg-info

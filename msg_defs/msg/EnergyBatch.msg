@@ -1,0 +1,16 @@
+# Energies E(x) of one DesignBatch (lower is better).
+
+# Stamp = time the energies were computed; frame_id unused (empty).
+std_msgs/Header header
+# Identifier of the optimisation run (copied from the DesignBatch).
+string run_id
+# Optimiser iteration (copied from the DesignBatch).
+uint32 iteration
+# Task the energies were computed for.
+TaskSpec task
+# One energy per design, shape [B] (dimensionless task energy).
+float64[] energies
+# Simulator rollouts spent on this batch (counts against the run's budget).
+uint32 simulator_calls
+# Wall-clock seconds spent computing the batch [s].
+float64 compute_seconds
