@@ -90,6 +90,13 @@ def closest_on_segment(p: wp.vec2, a: wp.vec2, b: wp.vec2) -> wp.vec2:
     return a + t * ab
 
 
+@wp.func
+def bspline_weights(f: float) -> wp.vec3:
+    """Quadratic B-spline weights of the 3 nodes from the base node, ``f`` in [0.5, 1.5)."""
+    return wp.vec3(0.5 * (1.5 - f) * (1.5 - f), 0.75 - (f - 1.0) * (f - 1.0),
+                   0.5 * (f - 0.5) * (f - 0.5))
+
+
 @wp.kernel
 def _node_field(seg_a: wp.array2d(dtype=wp.vec2), seg_b: wp.array2d(dtype=wp.vec2),
                 n_seg: int, dx: float, node_d: wp.array3d(dtype=float),
@@ -121,10 +128,8 @@ def _p2g(x: wp.array2d(dtype=wp.vec2), v: wp.array2d(dtype=wp.vec2),
     bx = int(xp[0] - 0.5)
     by = int(xp[1] - 0.5)
     f = xp - wp.vec2(float(bx), float(by))
-    wx = wp.vec3(0.5 * (1.5 - f[0]) * (1.5 - f[0]), 0.75 - (f[0] - 1.0) * (f[0] - 1.0),
-                 0.5 * (f[0] - 0.5) * (f[0] - 0.5))
-    wy = wp.vec3(0.5 * (1.5 - f[1]) * (1.5 - f[1]), 0.75 - (f[1] - 1.0) * (f[1] - 1.0),
-                 0.5 * (f[1] - 0.5) * (f[1] - 0.5))
+    wx = bspline_weights(f[0])
+    wy = bspline_weights(f[1])
     stress = -dt * 4.0 * bulk * p_vol * (J[s, p] - 1.0) * inv_dx * inv_dx
     affine = wp.mat22(stress, 0.0, 0.0, stress) + p_mass * C[s, p]
     mv = p_mass * v[s, p]
@@ -180,10 +185,8 @@ def _g2p(x: wp.array2d(dtype=wp.vec2), v: wp.array2d(dtype=wp.vec2),
     bx = int(xp[0] - 0.5)
     by = int(xp[1] - 0.5)
     f = xp - wp.vec2(float(bx), float(by))
-    wx = wp.vec3(0.5 * (1.5 - f[0]) * (1.5 - f[0]), 0.75 - (f[0] - 1.0) * (f[0] - 1.0),
-                 0.5 * (f[0] - 0.5) * (f[0] - 0.5))
-    wy = wp.vec3(0.5 * (1.5 - f[1]) * (1.5 - f[1]), 0.75 - (f[1] - 1.0) * (f[1] - 1.0),
-                 0.5 * (f[1] - 0.5) * (f[1] - 0.5))
+    wx = bspline_weights(f[0])
+    wy = bspline_weights(f[1])
     new_v = wp.vec2(0.0, 0.0)
     new_c = wp.mat22(0.0, 0.0, 0.0, 0.0)
     for i in range(3):

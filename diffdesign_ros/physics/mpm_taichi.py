@@ -121,6 +121,12 @@ def _kernels() -> dict:
         return a + t * ab
 
     @ti.func
+    def bspline_weights(f):
+        """Quadratic B-spline weights of the 3 nodes from the base node (as in mpm.py)."""
+        return ti.Vector([0.5 * (1.5 - f) * (1.5 - f), 0.75 - (f - 1.0) * (f - 1.0),
+                          0.5 * (f - 0.5) * (f - 0.5)])
+
+    @ti.func
     def length(u):
         return ti.sqrt(u[0] * u[0] + u[1] * u[1])
 
@@ -170,10 +176,8 @@ def _kernels() -> dict:
                 bx = ti.cast(xp[0] - 0.5, ti.i32)
                 by = ti.cast(xp[1] - 0.5, ti.i32)
                 f = xp - vec2(ti.cast(bx, ti.f32), ti.cast(by, ti.f32))
-                wx = [0.5 * (1.5 - f[0]) * (1.5 - f[0]), 0.75 - (f[0] - 1.0) * (f[0] - 1.0),
-                      0.5 * (f[0] - 0.5) * (f[0] - 0.5)]
-                wy = [0.5 * (1.5 - f[1]) * (1.5 - f[1]), 0.75 - (f[1] - 1.0) * (f[1] - 1.0),
-                      0.5 * (f[1] - 0.5) * (f[1] - 0.5)]
+                wx = bspline_weights(f[0])
+                wy = bspline_weights(f[1])
                 stress = -dt * 4.0 * bulk * p_vol * (jv[q] - 1.0) * inv_dx * inv_dx
                 c = cm[q]
                 a00 = stress + p_mass * c[0, 0]
@@ -228,10 +232,8 @@ def _kernels() -> dict:
                 bx = ti.cast(xp[0] - 0.5, ti.i32)
                 by = ti.cast(xp[1] - 0.5, ti.i32)
                 f = xp - vec2(ti.cast(bx, ti.f32), ti.cast(by, ti.f32))
-                wx = [0.5 * (1.5 - f[0]) * (1.5 - f[0]), 0.75 - (f[0] - 1.0) * (f[0] - 1.0),
-                      0.5 * (f[0] - 0.5) * (f[0] - 0.5)]
-                wy = [0.5 * (1.5 - f[1]) * (1.5 - f[1]), 0.75 - (f[1] - 1.0) * (f[1] - 1.0),
-                      0.5 * (f[1] - 0.5) * (f[1] - 0.5)]
+                wx = bspline_weights(f[0])
+                wy = bspline_weights(f[1])
                 new_v = vec2(0.0, 0.0)
                 c00 = 0.0
                 c01 = 0.0
