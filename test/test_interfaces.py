@@ -85,7 +85,7 @@ SAMPLES = {
     },
     'action/Optimize_Result': {
         'error_code': 6, 'error_msg': 'canceled', 'best_design': [0.1, 0.2, 0.3],
-        'best_energy': -3.5, 'calls_used': 48, 'iterations': 3, 'bag_path': '/tmp/run-7.mcap',
+        'best_energy': -3.5, 'calls_used': 48, 'iterations': 3, 'bag_path': 'bags/run-7',
     },
     'action/Optimize_Feedback': {
         'iteration': 2, 'calls_used': 32, 'best_energy': -3.0, 'mean_energy': -1.25,
