@@ -50,6 +50,8 @@ import time
 
 import numpy as np
 
+from diffdesign_ros.physics.mpm_taichi import stdout_to_stderr
+
 # ----------------------------------------------------------------------------- scene constants
 N_GRID = 64
 DX = 1.0 / N_GRID
@@ -764,16 +766,8 @@ def main(argv: list[str] | None = None) -> int:
         out = run(args)
         _print_table(out, args)
         return 0
-    # Taichi prints banners to stdout; keep stdout clean for the JSON object.
-    sys.stdout.flush()
-    real_stdout = os.dup(1)
-    os.dup2(2, 1)
-    try:
+    with stdout_to_stderr():  # Taichi prints banners; nothing but the JSON may reach stdout
         out = run(args)
-    finally:
-        sys.stdout.flush()
-        os.dup2(real_stdout, 1)
-        os.close(real_stdout)
     print(json.dumps(out, indent=2))
     return 0
 

@@ -38,6 +38,8 @@ import time
 
 import numpy as np
 
+from diffdesign_ros.physics.mpm_taichi import stdout_to_stderr
+
 CHECKPOINTS = (50, 300, 1000)
 
 
@@ -192,15 +194,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.json:
         _print_table(run(args))
         return 0
-    sys.stdout.flush()  # belt and braces: nothing but the JSON object may reach stdout
-    real_stdout = os.dup(1)
-    os.dup2(2, 1)
-    try:
+    with stdout_to_stderr():  # Taichi prints banners; nothing but the JSON may reach stdout
         out = run(args)
-    finally:
-        sys.stdout.flush()
-        os.dup2(real_stdout, 1)
-        os.close(real_stdout)
     print(json.dumps(out, indent=2))
     return 0
 

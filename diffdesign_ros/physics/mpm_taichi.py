@@ -43,8 +43,12 @@ _KERNELS: dict | None = None
 
 
 @contextlib.contextmanager
-def _stdout_to_stderr():
-    """Send everything written to stdout (Python and C++ alike) to stderr meanwhile."""
+def stdout_to_stderr():
+    """Keep stdout clean meanwhile: C/C++ writes to fd 1 go to stderr, Python prints are dropped.
+
+    Taichi prints its banners both ways; callers that must emit only JSON (the benchmarks, the
+    CLI) wrap Taichi's import, ``ti.init`` and their runs in this.
+    """
     sys.stdout.flush()
     try:
         fd = sys.stdout.fileno()
@@ -83,7 +87,7 @@ def _ensure_taichi():
     # No Python print buffer (Taichi turns it on whenever sys.stdout is wrapped, as under
     # pytest): it wraps every kernel call in a print() to stdout. No kernel here prints.
     os.environ.setdefault('TI_ENABLE_PYBUF', '0')
-    with _stdout_to_stderr():
+    with stdout_to_stderr():
         import taichi as ti  # noqa: PLC0415 - imported on first use (the banner is suppressed)
 
         if ti.lang.impl.get_runtime().prog is None:
