@@ -7,6 +7,10 @@ Examples::
     diffdesign simulate --task contain_shift --design random --seed 3 --png out/c.png
     diffdesign simulate --task ramp --design my_design.npy --gif out/ramp.gif
     diffdesign bench sim --json
+    diffdesign up                                   # the three ROS 2 nodes, until Ctrl-C
+    diffdesign optimize --task contain --method cem --budget 256
+    diffdesign optimize --up --task contain --budget 256 --png out/best.png
+    diffdesign bag info bags/<run_id>
 """
 
 from __future__ import annotations
@@ -93,7 +97,74 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from diffdesign_ros.benchmarks.sim import main as bench_sim  # noqa: PLC0415
 
         return bench_sim(['--json'] if args.json else [])
+    if args.what == 'dds':
+        from diffdesign_ros.benchmarks.dds import main as bench_dds  # noqa: PLC0415
+
+        return bench_dds(['--json'] if args.json else [])
     raise ValueError(f'unknown benchmark {args.what!r}')
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    """Bring the simulator, evaluator and design_server up until Ctrl-C."""
+    from diffdesign_ros.nodes.launcher import NodeGraph, run_until_interrupted  # noqa: PLC0415
+
+    return run_until_interrupted(NodeGraph(args.params_file, log_dir=args.log_dir))
+
+
+def cmd_optimize(args: argparse.Namespace) -> int:
+    """Send an optimize goal to the design server, show progress, print the result."""
+    from diffdesign_ros.nodes.client import optimize  # noqa: PLC0415
+
+    options = json.loads(args.options) if args.options else None
+    if options is not None and not isinstance(options, dict):
+        raise ValueError('--options must be a JSON object')
+    kwargs = dict(seed=args.seed, goal=tuple(args.goal) if args.goal else None,
+                  backend=args.backend, options=options, progress=not args.quiet,
+                  server_timeout=args.server_timeout)
+    if args.up:
+        from diffdesign_ros.nodes.launcher import NodeGraph  # noqa: PLC0415
+
+        with NodeGraph(args.params_file, log_dir=args.log_dir, echo=args.verbose):
+            result = optimize(args.task, args.method, args.budget, **kwargs)
+    else:
+        result = optimize(args.task, args.method, args.budget, **kwargs)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f'status      {result["status"]} (error code {result["error_code"]}'
+              f'{": " + result["error_msg"] if result["error_msg"] else ""})')
+        print(f'best energy {result["best_energy"]:.6f}')
+        print(f'calls used  {result["calls_used"]} in {result["iterations"]} iteration(s)')
+        print(f'best design {np.array2string(np.asarray(result["best_design"]), precision=4)}')
+        print(f'bag         {result["bag_path"] or "(not recorded)"}')
+    if args.png and result['best_design']:
+        from diffdesign_ros.optim.run import resolve_task  # noqa: PLC0415
+        from diffdesign_ros.physics.render import save_png  # noqa: PLC0415
+        from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
+
+        task = resolve_task(args.task, args.goal)
+        roll = GroundTruthSimulator().rollout(task, np.asarray([result['best_design']]))
+        print('wrote', save_png(args.png, task, roll.final_positions[0], roll.segments[0],
+                                roll.n_tool_segments,
+                                f'{task.name} {args.method} E={result["best_energy"]:.3f}'))
+    return 0 if result['error_code'] == 0 else 1
+
+
+def cmd_bag(args: argparse.Namespace) -> int:
+    """Summarise a recorded run."""
+    from diffdesign_ros.bags import read_run  # noqa: PLC0415
+
+    log = read_run(args.bag)
+    best = min((float(it.energies.min()) for it in log.iterations), default=float('nan'))
+    print(f'run       {log.run_id}  ({"complete" if log.complete else "no result: killed?"})')
+    print(f'goal      {log.method} on {log.task} goal={log.goal or "default"} '
+          f'budget={log.budget} seed={log.seed} options={log.options_json or "{}"}')
+    calls = sum(it.simulator_calls for it in log.iterations)
+    print(f'recorded  {len(log.iterations)} iteration(s), {calls} simulator calls, best '
+          f'energy {best:.6f}')
+    if log.result:
+        print(f'result    error code {log.result["error_code"]} {log.result["error_msg"]}')
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -127,10 +198,50 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser('bench', help='benchmarks (see BENCHMARKS.md)')
-    p.add_argument('what', choices=['sim'], help='sim: ground-truth simulator vs NumPy')
+    p.add_argument('what', choices=['sim', 'dds'],
+                   help='sim: ground-truth simulator vs NumPy; dds: evaluate over DDS vs in '
+                   'process')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=cmd_bench)
+    _add_ros_parsers(sub)
     return parser
+
+
+def _add_ros_parsers(sub) -> None:
+    p = sub.add_parser('up', help='bring the three ROS 2 nodes up until Ctrl-C',
+                       description='Start simulator, evaluator and design_server as separate '
+                       'processes (DDS between them) and stop them cleanly on Ctrl-C.')
+    p.add_argument('--params-file', help='node parameters (default: config/nodes.yaml)')
+    p.add_argument('--log-dir', help='also write each node\'s output to LOG_DIR/<node>.log')
+    p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser('optimize', help='run an optimisation through the design server',
+                       description='Send an Optimize action goal to the design server, show '
+                       'progress, print the result and the bag that recorded the run. '
+                       'Ctrl-C cancels the goal. Exit status 1 if the run did not succeed.')
+    p.add_argument('--task', required=True, help='task name (see `diffdesign tasks`)')
+    p.add_argument('--goal', type=float, nargs=2, metavar=('X', 'Y'), help='goal c')
+    p.add_argument('--method', default='cem', help='cem | random (default cem)')
+    p.add_argument('--budget', type=int, default=256, help='simulator calls (default 256)')
+    p.add_argument('--seed', type=int, default=0, help='run seed (default 0)')
+    p.add_argument('--backend', default='', help="ground_truth | learned ('' = default)")
+    p.add_argument('--options', help='method options as JSON, e.g. \'{"population": 32}\'')
+    p.add_argument('--up', action='store_true',
+                   help='bring the nodes up for this run and stop them afterwards')
+    p.add_argument('--params-file', help='node parameters with --up')
+    p.add_argument('--log-dir', help='node logs with --up')
+    p.add_argument('--verbose', action='store_true', help='show node output with --up')
+    p.add_argument('--server-timeout', type=float, default=90.0,
+                   help='seconds to wait for the design server (default 90)')
+    p.add_argument('--png', help='render the best design (ground truth) to a PNG')
+    p.add_argument('--json', action='store_true', help='print the result as JSON')
+    p.add_argument('--quiet', action='store_true', help='no progress bar')
+    p.set_defaults(func=cmd_optimize)
+
+    p = sub.add_parser('bag', help='inspect a recorded run bag')
+    p.add_argument('what', choices=['info'], help='info: summary of the run')
+    p.add_argument('bag', help='bag directory')
+    p.set_defaults(func=cmd_bag)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,211 @@
+"""Design optimisers behind one ask/tell contract, and the registry the design server uses.
+
+Every method is a pair of pure functions over an explicit state (optax style):
+
+* ``init(task, options, seed) -> State``
+* ``ask(state, n) -> designs [n, D]``: at most ``n`` candidates (``n`` = calls left);
+* ``tell(state, designs [B, D], energies [B]) -> State``.
+
+Energies are costs (lower is better). One rollout of one design is one simulator call, so a
+batch of B candidates spends B calls of the budget (see :mod:`diffdesign_ros.optim.run`).
+Adam and diffusion sampling plug into :data:`METHODS` the same way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from diffdesign_ros.physics.tasks import Task
+
+
+def _initial_designs(task: Task, init: str, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``'flat'`` (the flat tool, data collection) or ``'random'`` (uniform, evaluation)."""
+    if init == 'flat':
+        return task.flat_design(n)
+    if init == 'random':
+        return rng.uniform(task.lower, task.upper, size=(n, task.design_dim))
+    raise ValueError(f"init must be 'flat' or 'random', got {init!r}")
+
+
+# ------------------------------------------------------------------------------------- CEM
+@dataclass(frozen=True)
+class CEMOptions:
+    """Cross-entropy method settings (a diagonal Gaussian refit to the elites).
+
+    Attributes:
+        population: candidates per iteration (the last iteration may have fewer).
+        elite_frac: fraction of each population refit to (at least one design).
+        init_std: initial standard deviation as a fraction of each parameter's range.
+        min_std: floor of the standard deviation, fraction of the range.
+        smoothing: weight of the new fit in the mean/std update (1 = no smoothing).
+        init: initial mean, ``'flat'`` (the flat tool) or ``'random'`` (uniform draw).
+
+    """
+
+    population: int = 16
+    elite_frac: float = 0.25
+    init_std: float = 0.25
+    min_std: float = 0.02
+    smoothing: float = 0.8
+    init: str = 'random'
+
+    def validate(self) -> None:
+        """Raise ValueError for settings the method cannot run with."""
+        if self.population < 2:
+            raise ValueError(f'population must be >= 2, got {self.population}')
+        if not 0 < self.elite_frac <= 1:
+            raise ValueError(f'elite_frac must be in (0, 1], got {self.elite_frac}')
+        if not 0 < self.init_std <= 1 or not 0 <= self.min_std <= self.init_std:
+            raise ValueError('need 0 <= min_std <= init_std <= 1 (fractions of the range)')
+        if not 0 < self.smoothing <= 1:
+            raise ValueError(f'smoothing must be in (0, 1], got {self.smoothing}')
+
+
+@dataclass
+class CEMState:
+    """State of CEM.
+
+    Attributes:
+        task: the task being optimised.
+        options: the settings.
+        mean: sampling mean, ``[D]``.
+        std: sampling standard deviation, ``[D]``.
+        rng: the run's random generator (advanced by ``ask``).
+
+    """
+
+    task: Task
+    options: CEMOptions
+    mean: np.ndarray
+    std: np.ndarray
+    rng: np.random.Generator
+
+
+def cem_init(task: Task, options: CEMOptions, seed: int) -> CEMState:
+    """Start CEM at the flat tool or a uniform random design, std = init_std x range."""
+    options.validate()
+    rng = np.random.default_rng(seed)
+    mean = _initial_designs(task, options.init, 1, rng)[0]
+    return CEMState(task, options, mean, options.init_std * (task.upper - task.lower), rng)
+
+
+def cem_ask(state: CEMState, n: int) -> np.ndarray:
+    """Sample ``min(population, n)`` designs from N(mean, std^2), clipped to the bounds.
+
+    Clipping is the method's own box constraint on its proposals (bounds are hard in the
+    simulator); user-supplied designs are never clipped.
+    """
+    t, size = state.task, min(state.options.population, n)
+    x = state.mean + state.std * state.rng.standard_normal((size, t.design_dim))
+    return np.clip(x, t.lower, t.upper)
+
+
+def cem_tell(state: CEMState, designs: np.ndarray, energies: np.ndarray) -> CEMState:
+    """Refit the Gaussian to the lowest-energy ``elite_frac`` of the batch, with smoothing."""
+    o, t = state.options, state.task
+    n_elite = max(1, int(round(o.elite_frac * len(energies))))
+    elite = designs[np.argsort(energies, kind='stable')[:n_elite]]
+    floor = o.min_std * (t.upper - t.lower)
+    a = o.smoothing
+    mean = a * elite.mean(0) + (1 - a) * state.mean
+    std = np.maximum(a * elite.std(0) + (1 - a) * state.std, floor)
+    return dataclasses.replace(state, mean=mean, std=std)
+
+
+# ---------------------------------------------------------------------------- random search
+@dataclass(frozen=True)
+class RandomOptions:
+    """Random search settings.
+
+    Attributes:
+        batch: designs drawn uniformly within the bounds per iteration.
+
+    """
+
+    batch: int = 16
+
+    def validate(self) -> None:
+        """Raise ValueError for settings the method cannot run with."""
+        if self.batch < 1:
+            raise ValueError(f'batch must be >= 1, got {self.batch}')
+
+
+@dataclass
+class RandomState:
+    """State of random search: the task, settings and the run's random generator."""
+
+    task: Task
+    options: RandomOptions
+    rng: np.random.Generator = field(repr=False)
+
+
+def random_init(task: Task, options: RandomOptions, seed: int) -> RandomState:
+    """Start random search."""
+    options.validate()
+    return RandomState(task, options, np.random.default_rng(seed))
+
+
+def random_ask(state: RandomState, n: int) -> np.ndarray:
+    """Draw ``min(batch, n)`` designs uniformly within the bounds."""
+    t = state.task
+    return state.rng.uniform(t.lower, t.upper, size=(min(state.options.batch, n), t.design_dim))
+
+
+def random_tell(state: RandomState, designs: np.ndarray, energies: np.ndarray) -> RandomState:
+    """Random search learns nothing from energies."""
+    return state
+
+
+# --------------------------------------------------------------------------------- registry
+@dataclass(frozen=True)
+class Method:
+    """One optimiser of the registry: its options type and its ask/tell functions."""
+
+    name: str
+    options_type: type
+    init: Callable[[Task, Any, int], Any]
+    ask: Callable[[Any, int], np.ndarray]
+    tell: Callable[[Any, np.ndarray, np.ndarray], Any]
+    description: str = ''
+
+
+METHODS: dict[str, Method] = {
+    'cem': Method('cem', CEMOptions, cem_init, cem_ask, cem_tell,
+                  'cross-entropy method, diagonal Gaussian over the design'),
+    'random': Method('random', RandomOptions, random_init, random_ask, random_tell,
+                     'uniform random search within the bounds'),
+}
+
+
+def get_method(name: str) -> Method:
+    """Look a method up by name; ValueError listing the known ones otherwise."""
+    if name not in METHODS:
+        raise ValueError(f'unknown method {name!r}; known methods: {", ".join(sorted(METHODS))}')
+    return METHODS[name]
+
+
+def parse_options(method: Method, options: dict | None):
+    """Build ``method``'s options dataclass from a dict; ValueError for unknown keys/types."""
+    options = dict(options or {})
+    fields = {f.name: f for f in dataclasses.fields(method.options_type)}
+    unknown = sorted(set(options) - set(fields))
+    if unknown:
+        raise ValueError(f'unknown option(s) {", ".join(unknown)} for method {method.name!r}; '
+                         f'known: {", ".join(sorted(fields))}')
+    typed = {}
+    for key, value in options.items():
+        want = type(fields[key].default)
+        if want is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if not isinstance(value, want) or isinstance(value, bool) != (want is bool):
+            raise ValueError(f'option {key!r} of method {method.name!r} must be '
+                             f'{want.__name__}, got {value!r}')
+        typed[key] = value
+    opts = method.options_type(**typed)
+    opts.validate()
+    return opts

@@ -1,0 +1,261 @@
+"""One optimisation run under a simulator-call budget: the loop the design server runs.
+
+``run_optimization`` drives a method of :data:`~diffdesign_ros.optim.methods.METHODS` through
+ask -> evaluate -> tell until the budget is spent, the caller asks it to stop (a cancelled
+goal) or evaluation fails. It knows nothing of ROS: the design server passes an ``evaluate``
+function that calls the evaluator node, and observers that publish and record (the bag
+recorder of :mod:`diffdesign_ros.bags` is one). Every observer sees the same arrays and
+stamps, so what is published equals what is recorded.
+
+Accounting: one rollout of one design is one simulator call; a batch of B designs costs B.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from diffdesign_ros.optim.methods import get_method, parse_options
+from diffdesign_ros.physics.tasks import Task, load_task
+
+#: Largest budget a run accepts unless the caller passes another ``max_budget``.
+DEFAULT_MAX_BUDGET = 100_000
+
+
+class EvaluationError(RuntimeError):
+    """The energies of a batch could not be computed (simulator failed or unreachable)."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What to optimise: the content of an ``Optimize`` goal.
+
+    Attributes:
+        task: task name of the task table.
+        goal: goal c of tasks that have one, or None for the task's default.
+        backend: simulator backend for energies (``''`` = the evaluator's default).
+        method: optimiser name (see ``METHODS``).
+        budget: simulator calls the run may spend, >= 1.
+        seed: seed of the run's random generator.
+        options: method options (see the method's options dataclass).
+
+    """
+
+    task: str
+    goal: tuple[float, ...] | None = None
+    backend: str = ''
+    method: str = 'cem'
+    budget: int = 256
+    seed: int = 0
+    options: dict = field(default_factory=dict)
+
+    def options_json(self) -> str:
+        """Return the options as the JSON object string of the ``Optimize`` goal."""
+        return json.dumps(self.options, sort_keys=True) if self.options else ''
+
+
+def parse_options_json(text: str) -> dict:
+    """Parse an ``options_json`` goal field; ValueError unless it is empty or a JSON object."""
+    if not text.strip():
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f'options_json is not valid JSON: {exc}') from None
+    if not isinstance(value, dict):
+        raise ValueError(f'options_json must be a JSON object, got {type(value).__name__}')
+    return value
+
+
+def resolve_task(name: str, goal) -> Task:
+    """Load a task with an optional goal c (empty/None = the task's default)."""
+    goal = None if goal is None or len(goal) == 0 else tuple(float(g) for g in goal)
+    return load_task(name, goal=goal)
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """A batch of candidates proposed at one iteration.
+
+    Attributes:
+        run_id: identifier of the run.
+        iteration: 0-based iteration.
+        designs: float64 ``[B, D]``.
+        stamp_ns: wall-clock time of the proposal [ns since the epoch].
+
+    """
+
+    run_id: str
+    iteration: int
+    designs: np.ndarray
+    stamp_ns: int
+
+
+@dataclass(frozen=True)
+class Energies:
+    """The energies of one candidate batch.
+
+    Attributes:
+        run_id: identifier of the run.
+        iteration: 0-based iteration.
+        energies: float64 ``[B]`` (lower is better).
+        simulator_calls: rollouts spent on the batch.
+        compute_seconds: wall-clock seconds of the evaluation.
+        stamp_ns: wall-clock time the energies arrived [ns since the epoch].
+
+    """
+
+    run_id: str
+    iteration: int
+    energies: np.ndarray
+    simulator_calls: int
+    compute_seconds: float
+    stamp_ns: int
+
+
+@dataclass(frozen=True)
+class Progress:
+    """Feedback after an iteration: iterations done, calls used, best and batch-mean energy."""
+
+    iteration: int
+    calls_used: int
+    best_energy: float
+    mean_energy: float
+
+
+#: Run outcomes; they map one-to-one to ``Optimize.Result`` error codes in the node.
+SUCCEEDED, CANCELED, SIMULATION_FAILED = 'succeeded', 'canceled', 'simulation_failed'
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """Outcome of a run.
+
+    Attributes:
+        run_id: identifier of the run.
+        status: ``'succeeded'``, ``'canceled'`` or ``'simulation_failed'``.
+        message: human-readable detail (empty on success).
+        best_design: float64 ``[D]``, or empty if no batch was evaluated.
+        best_energy: energy of ``best_design`` (inf if none).
+        calls_used: simulator calls spent.
+        iterations: iterations completed (proposal and energies both done).
+        stamp_ns: wall-clock end of the run [ns since the epoch].
+
+    """
+
+    run_id: str
+    status: str
+    message: str
+    best_design: np.ndarray
+    best_energy: float
+    calls_used: int
+    iterations: int
+    stamp_ns: int
+
+
+class RunObserver(Protocol):
+    """What a run tells its observers (publishers, the bag recorder, progress bars)."""
+
+    def on_candidates(self, batch: Candidates) -> None:
+        """Handle a proposed batch (before it is evaluated)."""
+
+    def on_energies(self, batch: Energies) -> None:
+        """Handle the energies of a batch."""
+
+    def on_iteration(self, progress: Progress) -> None:
+        """Handle a completed iteration (its candidates and energies are both known)."""
+
+    def on_result(self, result: RunResult) -> None:
+        """Handle the end of the run (any status)."""
+
+
+#: ``evaluate(designs [B, D], iteration) -> (energies [B], simulator_calls)``
+Evaluate = Callable[[np.ndarray, int], tuple[np.ndarray, int]]
+
+
+def validate_budget(budget: int, max_budget: int = DEFAULT_MAX_BUDGET) -> int:
+    """Return the budget as int; ValueError unless ``1 <= budget <= max_budget``."""
+    if isinstance(budget, bool) or int(budget) != budget:
+        raise ValueError(f'budget must be an integer number of simulator calls, got {budget!r}')
+    if not 1 <= int(budget) <= max_budget:
+        raise ValueError(f'budget must be between 1 and {max_budget} simulator calls, '
+                         f'got {budget}')
+    return int(budget)
+
+
+def new_run_id(method: str, task: str) -> str:
+    """Make a unique, file-name-safe run id: ``<utc time>-<task>-<method>-<random>``."""
+    stamp = time.strftime('%Y%m%dT%H%M%S', time.gmtime())
+    return f'{stamp}-{task}-{method}-{uuid.uuid4().hex[:8]}'
+
+
+def _check_energies(energies, n: int) -> np.ndarray:
+    e = np.asarray(energies, dtype=np.float64).reshape(-1)
+    if e.shape != (n,):
+        raise EvaluationError(f'evaluator returned {e.size} energies for {n} designs')
+    if not np.isfinite(e).all():
+        raise EvaluationError('evaluator returned non-finite energies')
+    return e
+
+
+def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate, *,
+                     observers: tuple[RunObserver, ...] = (), run_id: str | None = None,
+                     should_stop: Callable[[], bool] = lambda: False,
+                     max_budget: int = DEFAULT_MAX_BUDGET) -> RunResult:
+    """Run ``spec.method`` on ``task`` until the budget is spent, a stop or a failure.
+
+    Raises ValueError *before anything runs* for an unknown method, bad options or a budget
+    outside ``[1, max_budget]``. Failures during the run (``EvaluationError``) end it with
+    status ``'simulation_failed'``; ``should_stop()`` (checked before each iteration) ends it
+    with ``'canceled'``. Either way the result holds the best design so far, and observers get
+    ``on_result``.
+    """
+    method = get_method(spec.method)
+    options = parse_options(method, spec.options)
+    budget = validate_budget(spec.budget, max_budget)
+    run_id = run_id or new_run_id(spec.method, task.name)
+    state = method.init(task, options, int(spec.seed))
+    best_x, best_e = np.zeros(0), float('inf')
+    calls, iteration = 0, 0
+    status, message = SUCCEEDED, ''
+
+    while calls < budget:
+        if should_stop():
+            status, message = CANCELED, f'canceled after {iteration} iteration(s)'
+            break
+        designs = np.asarray(method.ask(state, budget - calls), dtype=np.float64)
+        cand = Candidates(run_id, iteration, designs, time.time_ns())
+        for obs in observers:
+            obs.on_candidates(cand)
+        start = time.perf_counter()
+        try:
+            energies, used = evaluate(designs, iteration)
+            energies = _check_energies(energies, len(designs))
+        except EvaluationError as exc:
+            status, message = SIMULATION_FAILED, f'iteration {iteration}: {exc}'
+            break
+        seconds = time.perf_counter() - start
+        calls += int(used)
+        batch = Energies(run_id, iteration, energies, int(used), seconds, time.time_ns())
+        for obs in observers:
+            obs.on_energies(batch)
+        state = method.tell(state, designs, energies)
+        i = int(np.argmin(energies))
+        if energies[i] < best_e:
+            best_x, best_e = designs[i].copy(), float(energies[i])
+        iteration += 1
+        progress = Progress(iteration, calls, best_e, float(energies.mean()))
+        for obs in observers:
+            obs.on_iteration(progress)
+
+    result = RunResult(run_id, status, message, best_x, best_e, calls, iteration,
+                       time.time_ns())
+    for obs in observers:
+        obs.on_result(result)
+    return result
