@@ -25,18 +25,14 @@ import uuid
 from pathlib import Path
 
 import pytest
+from rosutil import INSTALL, PKG, ROOT, ros_child_env
 
-ROOT = Path(__file__).resolve().parents[1]
+from diffdesign_ros.bags.typestore import build_typestore, make_message
+
 MSG_DEFS = ROOT / 'msg_defs'
-PKG = 'diffdesign_msgs'
-INSTALL = Path(os.environ.get('DIFFDESIGN_ROS_INSTALL', ROOT / 'install')).resolve()
 RESULT_MARK = '__RESULT__ '
 # DDS test isolation: a domain of its own, discovery on this host only, logs in the tmp dir.
 DDS_DOMAIN_ID = 61
-ROS_ENV_DROP = (
-    'PYTHONPATH', 'AMENT_PREFIX_PATH', 'CMAKE_PREFIX_PATH', 'COLCON_PREFIX_PATH',
-    '_ROS_WHEELS_BOOTSTRAP_COMPLETE', 'ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS',
-)
 
 ERROR_CODES = {
     'srv/Simulate_Response': {
@@ -150,119 +146,6 @@ def test_every_interface_is_generated_and_every_field_documented():
 # rosbags' type store built from the same files
 
 
-def _placeholder(name: str) -> str:
-    """Parse everything as `<pkg>/msg/<Name>`: rosbags' .msg parser only knows msg/ names."""
-    return f'{PKG}/msg/{name.rsplit("/", 1)[-1]}'
-
-
-def _rename(desc, names: dict[str, str]):
-    kind, rest = desc
-    if isinstance(rest, str):
-        return (kind, names.get(rest, rest))
-    if isinstance(rest, tuple) and len(rest) == 2 and isinstance(rest[0], tuple):
-        return (kind, (_rename(rest[0], names), rest[1]))
-    return desc
-
-
-def _char_as_uint8(desc):
-    kind, rest = desc
-    if isinstance(rest, tuple) and rest and rest[0] == 'char':
-        return (kind, ('uint8', *rest[1:]))
-    if isinstance(rest, tuple) and len(rest) == 2 and isinstance(rest[0], tuple):
-        return (kind, (_char_as_uint8(rest[0]), rest[1]))
-    return desc
-
-
-def build_typestore():
-    """Register msg_defs/ in a rosbags type store (Kilted base), with ROS 2's derived types.
-
-    Services become `<Srv>_Request/_Response/_Event` plus the `<Srv>` type whose RIHS01 hash ROS
-    uses; actions become `_Goal/_Result/_Feedback`, the `_SendGoal`/`_GetResult` services, the
-    `_FeedbackMessage` and the `<Action>` type, as rosidl_generator_type_description does.
-
-    The Kilted base types are re-registered with `.msg` `char` as `uint8`: rosidl reads the
-    (deprecated) `char` of a .msg file as uint8, rosbags keeps it as char, which changes the
-    RIHS01 hash of service_msgs/ServiceEventInfo (`char[16] client_gid`) and so of every
-    service, service event and action type. CDR bytes are the same either way.
-    """
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-    kilted = get_typestore(Stores.ROS2_KILTED)
-    store = get_typestore(Stores.EMPTY)
-    store.register({
-        name: (consts, [(f, _char_as_uint8(d)) for f, d in fields])
-        for name, (consts, fields) in kilted.fielddefs.items()})
-    typs: dict = {}
-    names: dict[str, str] = {}
-
-    def add(full: str, text: str) -> None:
-        names[_placeholder(full)] = full
-        typs.update(get_types_from_msg(text, _placeholder(full)))
-
-    def add_service(full: str, request: str, response: str) -> None:
-        ph = _placeholder
-        add(f'{full}_Request', request)
-        add(f'{full}_Response', response)
-        add(f'{full}_Event', (
-            'service_msgs/ServiceEventInfo info\n'
-            f'{ph(full + "_Request")}[<=1] request\n{ph(full + "_Response")}[<=1] response\n'))
-        add(full, (
-            f'{ph(full + "_Request")} request_message\n'
-            f'{ph(full + "_Response")} response_message\n'
-            f'{ph(full + "_Event")} event_message\n'))
-
-    for path in sorted((MSG_DEFS / 'msg').glob('*.msg')):
-        add(f'{PKG}/msg/{path.stem}', path.read_text())
-    for path in sorted((MSG_DEFS / 'srv').glob('*.srv')):
-        add_service(f'{PKG}/srv/{path.stem}', *_sections(path))
-    for path in sorted((MSG_DEFS / 'action').glob('*.action')):
-        full = f'{PKG}/action/{path.stem}'
-        ph = _placeholder
-        goal, result, feedback = _sections(path)
-        add(f'{full}_Goal', goal)
-        add(f'{full}_Result', result)
-        add(f'{full}_Feedback', feedback)
-        add_service(
-            f'{full}_SendGoal',
-            f'unique_identifier_msgs/UUID goal_id\n{ph(full + "_Goal")} goal\n',
-            'bool accepted\nbuiltin_interfaces/Time stamp\n')
-        add_service(
-            f'{full}_GetResult', 'unique_identifier_msgs/UUID goal_id\n',
-            f'int8 status\n{ph(full + "_Result")} result\n')
-        add(f'{full}_FeedbackMessage',
-            f'unique_identifier_msgs/UUID goal_id\n{ph(full + "_Feedback")} feedback\n')
-        add(full, ''.join(f'{ph(full + suffix)} {field}\n' for suffix, field in (
-            ('_Goal', 'goal'), ('_Result', 'result'), ('_Feedback', 'feedback'),
-            ('_SendGoal', 'send_goal_service'), ('_GetResult', 'get_result_service'),
-            ('_FeedbackMessage', 'feedback_message'))))
-
-    store.register({
-        names.get(name, name): (consts, [(f, _rename(d, names)) for f, d in fields])
-        for name, (consts, fields) in typs.items()})
-    return store
-
-
-def rosbags_message(store, typename: str, values: dict):
-    """Instantiate a rosbags message from nested field values (missing fields: zero/empty)."""
-    import numpy as np
-    from rosbags.typesys.base import Nodetype
-
-    kwargs = {}
-    for field, (kind, rest) in store.fielddefs[typename][1]:
-        value = values.get(field)
-        if kind == Nodetype.NAME:
-            kwargs[field] = rosbags_message(store, rest, value or {})
-        elif kind == Nodetype.BASE:
-            typ = rest[0]
-            default = '' if typ == 'string' else (False if typ == 'bool' else 0)
-            kwargs[field] = default if value is None else value
-        else:  # sequence / array of base types (the only kind these files use)
-            (sub_kind, (typ, _)), _count = rest
-            assert sub_kind == Nodetype.BASE, f'{typename}.{field}'
-            kwargs[field] = np.array(value or [], dtype=np.dtype(typ))
-    return store.types[typename](**kwargs)
-
-
 def _as_plain(obj):
     """Turn a rosbags message into nested dicts/lists for comparison with SAMPLES."""
     if dataclasses.is_dataclass(obj):
@@ -350,34 +233,13 @@ def cdr_padding(store, typename: str, raw: bytes) -> set[int]:
 
 
 @pytest.fixture(scope='session')
-def typestore(install_prefix):
-    """Build the rosbags type store of msg_defs/ (`make interfaces` installed rosbags)."""
-    return build_typestore()
+def typestore():
+    """Build the rosbags type store of msg_defs/ (diffdesign_ros.bags.typestore)."""
+    return build_typestore(MSG_DEFS)
 
 
 # --------------------------------------------------------------------------------------------
 # Building the install tree and launching ROS children
-
-
-@pytest.fixture(scope='session')
-def install_prefix() -> Path:
-    """`make interfaces` (a no-op when the install tree is current); the package's prefix."""
-    cmd = ['make', '--no-print-directory', 'interfaces', f'VENV={sys.prefix}',
-           f'ROS_INSTALL={INSTALL}']
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1200)
-    assert proc.returncode == 0, f'make interfaces failed:\n{proc.stdout[-6000:]}{proc.stderr}'
-    prefix = INSTALL / PKG
-    assert (prefix / 'share' / PKG / 'package.xml').is_file()
-    assert (INSTALL / 'setup.bash').is_file()
-    return prefix
-
-
-def ros_child_env(tmp: Path, **extra: str) -> dict[str, str]:
-    """Environment for a ROS child: no stale ROS paths, no bootstrap guard, logs under tmp."""
-    env = {k: v for k, v in os.environ.items() if k not in ROS_ENV_DROP}
-    env.update(ROS_LOG_DIR=str(tmp / 'ros_log'), ROS_HOME=str(tmp / 'ros_home'),
-               RMW_IMPLEMENTATION='rmw_fastrtps_cpp', **extra)
-    return env
 
 
 def ros_child_command(mode: str) -> list[str]:
@@ -395,7 +257,7 @@ def _parse_result(proc_stdout: str, stderr: str) -> dict:
 
 def _rosbags_cdr(store, key: str) -> bytes:
     typename = f'{PKG}/{key}'
-    return bytes(store.serialize_cdr(rosbags_message(store, typename, SAMPLES[key]), typename))
+    return bytes(store.serialize_cdr(make_message(store, typename, SAMPLES[key]), typename))
 
 
 def run_ros_child(mode: str, payload: dict, env: dict[str, str], timeout: float = 120) -> dict:

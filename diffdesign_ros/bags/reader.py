@@ -1,0 +1,186 @@
+"""Read a recorded optimisation run back from its bag (rosbags' AnyReader).
+
+:func:`read_run` returns the run as arrays: the goal, and per completed iteration the
+candidate designs and their energies, plus the result if the run ended cleanly. It checks
+what it reads and raises :class:`~diffdesign_ros.bags.recorder.BagError` naming the bag and
+the problem for anything that is not a complete record of a run: no ``metadata.yaml``, a
+truncated or corrupt MCAP file, a bag of other topics, a candidate batch without its energies
+(unless the run ended in failure), shapes that do not match.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from diffdesign_ros.bags.recorder import (
+    DESIGNS_TYPE,
+    ENERGIES_TYPE,
+    GOAL_TYPE,
+    RESULT_TYPE,
+    TASK_TYPE,
+    BagError,
+)
+
+
+@dataclass
+class IterationLog:
+    """One completed iteration of a run.
+
+    Attributes:
+        iteration: 0-based iteration.
+        designs: float64 ``[B, D]``.
+        energies: float64 ``[B]``.
+        simulator_calls: rollouts spent on the batch.
+        compute_seconds: evaluation wall time [s].
+        stamp_ns: header stamp of the candidate batch [ns].
+
+    """
+
+    iteration: int
+    designs: np.ndarray
+    energies: np.ndarray
+    simulator_calls: int
+    compute_seconds: float
+    stamp_ns: int
+
+
+@dataclass
+class RunLog:
+    """A run read back from its bag.
+
+    Attributes:
+        path: the bag directory.
+        run_id: identifier of the run.
+        task: task name.
+        goal: goal c (empty tuple = the task's default).
+        backend: simulator backend requested ('' = evaluator default).
+        method: optimiser.
+        budget: simulator-call budget.
+        seed: run seed.
+        options_json: method options.
+        iterations: every completed iteration, in order.
+        result: the ``Optimize_Result`` fields, or None if the run did not end cleanly
+            (killed): then ``iterations`` holds every iteration completed before the kill.
+
+    """
+
+    path: Path
+    run_id: str
+    task: str
+    goal: tuple[float, ...]
+    backend: str
+    method: str
+    budget: int
+    seed: int
+    options_json: str
+    iterations: list[IterationLog] = field(default_factory=list)
+    result: dict | None = None
+
+    @property
+    def complete(self) -> bool:
+        """Whether the run ended with a recorded result."""
+        return self.result is not None
+
+    def designs(self) -> np.ndarray:
+        """All evaluated designs of the run, ``[sum B, D]``."""
+        return np.concatenate([it.designs for it in self.iterations])
+
+    def energies(self) -> np.ndarray:
+        """All energies of the run, ``[sum B]``."""
+        return np.concatenate([it.energies for it in self.iterations])
+
+
+def _stamp(header) -> int:
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def _messages(path: Path):
+    """Yield ``(msgtype, message)`` in log order; BagError for unreadable bags."""
+    from rosbags.highlevel import AnyReader, AnyReaderError  # noqa: PLC0415
+    from rosbags.rosbag2.errors import ReaderError  # noqa: PLC0415
+    from rosbags.serde import SerdeError  # noqa: PLC0415
+
+    if not path.is_dir():
+        raise BagError(f'{path}: not a bag directory')
+    if not (path / 'metadata.yaml').is_file():
+        raise BagError(f'{path}: no metadata.yaml; not a rosbag2 bag (or one whose writer '
+                       'died before its first flush)')
+    try:
+        with AnyReader([path]) as reader:
+            wanted = [c for c in reader.connections
+                      if c.msgtype in (GOAL_TYPE, TASK_TYPE, DESIGNS_TYPE, ENERGIES_TYPE,
+                                       RESULT_TYPE)]
+            if not any(c.msgtype == DESIGNS_TYPE for c in reader.connections) or not any(
+                    c.msgtype == GOAL_TYPE for c in reader.connections):
+                types = sorted({c.msgtype for c in reader.connections})
+                raise BagError(f'{path}: not a diffdesign run (no {GOAL_TYPE} and '
+                               f'{DESIGNS_TYPE} topics; it has: {", ".join(types) or "none"})')
+            for conn, _t, raw in reader.messages(connections=wanted):
+                yield conn.msgtype, reader.deserialize(raw, conn.msgtype)
+    except BagError:
+        raise
+    except (AnyReaderError, ReaderError, SerdeError, OSError, ValueError, KeyError,
+            AssertionError) as exc:  # rosbags asserts on some malformed records
+        raise BagError(f'{path}: unreadable bag (truncated or corrupt?): '
+                       f'{type(exc).__name__}: {exc}') from None
+
+
+def read_run(path: str | Path) -> RunLog:
+    """Read the run recorded in bag ``path``; BagError for anything but a run's record."""
+    path = Path(path)
+    log: RunLog | None = None
+    pending: dict[int, object] = {}
+    for msgtype, msg in _messages(path):
+        if msgtype == GOAL_TYPE:
+            if log is not None:
+                raise BagError(f'{path}: more than one goal; one bag records one run')
+            log = RunLog(path=path, run_id='', task=msg.task.name,
+                         goal=tuple(float(g) for g in msg.task.goal), backend=msg.task.backend,
+                         method=msg.method, budget=int(msg.budget), seed=int(msg.seed),
+                         options_json=msg.options_json)
+            continue
+        if log is None:
+            raise BagError(f'{path}: {msgtype} before the run goal')
+        if msgtype == DESIGNS_TYPE:
+            n, d = int(msg.batch_size), int(msg.dim)
+            data = np.asarray(msg.data, np.float64)
+            if data.size != n * d or n == 0:
+                raise BagError(f'{path}: iteration {msg.iteration}: {data.size} design values '
+                               f'for batch_size {n} x dim {d}')
+            if msg.iteration in pending or msg.iteration != len(log.iterations):
+                raise BagError(f'{path}: candidate batch of iteration {msg.iteration} out of '
+                               f'order (expected {len(log.iterations)})')
+            log.run_id = log.run_id or msg.run_id
+            pending[int(msg.iteration)] = msg
+        elif msgtype == ENERGIES_TYPE:
+            cand = pending.pop(int(msg.iteration), None)
+            if cand is None:
+                raise BagError(f'{path}: energies of iteration {msg.iteration} without its '
+                               'candidate batch')
+            e = np.asarray(msg.energies, np.float64)
+            if e.size != cand.batch_size:
+                raise BagError(f'{path}: iteration {msg.iteration}: {e.size} energies for '
+                               f'{cand.batch_size} designs')
+            log.iterations.append(IterationLog(
+                iteration=int(msg.iteration),
+                designs=np.asarray(cand.data, np.float64).reshape(cand.batch_size, cand.dim),
+                energies=e, simulator_calls=int(msg.simulator_calls),
+                compute_seconds=float(msg.compute_seconds), stamp_ns=_stamp(cand.header)))
+        elif msgtype == RESULT_TYPE:
+            log.result = {'error_code': int(msg.error_code), 'error_msg': msg.error_msg,
+                          'best_design': np.asarray(msg.best_design, np.float64),
+                          'best_energy': float(msg.best_energy),
+                          'calls_used': int(msg.calls_used), 'iterations': int(msg.iterations),
+                          'bag_path': msg.bag_path}
+    if log is None:
+        raise BagError(f'{path}: no run goal recorded')
+    if pending and (log.result is None or log.result['error_code'] == 0):
+        raise BagError(f'{path}: candidate batch of iteration {min(pending)} has no energies '
+                       'in a run that did not fail')
+    if log.result is not None and log.result['iterations'] != len(log.iterations):
+        raise BagError(f'{path}: result says {log.result["iterations"]} iterations, the bag '
+                       f'holds {len(log.iterations)}')
+    return log

@@ -1,0 +1,248 @@
+"""Optimisers and run bags without ROS: budgets, determinism, SIGKILL safety, round trips."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diffdesign_ros.bags import BagError, RunRecorder, read_run
+from diffdesign_ros.bags.recorder import DESIGNS_TYPE, BagWriter
+from diffdesign_ros.bags.typestore import build_typestore, default_typestore
+from diffdesign_ros.optim import RunSpec, get_method, parse_options, run_optimization
+from diffdesign_ros.optim.run import CANCELED, SIMULATION_FAILED, EvaluationError
+from diffdesign_ros.physics.tasks import load_task
+
+ROOT = Path(__file__).resolve().parents[1]
+TASK = load_task('contain')
+TARGET = np.linspace(-0.5, 0.5, TASK.design_dim)
+
+
+def quadratic(designs: np.ndarray, iteration: int):
+    """Return a smooth stand-in energy with its minimum at TARGET (inside the bounds)."""
+    return ((designs - TARGET) ** 2).sum(1), len(designs)
+
+
+class Log:
+    """Observer that keeps everything it is told."""
+
+    def __init__(self) -> None:
+        """Start empty."""
+        self.events = []
+
+    def on_candidates(self, b):
+        """Keep the batch."""
+        self.events.append(('candidates', b))
+
+    def on_energies(self, b):
+        """Keep the batch."""
+        self.events.append(('energies', b))
+
+    def on_iteration(self, p):
+        """Keep the progress."""
+        self.events.append(('iteration', p))
+
+    def on_result(self, r):
+        """Keep the result."""
+        self.events.append(('result', r))
+
+
+@pytest.mark.parametrize('method', ['cem', 'random'])
+def test_budget_is_spent_exactly_and_accounted(method):
+    spec = RunSpec(task='contain', method=method, budget=50, seed=0,
+                   options={'population': 16} if method == 'cem' else {'batch': 16})
+    log = Log()
+    res = run_optimization(spec, TASK, quadratic, observers=(log,))
+    assert res.status == 'succeeded' and res.calls_used == 50 and res.iterations == 4
+    sizes = [len(b.designs) for kind, b in log.events if kind == 'candidates']
+    assert sizes == [16, 16, 16, 2]  # the last batch is cut to the calls left
+    kinds = [k for k, _ in log.events]
+    assert kinds == ['candidates', 'energies', 'iteration'] * 4 + ['result']
+    for kind, b in log.events:
+        if kind == 'candidates':
+            TASK.validate_designs(b.designs)  # proposals stay within the bounds
+
+
+def test_cem_improves_and_is_deterministic_under_a_seed():
+    spec = RunSpec(task='contain', method='cem', budget=400, seed=7,
+                   options={'init': 'random'})
+    a = run_optimization(spec, TASK, quadratic)
+    b = run_optimization(spec, TASK, quadratic)
+    np.testing.assert_array_equal(a.best_design, b.best_design)
+    first = quadratic(TASK.random_design(1, seed=7), 0)[0][0]
+    assert a.best_energy < 0.25 * first  # measured: 5.39 -> 0.73 in 400 calls
+    other = run_optimization(RunSpec(**{**spec.__dict__, 'seed': 8}), TASK, quadratic)
+    assert not np.array_equal(other.best_design, a.best_design)
+
+
+def test_cem_from_flat_starts_at_the_flat_tool():
+    state = get_method('cem').init(TASK, parse_options(get_method('cem'), {'init': 'flat'}), 0)
+    np.testing.assert_array_equal(state.mean, TASK.flat_design(1)[0])
+
+
+@pytest.mark.parametrize('bad, match', [
+    ({'method': 'nope'}, 'unknown method'),
+    ({'budget': 0}, 'budget must be between 1'),
+    ({'budget': 10**9}, 'budget must be between 1'),
+    ({'budget': 2.5}, 'integer'),
+    ({'options': {'population': 1}}, 'population must be >= 2'),
+    ({'options': {'population': 'x'}}, 'must be int'),
+    ({'options': {'popsize': 3}}, 'unknown option'),
+    ({'options': {'init': 'zeros'}}, "init must be 'flat' or 'random'"),
+])
+def test_bad_specs_raise_before_anything_runs(bad, match):
+    calls = []
+    spec = RunSpec(**{'task': 'contain', 'method': 'cem', 'budget': 16, **bad})
+    with pytest.raises(ValueError, match=match):
+        run_optimization(spec, TASK, lambda x, i: calls.append(1) or quadratic(x, i))
+    assert calls == []
+
+
+def test_stop_and_failure_end_the_run_with_the_best_so_far():
+    spec = RunSpec(task='contain', method='cem', budget=1000, options={'population': 8})
+    n = {'it': 0}
+
+    def stop():
+        return n['it'] >= 3
+
+    def counting(x, i):
+        n['it'] = i + 1
+        return quadratic(x, i)
+
+    res = run_optimization(spec, TASK, counting, should_stop=stop)
+    assert res.status == CANCELED and res.iterations == 3 and res.calls_used == 24
+    assert np.isfinite(res.best_energy) and res.best_design.shape == (TASK.design_dim,)
+
+    def failing(x, i):
+        if i == 2:
+            raise EvaluationError('simulator gone')
+        return quadratic(x, i)
+
+    res = run_optimization(spec, TASK, failing)
+    assert res.status == SIMULATION_FAILED and 'simulator gone' in res.message
+    assert res.iterations == 2
+
+    res = run_optimization(spec, TASK, lambda x, i: (np.full(len(x), np.nan), len(x)))
+    assert res.status == SIMULATION_FAILED and 'non-finite' in res.message
+
+
+def _record(path: Path, spec: RunSpec, evaluate=quadratic):
+    rec = RunRecorder(path, spec, 'run-1')
+    log = Log()
+    res = run_optimization(spec, TASK, evaluate, observers=(rec, log), run_id='run-1')
+    return res, log
+
+
+def test_bag_round_trip_equals_the_run(tmp_path):
+    spec = RunSpec(task='contain', goal=(0.5, 0.2), method='cem', budget=40, seed=2,
+                   options={'population': 8})
+    res, log = _record(tmp_path / 'bag', spec)
+    run = read_run(tmp_path / 'bag')
+    assert run.complete and run.run_id == 'run-1' and run.goal == (0.5, 0.2)
+    assert (run.method, run.budget, run.seed) == ('cem', 40, 2)
+    assert json.loads(run.options_json) == {'population': 8}
+    cands = [b for k, b in log.events if k == 'candidates']
+    ens = [b for k, b in log.events if k == 'energies']
+    assert len(run.iterations) == len(cands) == 5
+    for it, c, e in zip(run.iterations, cands, ens, strict=True):
+        np.testing.assert_array_equal(it.designs, c.designs)
+        np.testing.assert_array_equal(it.energies, e.energies)
+        assert it.stamp_ns == c.stamp_ns and it.compute_seconds == e.compute_seconds
+    assert run.result['best_energy'] == res.best_energy
+    np.testing.assert_array_equal(run.result['best_design'], res.best_design)
+    # a clean close compacts the per-iteration files into one
+    assert sorted(p.name for p in (tmp_path / 'bag').iterdir()) == ['bag.mcap', 'metadata.yaml']
+
+
+def test_bag_is_read_by_a_second_reader_with_rclpy_hashes(tmp_path):
+    """The mcap library (mcap-ros2-support) decodes it; hashes are msg_defs' RIHS01."""
+    import yaml
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    spec = RunSpec(task='contain', method='random', budget=12, options={'batch': 4})
+    _record(tmp_path / 'bag', spec)
+    run = read_run(tmp_path / 'bag')
+    with open(tmp_path / 'bag' / 'bag.mcap', 'rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        decoded = [(s.name, c.topic, m) for s, c, _, m in reader.iter_decoded_messages()]
+    batches = [m for name, _, m in decoded if name == DESIGNS_TYPE]
+    assert len(batches) == 3
+    for b, it in zip(batches, run.iterations, strict=True):
+        np.testing.assert_array_equal(np.reshape(b.data, (b.batch_size, b.dim)), it.designs)
+    meta = yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text())
+    info = meta['rosbag2_bagfile_information']
+    assert info['version'] == 9 and info['storage_identifier'] == 'mcap'
+    store = build_typestore(ROOT / 'msg_defs')
+    for t in info['topics_with_message_count']:
+        md = t['topic_metadata']
+        assert md['type_description_hash'] == store.hash_rihs01(md['type'])
+    assert sum(t['message_count'] for t in info['topics_with_message_count']) == len(decoded)
+
+
+_KILLED_WRITER = textwrap.dedent('''
+    import sys, time
+    import numpy as np
+    from diffdesign_ros.bags import RunRecorder
+    from diffdesign_ros.optim import RunSpec, run_optimization
+    from diffdesign_ros.physics.tasks import load_task
+    task = load_task('contain')
+    spec = RunSpec(task='contain', method='cem', budget=10**5, options={'population': 4})
+    rec = RunRecorder(sys.argv[1], spec, 'killed')
+    def evaluate(x, i):
+        if i >= 5:
+            print('ITER', i, flush=True)
+            time.sleep(0.05 if i < 8 else 60)  # the parent kills us during iteration 8
+        return (x ** 2).sum(1), len(x)
+    run_optimization(spec, task, evaluate, observers=(rec,))
+''')
+
+
+def test_sigkill_leaves_every_completed_iteration(tmp_path):
+    bag = tmp_path / 'bag'
+    proc = subprocess.Popen([sys.executable, '-c', _KILLED_WRITER, str(bag)],
+                            stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    for line in proc.stdout:
+        if line.strip() == 'ITER 8':
+            break
+    time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    run = read_run(bag)
+    assert not run.complete
+    assert [it.iteration for it in run.iterations] == list(range(8))
+
+
+def test_truncated_and_foreign_bags_give_clear_errors(tmp_path):
+    spec = RunSpec(task='contain', method='random', budget=8, options={'batch': 4})
+    _record(tmp_path / 'bag', spec)
+    mcap = tmp_path / 'bag' / 'bag.mcap'
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
+    with pytest.raises(BagError, match='unreadable bag'):
+        read_run(tmp_path / 'bag')
+
+    with pytest.raises(BagError, match='no metadata.yaml'):
+        read_run(tmp_path)
+    with pytest.raises(BagError, match='not a bag directory'):
+        read_run(tmp_path / 'missing')
+
+    store = default_typestore()
+    with BagWriter(tmp_path / 'foreign', store=store) as w:
+        w.add_topic('/chatter', 'std_msgs/msg/String')
+        w.write('/chatter', {'data': 'hello'})
+    with pytest.raises(BagError, match='not a diffdesign run'):
+        read_run(tmp_path / 'foreign')
+
+
+def test_writer_refuses_to_overwrite(tmp_path):
+    (tmp_path / 'bag').mkdir()
+    with pytest.raises(BagError, match='exists already'):
+        BagWriter(tmp_path / 'bag')
