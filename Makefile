@@ -15,10 +15,10 @@ MSG_SRCS := $(wildcard msg_defs/msg/*.msg msg_defs/srv/*.srv msg_defs/action/*.a
 	msg_defs/CMakeLists.txt msg_defs/package.xml
 VENV_ABS = $(abspath $(VENV))
 
-.PHONY: help setup test lint run bench clean ros interfaces
+.PHONY: help setup test lint run demo-sim bench bench-dds clean ros interfaces
 
 help:  ## list targets
-	@grep -E '^[a-z]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-7s %s\n", $$1, $$2}'
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-10s %s\n", $$1, $$2}'
 
 setup: $(STAMP)  ## create the venv (VENV=.venv) and install pinned deps + the package (editable)
 
@@ -36,13 +36,21 @@ test: setup  ## run the test suite (extra pytest args: PYTEST_ARGS=...)
 lint: setup  ## ruff over the repo
 	$(VENV)/bin/ruff check .
 
-run: setup  ## the main job: simulate the contain task with a flat tool
+run: interfaces  ## the main job: nodes up, CEM on Contain (256 calls), result + bag, nodes down
+	mkdir -p out
+	$(VENV)/bin/diffdesign optimize --up --task contain --method cem --budget 256 \
+		--png out/contain_cem.png
+
+demo-sim: setup  ## simulate Contain with the flat tool -> out/contain_flat.{gif,png} (no ROS)
 	mkdir -p out
 	$(VENV)/bin/diffdesign simulate --task contain --design flat \
 		--gif out/contain_flat.gif --png out/contain_flat.png
 
 bench: setup  ## simulator benchmark, JSON output
 	$(VENV)/bin/diffdesign bench sim --json
+
+bench-dds: interfaces  ## evaluate over DDS vs in process, 16 Contain designs, JSON output
+	$(VENV)/bin/diffdesign bench dds --json
 
 ros: $(ROS_STAMP)  ## install the pinned ROS 2 wheels + rosbags into the venv (requirements-ros.txt)
 
@@ -64,4 +72,4 @@ $(INTERFACES_STAMP): $(ROS_STAMP) $(MSG_SRCS)
 	touch $@
 
 clean:  ## remove build outputs (keeps the venv)
-	rm -rf build install log out *.egg-info
+	rm -rf build install log out bags *.egg-info

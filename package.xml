@@ -11,6 +11,7 @@
   <maintainer email="diffdesign@example.com">diffdesign maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <exec_depend>diffdesign_msgs</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
@@ -22,7 +23,12 @@
   <exec_depend>python3-pil</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-pytorch-pip</exec_depend>
-  <!-- warp-lang has no rosdep key: pip install -r requirements.txt (see Makefile). -->
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <!-- warp-lang, taichi, rosbags, mcap, mcap-ros2-support have no rosdep keys:
+       pip install -r requirements.txt (see Makefile). -->
 
   <test_depend>ament_copyright</test_depend>
   <test_depend>ament_flake8</test_depend>

@@ -14,6 +14,7 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', sorted(glob('config/*.yaml'))),
+        ('share/' + package_name + '/launch', sorted(glob('launch/*.launch.py'))),
     ],
     python_requires='>=3.11',
     install_requires=[
@@ -35,6 +36,9 @@ setup(
     entry_points={
         'console_scripts': [
             'diffdesign = diffdesign_ros.cli:main',
+            'simulator = diffdesign_ros.nodes.simulator_node:main',
+            'evaluator = diffdesign_ros.nodes.evaluator_node:main',
+            'design_server = diffdesign_ros.nodes.design_server_node:main',
         ],
     },
 )

@@ -2,6 +2,7 @@
 
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -12,12 +13,13 @@ from catkin_pkg.package import parse_package
 ROOT = Path(__file__).resolve().parents[1]
 PKG = 'diffdesign_ros'
 EXEC_DEPENDS = {
-    'rclpy', 'std_msgs', 'sensor_msgs', 'visualization_msgs', 'action_msgs',
+    'diffdesign_msgs', 'rclpy', 'std_msgs', 'sensor_msgs', 'visualization_msgs', 'action_msgs',
     'python3-numpy', 'python3-yaml',
 }
 # What colcon needs to build an ament_python package: the manifest, the build script, the ament
 # index marker, the Python package and the installed config.
-PACKAGE_FILES = ['package.xml', 'setup.py', 'setup.cfg', 'resource', PKG, 'config']
+PACKAGE_FILES = ['package.xml', 'setup.py', 'setup.cfg', 'resource', PKG, 'config', 'launch']
+NODE_EXECUTABLES = ('simulator', 'evaluator', 'design_server')
 
 
 def test_manifest_parses_as_ament_python():
@@ -69,6 +71,11 @@ def test_ros2_run_layout(colcon_install: Path):
     assert (colcon_install / 'share' / PKG / 'package.xml').is_file()
     for cfg in sorted((ROOT / 'config').glob('*.yaml')):
         assert (colcon_install / 'share' / PKG / 'config' / cfg.name).is_file()
+    assert (colcon_install / 'share' / PKG / 'launch' / 'diffdesign.launch.py').is_file()
+    for name in NODE_EXECUTABLES:  # what `ros2 run diffdesign_ros <name>` executes
+        exe = colcon_install / 'lib' / PKG / name
+        assert exe.is_file() and os.access(exe, os.X_OK), name
+        assert f"'console_scripts', '{name}'" in exe.read_text(), name
 
 
 def _in_workspace(prefix: Path, command: str) -> subprocess.CompletedProcess:
@@ -89,8 +96,33 @@ def test_installed_package_is_importable(colcon_install: Path):
 
 
 def test_installed_executable_runs(colcon_install: Path):
-    if not (ROOT / PKG / 'cli.py').exists():
-        pytest.skip('diffdesign_ros/cli.py not written yet')
     exe = colcon_install / 'lib' / PKG / 'diffdesign'
     proc = _in_workspace(colcon_install, f'"{exe}" --help')
     assert proc.returncode == 0, f'{proc.stdout}{proc.stderr}'
+
+
+def test_installed_node_runs_and_stops_cleanly(colcon_install: Path, install_prefix: Path,
+                                               tmp_path: Path):
+    """`ros2 run diffdesign_ros design_server` as a full install runs it: both trees sourced.
+
+    The node starts from lib/diffdesign_ros/, finds its shipped parameters through the ament
+    index (share/diffdesign_ros/config/nodes.yaml), serves, and exits 0 on SIGINT.
+    """
+    from rosutil import INSTALL, dds_env, run_domain
+
+    exe = colcon_install / 'lib' / PKG / 'design_server'
+    script = (f'source "{INSTALL / "setup.bash"}" && '
+              f'source "{colcon_install.parent / "local_setup.bash"}" && exec "{exe}"')
+    env = dds_env(tmp_path, run_domain(2))
+    proc = subprocess.Popen(['bash', '-c', script], cwd=tmp_path, env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if 'design_server ready' in line:
+            break
+    assert any('design_server ready' in ln for ln in lines), ''.join(lines)
+    assert f'bags in {tmp_path / "bags"}' in lines[-1]  # bag_dir from the shipped nodes.yaml
+    proc.send_signal(signal.SIGINT)
+    rest = proc.communicate(timeout=60)[0]
+    assert proc.returncode == 0, ''.join(lines) + rest

@@ -1,0 +1,33 @@
+# Parameters of the three nodes (ros__parameters layout; `ros2 run ... --ros-args
+# --params-file config/nodes.yaml`). The executables load this file when they are started
+# without a --params-file of their own. Every parameter is declared with a description:
+# `ros2 param describe /design_server bag_dir` shows it.
+simulator:
+  ros__parameters:
+    engine: taichi                # ground-truth MLS-MPM engine: taichi | warp
+    default_backend: ground_truth # backend when a request leaves task.backend empty
+    learned_weights: ''           # weights of the learned backend ('' = shipped weights)
+    max_batch: 256                # largest design batch per request
+    publish_states: true          # publish ~/particles (PointCloud2) and ~/markers
+    publish_stride: 10            # publish every n-th frame of a rollout
+    design_spacing: 1.1           # x offset between the designs of a batch in the cloud [m]
+    frame_id: world
+
+evaluator:
+  ros__parameters:
+    mode: ros                     # ros: call the simulator node; in_process: simulate here
+    default_backend: ground_truth
+    engine: taichi                # used in in_process mode
+    learned_weights: ''
+    simulate_service: simulate
+    simulate_timeout: 600.0       # s per simulate call
+    max_batch: 256
+
+design_server:
+  ros__parameters:
+    bag_dir: bags                 # one rosbag2 MCAP bag per run, <bag_dir>/<run_id>/
+    record: true
+    evaluate_service: evaluate
+    evaluate_timeout: 600.0       # s per evaluate call
+    max_budget: 100000            # goals asking for more simulator calls are rejected
+    default_backend: ''           # '' = the evaluator's default

@@ -1,0 +1,44 @@
+"""Simulator backends by name: ``ground_truth`` (MLS-MPM) and ``learned`` (the GNS).
+
+Both follow one contract: ``rollout(task, designs[B, D], return_frames=...) -> Rollout`` and
+``energy(task, designs[B, D]) -> [B]``; the learned one also has
+``energy_and_grad(task, designs) -> ([B], [B, D])``. Instances are built lazily and cached
+per process, because a backend holds compiled kernels or model weights.
+"""
+
+from __future__ import annotations
+
+import threading
+
+BACKENDS = ('ground_truth', 'learned')
+_cache: dict[tuple, object] = {}
+_lock = threading.Lock()
+
+
+def make_simulator(name: str, **options):
+    """Return the (cached) simulator of backend ``name``.
+
+    Options: ``engine`` for ``ground_truth`` (``'taichi'`` or ``'warp'``), ``weights`` for
+    ``learned`` (path of a weights file; default: the shipped weights). Raises ValueError
+    for an unknown backend or one that cannot be built (e.g. missing weights).
+    """
+    if name not in BACKENDS:
+        raise ValueError(f'unknown simulator backend {name!r}; known: {", ".join(BACKENDS)}')
+    key = (name, tuple(sorted(options.items())))
+    with _lock:
+        if key not in _cache:
+            _cache[key] = _build(name, options)
+        return _cache[key]
+
+
+def _build(name: str, options: dict):
+    if name == 'ground_truth':
+        from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
+
+        return GroundTruthSimulator(**{k: v for k, v in options.items() if k == 'engine'})
+    try:
+        from diffdesign_ros.learned import LearnedSimulator  # noqa: PLC0415
+    except ImportError as exc:
+        raise ValueError(f'the learned backend is not available: {exc}') from None
+    weights = options.get('weights') or None
+    return LearnedSimulator(weights) if weights else LearnedSimulator()

@@ -1,0 +1,153 @@
+"""Shared pieces of the nodes: message <-> array conversion, parameters, process entry points.
+
+The field dicts come from :mod:`diffdesign_ros.bags.recorder` (``candidates_fields`` etc.), so
+a message a node publishes and the one the recorder writes are built from the same values.
+"""
+
+from __future__ import annotations
+
+import array
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from diffdesign_ros.nodes.rosenv import ensure_ros_environment
+
+_TYPECODES = {np.dtype(np.float64): 'd', np.dtype(np.float32): 'f',
+              np.dtype(np.uint32): 'I', np.dtype(np.int32): 'i', np.dtype(np.uint8): 'B'}
+
+
+def _ros_value(current, value):
+    if isinstance(value, np.ndarray):
+        if isinstance(current, array.array):
+            return array.array(current.typecode,
+                               np.ascontiguousarray(value, dtype=current.typecode).tobytes())
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def fill(msg, fields: dict):
+    """Set ``msg``'s fields from nested dicts (numpy arrays become ``array.array``); return it."""
+    for name, value in fields.items():
+        if isinstance(value, dict):
+            fill(getattr(msg, name), value)
+        else:
+            setattr(msg, name, _ros_value(getattr(msg, name), value))
+    return msg
+
+
+def designs_array(batch) -> np.ndarray:
+    """``DesignBatch`` -> float64 ``[B, D]``; ValueError if the sizes do not add up."""
+    n, d = int(batch.batch_size), int(batch.dim)
+    data = np.asarray(batch.data, dtype=np.float64)
+    if n == 0 or d == 0:
+        raise ValueError(f'empty design batch (batch_size={n}, dim={d})')
+    if data.size != n * d:
+        raise ValueError(f'design batch has {data.size} values, batch_size x dim = {n} x {d}')
+    return data.reshape(n, d)
+
+
+def task_goal(task_msg) -> tuple[float, ...] | None:
+    """Return the goal c of a ``TaskSpec`` (None = the task default)."""
+    return tuple(float(g) for g in task_msg.goal) if len(task_msg.goal) else None
+
+
+def default_params_file() -> Path | None:
+    """Find the shipped ``config/nodes.yaml`` (source tree or share/diffdesign_ros/config)."""
+    here = Path(__file__).resolve()
+    for candidate in (here.parents[2] / 'config' / 'nodes.yaml',
+                      Path(sys.prefix) / 'share' / 'diffdesign_ros' / 'config' / 'nodes.yaml'):
+        if candidate.is_file():
+            return candidate
+    try:
+        from ament_index_python.packages import get_package_share_directory  # noqa: PLC0415
+
+        candidate = Path(get_package_share_directory('diffdesign_ros')) / 'config' / 'nodes.yaml'
+        return candidate if candidate.is_file() else None
+    except Exception:  # noqa: BLE001 - no ament index: no default file
+        return None
+
+
+def ros_args_with_defaults(argv: list[str]) -> list[str]:
+    """Append ``--params-file <shipped nodes.yaml>`` unless the caller passed a params file."""
+    if '--params-file' in argv:
+        return argv
+    path = default_params_file()
+    if path is None:
+        return argv
+    if '--ros-args' not in argv:
+        argv = [*argv, '--ros-args']
+    return [*argv, '--params-file', str(path)]
+
+
+def run_node(make_node, argv: list[str] | None = None, threads: int = 8,
+             drain_seconds: float = 30.0) -> int:
+    """Entry point of a node process: rclpy up, spin a MultiThreadedExecutor, clean shutdown.
+
+    SIGINT and SIGTERM stop the loop; a node with ``request_stop()``/``busy()`` is then spun
+    until its work in flight ends (at most ``drain_seconds``), and its ``shutdown()`` (if any)
+    runs before rclpy shuts down, so open bags are closed and nothing written is lost.
+    """
+    ensure_ros_environment()
+    import rclpy  # noqa: PLC0415
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor  # noqa: PLC0415
+
+    args = ros_args_with_defaults(list(sys.argv if argv is None else argv))
+    rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    executor = MultiThreadedExecutor(num_threads=threads)
+    node = None
+    stop = {'requested': False}
+
+    def on_signal(signum, _frame):
+        stop['requested'] = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        node = make_node()
+        executor.add_node(node)
+        while rclpy.ok() and not stop['requested']:
+            executor.spin_once(timeout_sec=0.2)
+        # Let work in flight finish (runs stop after their current iteration, bags close).
+        if hasattr(node, 'request_stop'):
+            node.request_stop()
+            deadline = time.monotonic() + drain_seconds
+            while rclpy.ok() and node.busy() and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            if hasattr(node, 'shutdown'):
+                node.shutdown()
+            executor.remove_node(node)
+            node.destroy_node()
+        executor.shutdown(timeout_sec=2.0)
+        rclpy.try_shutdown()
+    return 0
+
+
+def declare(node, name: str, default, description: str, **constraints):
+    """Declare a parameter with a descriptor (description, read-only, ranges); return value."""
+    from rcl_interfaces.msg import (  # noqa: PLC0415
+        FloatingPointRange,
+        IntegerRange,
+        ParameterDescriptor,
+    )
+
+    desc = ParameterDescriptor(description=description,
+                               read_only=constraints.pop('read_only', True))
+    if 'int_range' in constraints:
+        lo, hi = constraints.pop('int_range')
+        desc.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=1)]
+    if 'float_range' in constraints:
+        lo, hi = constraints.pop('float_range')
+        desc.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi, step=0.0)]
+    if constraints:
+        raise TypeError(f'unknown constraint(s) {sorted(constraints)}')
+    return node.declare_parameter(name, default, desc).value

@@ -1,0 +1,232 @@
+"""design_server node: the ``optimize`` action, every run recorded to a rosbag2 MCAP bag.
+
+Action ``optimize`` (diffdesign_msgs/action/Optimize): a goal names a task, a method of
+:data:`diffdesign_ros.optim.METHODS` (``cem``, ``random``), a simulator-call budget, a seed and
+method options (JSON). Each iteration asks the evaluator's ``evaluate`` service for the
+energies of the method's candidates, publishes feedback, and publishes and records the
+batches on ``~/candidates`` / ``~/energies`` (plus ``~/goal``, ``~/task``, ``~/result``).
+Invalid goals are accepted and then aborted with an error code and message (nav2 style), so
+the caller always learns why. Cancel takes effect before the next iteration; the partial
+result is recorded. Goals run concurrently (MultiThreadedExecutor, reentrant group).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+
+from diffdesign_ros.nodes.common import declare, fill, run_node
+
+
+def build_node():
+    """Create the rclpy design_server node."""
+    from diffdesign_msgs.action import Optimize  # noqa: PLC0415
+    from diffdesign_msgs.msg import DesignBatch, EnergyBatch, TaskSpec  # noqa: PLC0415
+    from diffdesign_msgs.srv import Evaluate  # noqa: PLC0415
+    from rclpy.action import ActionServer, CancelResponse, GoalResponse  # noqa: PLC0415
+    from rclpy.callback_groups import ReentrantCallbackGroup  # noqa: PLC0415
+    from rclpy.node import Node  # noqa: PLC0415
+    from rclpy.qos import DurabilityPolicy, QoSProfile  # noqa: PLC0415
+
+    from diffdesign_ros.bags import recorder as rec  # noqa: PLC0415
+    from diffdesign_ros.optim.methods import get_method, parse_options  # noqa: PLC0415
+    from diffdesign_ros.optim.run import (  # noqa: PLC0415
+        CANCELED,
+        SIMULATION_FAILED,
+        EvaluationError,
+        RunSpec,
+        new_run_id,
+        parse_options_json,
+        resolve_task,
+        run_optimization,
+        validate_budget,
+    )
+    from diffdesign_ros.physics.tasks import available_tasks  # noqa: PLC0415
+
+    R = Optimize.Result
+
+    class _Publisher:
+        """Run observer: publishes the batches and feedback of one goal."""
+
+        def __init__(self, node, spec, goal_handle) -> None:
+            self.node, self.spec, self.goal_handle = node, spec, goal_handle
+
+        def on_candidates(self, batch) -> None:
+            self.node.pubs['candidates'].publish(
+                fill(DesignBatch(), rec.candidates_fields(self.spec, batch)))
+
+        def on_energies(self, batch) -> None:
+            self.node.pubs['energies'].publish(
+                fill(EnergyBatch(), rec.energies_fields(self.spec, batch)))
+
+        def on_iteration(self, p) -> None:
+            self.goal_handle.publish_feedback(Optimize.Feedback(
+                iteration=p.iteration, calls_used=p.calls_used, best_energy=p.best_energy,
+                mean_energy=p.mean_energy))
+
+        def on_result(self, result) -> None:
+            pass  # the node publishes the result after the bag holds it
+
+    class _Node(Node):
+        def __init__(self) -> None:
+            super().__init__('design_server')
+            self.bag_dir = Path(declare(self, 'bag_dir', 'bags',
+                                        'directory of the run bags (relative: to the cwd)'))
+            self.record = declare(self, 'record', True, 'record every run to a bag')
+            self.service_name = declare(self, 'evaluate_service', 'evaluate',
+                                        'evaluate service of the evaluator node')
+            self.timeout = declare(self, 'evaluate_timeout', 600.0,
+                                   'seconds to wait for one evaluate call',
+                                   float_range=(0.1, 86400.0))
+            self.max_budget = declare(self, 'max_budget', 100000,
+                                      'largest simulator-call budget a goal may ask for',
+                                      int_range=(1, 10**9))
+            self.default_backend = declare(self, 'default_backend', '',
+                                           'backend for goals that leave it empty '
+                                           "('' = the evaluator's default)")
+            group = ReentrantCallbackGroup()
+            self.evaluate = self.create_client(Evaluate, self.service_name,
+                                               callback_group=group)
+            latched = QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            self.pubs = {
+                'goal': self.create_publisher(Optimize.Goal, '~/goal', latched),
+                'task': self.create_publisher(TaskSpec, '~/task', latched),
+                'candidates': self.create_publisher(DesignBatch, '~/candidates', 100),
+                'energies': self.create_publisher(EnergyBatch, '~/energies', 100),
+                'result': self.create_publisher(Optimize.Result, '~/result', latched),
+            }
+            self._active: set[str] = set()
+            self._active_lock = threading.Lock()
+            self._stopping = threading.Event()
+            ActionServer(self, Optimize, 'optimize', self.execute, callback_group=group,
+                         goal_callback=lambda _g: GoalResponse.ACCEPT,
+                         cancel_callback=lambda _g: CancelResponse.ACCEPT)
+            self.get_logger().info(f'design_server ready; bags in {self.bag_dir.resolve()}')
+
+        # ----------------------------------------------------------- lifecycle
+        def request_stop(self) -> None:
+            self._stopping.set()
+
+        def busy(self) -> bool:
+            with self._active_lock:
+                return bool(self._active)
+
+        # ----------------------------------------------------------- evaluation
+        def _evaluate(self, spec):
+            task_msg = TaskSpec(name=spec.task, goal=list(spec.goal or ()),
+                                backend=spec.backend)
+
+            def evaluate(designs, iteration):
+                if not self.evaluate.wait_for_service(timeout_sec=min(self.timeout, 10.0)):
+                    raise EvaluationError(f'evaluator service {self.evaluate.srv_name} is '
+                                          'not available')
+                b, d = designs.shape
+                req = Evaluate.Request(task=task_msg, want_gradient=False)
+                fill(req.designs, {'run_id': '', 'iteration': iteration, 'batch_size': b,
+                                   'dim': d, 'data': designs.reshape(-1)})
+                req.designs.task = task_msg
+                done = threading.Event()
+                future = self.evaluate.call_async(req)
+                future.add_done_callback(lambda _f: done.set())
+                if not done.wait(self.timeout):
+                    future.cancel()
+                    self.evaluate.remove_pending_request(future)
+                    raise EvaluationError(f'evaluate timed out after {self.timeout:.0f} s')
+                resp = future.result()
+                if resp is None:
+                    raise EvaluationError('evaluate call failed')
+                if resp.error_code != Evaluate.Response.NONE:
+                    raise EvaluationError(f'evaluator error {resp.error_code}: '
+                                          f'{resp.error_msg}')
+                return list(resp.energies), int(resp.simulator_calls)
+
+            return evaluate
+
+        # ----------------------------------------------------------- the action
+        def _reject(self, goal_handle, code: int, message: str):
+            self.get_logger().warn(f'goal rejected: {message}')
+            goal_handle.abort()
+            return R(error_code=code, error_msg=message)
+
+        def execute(self, goal_handle):
+            g = goal_handle.request
+            if self._stopping.is_set():
+                return self._reject(goal_handle, R.INTERNAL, 'design_server is shutting down')
+            if g.task.name not in available_tasks():
+                return self._reject(goal_handle, R.UNKNOWN_TASK, f'unknown task '
+                                    f'{g.task.name!r}; known: {", ".join(available_tasks())}')
+            try:
+                task = resolve_task(g.task.name, tuple(g.task.goal))
+            except ValueError as exc:
+                return self._reject(goal_handle, R.UNKNOWN_TASK, str(exc))
+            try:
+                method = get_method(g.method)
+            except ValueError as exc:
+                return self._reject(goal_handle, R.UNKNOWN_METHOD, str(exc))
+            try:
+                validate_budget(g.budget, self.max_budget)
+            except ValueError as exc:
+                return self._reject(goal_handle, R.INVALID_BUDGET, str(exc))
+            try:
+                options = parse_options_json(g.options_json)
+                parse_options(method, options)
+            except ValueError as exc:
+                return self._reject(goal_handle, R.INVALID_OPTIONS, str(exc))
+            spec = RunSpec(task=task.name, goal=task.goal if len(g.task.goal) else None,
+                           backend=g.task.backend or self.default_backend, method=g.method,
+                           budget=int(g.budget), seed=int(g.seed), options=options)
+            run_id = new_run_id(spec.method, spec.task)
+            with self._active_lock:
+                self._active.add(run_id)
+            try:
+                return self._run(goal_handle, spec, task, run_id)
+            except Exception as exc:  # noqa: BLE001 - the goal gets a result, the node lives
+                self.get_logger().error(f'run {run_id} failed: {exc}')
+                return self._reject(goal_handle, R.INTERNAL, f'{type(exc).__name__}: {exc}')
+            finally:
+                with self._active_lock:
+                    self._active.discard(run_id)
+
+        def _run(self, goal_handle, spec, task, run_id: str):
+            topics = {role: pub.topic_name for role, pub in self.pubs.items()}
+            observers = [_Publisher(self, spec, goal_handle)]
+            bag_path = ''
+            if self.record:
+                recorder = rec.RunRecorder(self.bag_dir / run_id, spec, run_id, topics)
+                observers.insert(0, recorder)  # durable before it is published
+                bag_path = str(recorder.path.resolve())
+            self.pubs['goal'].publish(fill(Optimize.Goal(), rec.goal_fields(spec)))
+            self.pubs['task'].publish(fill(TaskSpec(), rec.task_fields(spec)))
+            self.get_logger().info(f'run {run_id}: {spec.method} on {spec.task}, budget '
+                                   f'{spec.budget}, seed {spec.seed}')
+            start = time.monotonic()
+            result = run_optimization(
+                spec, task, self._evaluate(spec), observers=tuple(observers), run_id=run_id,
+                should_stop=lambda: goal_handle.is_cancel_requested or self._stopping.is_set(),
+                max_budget=self.max_budget)
+            out = fill(R(), rec.result_fields(result, bag_path))
+            self.pubs['result'].publish(out)
+            self.get_logger().info(
+                f'run {run_id}: {result.status} after {result.iterations} iteration(s), '
+                f'{result.calls_used} calls, best energy {result.best_energy:.5f}, '
+                f'{time.monotonic() - start:.1f} s; bag {bag_path or "(not recorded)"}')
+            if result.status == CANCELED and goal_handle.is_cancel_requested:
+                goal_handle.canceled()
+            elif result.status in (CANCELED, SIMULATION_FAILED):
+                goal_handle.abort()
+            else:
+                goal_handle.succeed()
+            return out
+
+    return _Node()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``ros2 run diffdesign_ros design_server``."""
+    return run_node(build_node, argv, threads=16)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

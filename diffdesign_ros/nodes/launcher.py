@@ -1,0 +1,139 @@
+"""Bring the three nodes up as separate processes and take them down cleanly.
+
+``diffdesign up`` runs :class:`NodeGraph` until Ctrl-C (or SIGTERM): each node is its own
+process (``python -m diffdesign_ros.nodes.<name>_node --ros-args --params-file ...``) with its
+output prefixed by its name. On Ctrl-C every node gets SIGINT, finishes its work in flight
+(runs stop after the current iteration; bags are closed) and exits; a node still alive after
+``grace`` seconds is killed. If a node dies on its own, the others are stopped too and the
+exit status says which one. Full ROS 2 installs can use ``launch/diffdesign.launch.py``.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+NODES = ('simulator', 'evaluator', 'design_server')
+
+
+class NodeGraph:
+    """The simulator, evaluator and design_server processes.
+
+    Args:
+        params_file: node parameters (default: the shipped ``config/nodes.yaml``).
+        extra_ros_args: more ``--ros-args`` arguments for every node (``-p name:=value``).
+        log_dir: if set, each node's output also goes to ``<log_dir>/<name>.log``.
+        echo: print the nodes' output prefixed with their names.
+        env: environment of the children (default: this process's).
+        cwd: working directory of the children (relative bag_dir resolves against it).
+
+    """
+
+    def __init__(self, params_file: str | Path | None = None, *,
+                 extra_ros_args: dict[str, list[str]] | None = None,
+                 log_dir: str | Path | None = None, echo: bool = True,
+                 env: dict[str, str] | None = None, cwd: str | Path | None = None) -> None:
+        """Configure the graph; :meth:`start` starts it."""
+        from diffdesign_ros.nodes.common import default_params_file  # noqa: PLC0415
+
+        self.params_file = Path(params_file) if params_file else default_params_file()
+        self.extra = extra_ros_args or {}
+        self.log_dir = Path(log_dir) if log_dir else None
+        self.echo = echo
+        self.env = dict(os.environ if env is None else env)
+        self.cwd = cwd
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._threads: list[threading.Thread] = []
+
+    def command(self, name: str) -> list[str]:
+        """Return the command line of node ``name``."""
+        cmd = [sys.executable, '-u', '-m', f'diffdesign_ros.nodes.{name}_node', '--ros-args']
+        if self.params_file:
+            cmd += ['--params-file', str(self.params_file)]
+        return cmd + list(self.extra.get(name, []))
+
+    def start(self) -> NodeGraph:
+        """Start the three processes."""
+        if self.log_dir:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+        for name in NODES:
+            proc = subprocess.Popen(self.command(name), stdout=subprocess.PIPE,
+                                    stderr=subprocess.STDOUT, env=self.env, cwd=self.cwd,
+                                    start_new_session=True)
+            self.procs[name] = proc
+            t = threading.Thread(target=self._pump, args=(name, proc), daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def _pump(self, name: str, proc: subprocess.Popen) -> None:
+        log = open(self.log_dir / f'{name}.log', 'w') if self.log_dir else None  # noqa: SIM115
+        try:
+            for raw in proc.stdout:
+                line = raw.decode(errors='replace')
+                if self.echo:
+                    sys.stderr.write(f'[{name}] {line}')
+                if log:
+                    log.write(line)
+                    log.flush()
+        finally:
+            if log:
+                log.close()
+
+    def dead(self) -> list[str]:
+        """Names of nodes that have exited."""
+        return [n for n, p in self.procs.items() if p.poll() is not None]
+
+    def stop(self, grace: float = 40.0) -> dict[str, int]:
+        """SIGINT every node, wait up to ``grace`` s, kill the rest; return exit codes."""
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + grace
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        return {n: p.returncode for n, p in self.procs.items()}
+
+    def __enter__(self) -> NodeGraph:
+        """Start on entering."""
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        """Stop on leaving."""
+        self.stop()
+
+
+def run_until_interrupted(graph: NodeGraph) -> int:
+    """Run the graph until Ctrl-C / SIGTERM or a node dies; 0 on a clean Ctrl-C stop."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    graph.start()
+    print(f'diffdesign: nodes up ({", ".join(NODES)}); Ctrl-C stops them', file=sys.stderr)
+    died: list[str] = []
+    while not stop.wait(0.5):
+        died = graph.dead()
+        if died:
+            break
+    codes = graph.stop()
+    if died:
+        print(f'diffdesign: node(s) {", ".join(died)} exited unexpectedly (exit codes '
+              f'{codes}); stopped the others', file=sys.stderr)
+        return 1
+    bad = {n: c for n, c in codes.items() if c not in (0, -signal.SIGINT)}
+    if bad:
+        print(f'diffdesign: unclean node exit: {bad}', file=sys.stderr)
+        return 1
+    print('diffdesign: all nodes stopped cleanly', file=sys.stderr)
+    return 0

@@ -1,0 +1,197 @@
+"""Child process of the node tests: talks to the running nodes over DDS, prints JSON.
+
+`python test/ros_child.py MODE` reads a JSON payload on stdin and prints `__RESULT__ <json>`
+as its last line. `diffdesign_ros.nodes.rosenv` re-executes it once with the interface
+package on the library path, as it does for the node executables.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from diffdesign_ros.nodes.rosenv import ensure_ros_environment  # noqa: E402
+
+RESULT_MARK = '__RESULT__ '
+
+
+def _plain(msg):
+    if hasattr(msg, 'get_fields_and_field_types'):
+        return {f: _plain(getattr(msg, f)) for f in msg.get_fields_and_field_types()}
+    if hasattr(msg, 'tolist'):
+        return msg.tolist()
+    if isinstance(msg, (list, tuple)):
+        return [_plain(m) for m in msg]
+    return msg
+
+
+class Spinner:
+    """A node spun by a MultiThreadedExecutor in a background thread."""
+
+    def __init__(self, name: str) -> None:
+        """Create the node and start spinning it."""
+        import rclpy
+        from rclpy.executors import MultiThreadedExecutor
+
+        self.node = rclpy.create_node(name)
+        self.executor = MultiThreadedExecutor(num_threads=4)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        """Stop spinning and destroy the node."""
+        self.executor.shutdown(timeout_sec=2.0)
+        self.node.destroy_node()
+
+
+def wait_for(predicate, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f'timed out waiting for {what}')
+        time.sleep(0.05)
+
+
+def mode_optimize(payload: dict) -> dict:
+    """One goal through diffdesign_ros.nodes.client, recording what the topics carried."""
+    from diffdesign_msgs.msg import DesignBatch, EnergyBatch
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from diffdesign_ros.nodes.client import optimize
+
+    seen: dict[str, list] = {'candidates': [], 'energies': []}
+    spin = Spinner('test_topic_listener')
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    subs = []
+    for role, typ in (('candidates', DesignBatch), ('energies', EnergyBatch)):
+        subs.append(spin.node.create_subscription(
+            typ, f'/design_server/{role}', lambda m, r=role: seen[r].append(_plain(m)), qos))
+    wait_for(lambda: all(s.get_publisher_count() > 0 for s in subs), 60, 'topic publishers')
+    time.sleep(1.0)  # let the matched endpoints settle before the first sample
+
+    def on_feedback(fb: dict) -> None:
+        print('FEEDBACK ' + json.dumps(fb), flush=True)
+
+    result = optimize(payload['task'], payload.get('method', 'cem'), payload['budget'],
+                      seed=payload.get('seed', 0), options=payload.get('options'),
+                      progress=False, cancel_after=payload.get('cancel_after'),
+                      on_feedback=on_feedback, server_timeout=90)
+    time.sleep(1.0)
+    infos = spin.node.get_publishers_info_by_topic('/design_server/candidates')
+    hashes = sorted({str(i.topic_type_hash) for i in infos})
+    spin.close()
+    return {'result': result, 'published': seen, 'candidate_hashes': hashes}
+
+
+def mode_goals(payload: dict) -> dict:
+    """Send several goals at once (raw action client); return every result."""
+    from action_msgs.msg import GoalStatus
+    from diffdesign_msgs.action import Optimize
+    from rclpy.action import ActionClient
+
+    spin = Spinner('test_goals')
+    client = ActionClient(spin.node, Optimize, 'optimize')
+    if not client.wait_for_server(timeout_sec=90):
+        raise TimeoutError('no optimize action server')
+    futures = []
+    for g in payload['goals']:
+        goal = Optimize.Goal(method=g.get('method', 'cem'), budget=g.get('budget', 16),
+                             seed=g.get('seed', 0), options_json=g.get('options_json', ''))
+        goal.task.name = g.get('task', 'contain')
+        goal.task.goal = [float(x) for x in g.get('goal', [])]
+        futures.append(client.send_goal_async(goal))
+    wait_for(lambda: all(f.done() for f in futures), 60, 'goal responses')
+    handles = [f.result() for f in futures]
+    results = [h.get_result_async() for h in handles]
+    wait_for(lambda: all(r.done() for r in results), payload.get('timeout', 600), 'results')
+    out = []
+    for h, r in zip(handles, results, strict=True):
+        res = r.result()
+        out.append({'accepted': h.accepted, 'status': int(res.status),
+                    'aborted': res.status == GoalStatus.STATUS_ABORTED,
+                    **{k: v for k, v in _plain(res.result).items() if k != 'best_design'},
+                    'best_design': list(res.result.best_design)})
+    spin.close()
+    return {'results': out}
+
+
+def mode_evaluate(payload: dict) -> dict:
+    """Call the evaluate service with every request of the payload, in order."""
+    from diffdesign_msgs.srv import Evaluate
+
+    spin = Spinner('test_evaluate')
+    client = spin.node.create_client(Evaluate, 'evaluate')
+    if not client.wait_for_service(timeout_sec=90):
+        raise TimeoutError('no evaluate service')
+    out = []
+    for r in payload['requests']:
+        req = Evaluate.Request(want_gradient=r.get('want_gradient', False))
+        req.task.name = r['task']
+        req.task.goal = [float(x) for x in r.get('goal', [])]
+        req.task.backend = r.get('backend', '')
+        req.designs.batch_size = r['batch_size']
+        req.designs.dim = r['dim']
+        req.designs.data = [float(x) for x in r['data']]
+        future = client.call_async(req)
+        wait_for(future.done, 300, 'evaluate response')
+        resp = future.result()
+        out.append({'error_code': resp.error_code, 'error_msg': resp.error_msg,
+                    'energies': list(resp.energies), 'simulator_calls': resp.simulator_calls})
+    spin.close()
+    return {'responses': out}
+
+
+def mode_simulate(payload: dict) -> dict:
+    """One simulate call with frames, and what the simulator published for watching it."""
+    from diffdesign_msgs.srv import Simulate
+    from sensor_msgs.msg import PointCloud2
+    from visualization_msgs.msg import MarkerArray
+
+    spin = Spinner('test_simulate')
+    clouds, markers = [], []
+    spin.node.create_subscription(PointCloud2, '/simulator/particles', clouds.append, 100)
+    spin.node.create_subscription(MarkerArray, '/simulator/markers', markers.append, 10)
+    client = spin.node.create_client(Simulate, 'simulate')
+    if not client.wait_for_service(timeout_sec=90):
+        raise TimeoutError('no simulate service')
+    time.sleep(1.0)
+    req = Simulate.Request(return_frames=True)
+    req.task.name = payload['task']
+    req.designs.batch_size, req.designs.dim = payload['batch_size'], payload['dim']
+    req.designs.data = [float(x) for x in payload['data']]
+    future = client.call_async(req)
+    wait_for(future.done, 300, 'simulate response')
+    resp = future.result()
+    wait_for(lambda: clouds and markers, 30, 'published states')
+    time.sleep(1.0)
+    cloud = clouds[-1]
+    spin.close()
+    return {'error_code': resp.error_code, 'error_msg': resp.error_msg,
+            'n_particles': resp.n_particles, 'n_frames': resp.n_frames,
+            'final_len': len(resp.final_positions), 'frames_len': len(resp.frames),
+            'energies': list(resp.energies),
+            'final_positions': list(resp.final_positions),
+            'clouds': len(clouds), 'cloud_width': cloud.width,
+            'cloud_fields': [f.name for f in cloud.fields],
+            'cloud_point_step': cloud.point_step, 'cloud_frame': cloud.header.frame_id,
+            'cloud_data': bytes(cloud.data).hex(),
+            'marker_namespaces': sorted({m.ns for m in markers[-1].markers if m.ns})}
+
+
+if __name__ == '__main__':
+    ensure_ros_environment()
+    import rclpy
+
+    rclpy.init()
+    try:
+        modes = {'optimize': mode_optimize, 'goals': mode_goals, 'evaluate': mode_evaluate,
+                 'simulate': mode_simulate}
+        result = modes[sys.argv[1]](json.loads(sys.stdin.read()))
+    finally:
+        rclpy.try_shutdown()
+    print(RESULT_MARK + json.dumps(result), flush=True)

@@ -1,0 +1,269 @@
+"""The node graph over real DDS: simulator, evaluator and design_server as separate processes.
+
+Every process runs on this test run's own ROS_DOMAIN_ID with discovery on the local host.
+Clients are child processes too (test/ros_child.py); the pytest process reads the bags.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosutil import ROOT, dds_env, run_domain
+
+from diffdesign_ros.bags import read_run
+from diffdesign_ros.bags.typestore import build_typestore
+from diffdesign_ros.nodes.launcher import NodeGraph
+
+CHILD = ROOT / 'test' / 'ros_child.py'
+RESULT_MARK = '__RESULT__ '
+# Optimize.Result / Evaluate.Response error codes (msg_defs/), checked in test_interfaces.
+R_NONE, R_UNKNOWN_TASK, R_UNKNOWN_METHOD, R_INVALID_BUDGET, R_INVALID_OPTIONS = 0, 1, 2, 3, 4
+R_CANCELED = 6
+E_NONE, E_UNKNOWN_TASK, E_INVALID_DESIGN, E_INVALID_REQUEST = 0, 1, 2, 3
+
+
+def _parse(stdout: str, stderr: str) -> dict:
+    for line in reversed(stdout.splitlines()):
+        if line.startswith(RESULT_MARK):
+            return json.loads(line[len(RESULT_MARK):])
+    raise AssertionError(f'child printed no result:\n{stdout[-4000:]}\n{stderr[-6000:]}')
+
+
+def run_child(mode: str, payload: dict, env: dict, timeout: float = 600) -> dict:
+    proc = subprocess.run([sys.executable, str(CHILD), mode], input=json.dumps(payload),
+                          env=env, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, (
+        f'{mode} child failed:\n{proc.stdout[-4000:]}{proc.stderr[-8000:]}')
+    return _parse(proc.stdout, proc.stderr)
+
+
+class Graph:
+    """A NodeGraph with its environment, bag folder and logs under a tmp dir."""
+
+    def __init__(self, tmp: Path, domain: int, **ros_args) -> None:
+        """Configure (not start) the graph; ``ros_args``: extra --ros-args per node."""
+        self.tmp = tmp
+        self.env = dds_env(tmp, domain)
+        self.bags = tmp / 'bags'
+        extra = {'design_server': ['-p', f'bag_dir:={self.bags}'],
+                 **{k: v for k, v in ros_args.items()}}
+        self.graph = NodeGraph(log_dir=tmp / 'logs', echo=False, env=self.env, cwd=tmp,
+                               extra_ros_args=extra)
+
+    def logs(self) -> str:
+        """Return the tails of the node logs (for assertion messages)."""
+        return '\n'.join(f'--- {p.name}\n{p.read_text()[-3000:]}'
+                         for p in sorted((self.tmp / 'logs').glob('*.log')))
+
+
+@pytest.fixture(scope='module')
+def graph(install_prefix, tmp_path_factory):
+    """Bring the three nodes up for the module (ground truth; evaluator calls simulator)."""
+    g = Graph(tmp_path_factory.mktemp('graph'), run_domain(0))
+    g.graph.start()
+    yield g
+    codes = g.graph.stop()
+    assert all(c == 0 for c in codes.values()), f'unclean exit {codes}\n{g.logs()}'
+
+
+def _flat_energy(task_name: str = 'contain') -> float:
+    from diffdesign_ros.physics.simulator import GroundTruthSimulator
+    from diffdesign_ros.physics.tasks import load_task
+
+    task = load_task(task_name)
+    return float(GroundTruthSimulator().energy(task, task.flat_design(1))[0])
+
+
+def test_cem_over_dds_beats_flat_and_bag_equals_published(graph):
+    """The issue's integration test: CEM on Contain, 256 calls, three processes over DDS."""
+    out = run_child('optimize', {'task': 'contain', 'method': 'cem', 'budget': 256,
+                                 'seed': 3}, graph.env)
+    res = out['result']
+    assert res['status'] == 'succeeded' and res['error_code'] == R_NONE, (res, graph.logs())
+    assert res['calls_used'] == 256
+    assert res['best_energy'] < _flat_energy(), res['best_energy']
+    assert [f['calls_used'] for f in res['feedback']] == list(range(16, 257, 16))
+
+    log = read_run(res['bag_path'])
+    assert log.complete and log.method == 'cem' and log.budget == 256 and log.task == 'contain'
+    assert len(log.iterations) == res['iterations'] == 16
+    assert log.result['best_energy'] == res['best_energy']
+    np.testing.assert_array_equal(log.result['best_design'], res['best_design'])
+    pub_c, pub_e = out['published']['candidates'], out['published']['energies']
+    assert len(pub_c) == len(pub_e) == len(log.iterations)  # one of each per iteration
+    for it, c, e in zip(log.iterations, pub_c, pub_e, strict=True):
+        assert c['iteration'] == e['iteration'] == it.iteration
+        assert c['run_id'] == e['run_id'] == log.run_id
+        np.testing.assert_array_equal(np.reshape(c['data'], (c['batch_size'], c['dim'])),
+                                      it.designs)
+        np.testing.assert_array_equal(e['energies'], it.energies)
+        assert e['simulator_calls'] == it.simulator_calls == len(it.energies)
+        stamp = c['header']['stamp']
+        assert stamp['sec'] * 10**9 + stamp['nanosec'] == it.stamp_ns
+    assert min(float(it.energies.min()) for it in log.iterations) == res['best_energy']
+    # the recorded type hashes are the ones rclpy reports for the live publisher
+    meta = (Path(res['bag_path']) / 'metadata.yaml').read_text()
+    assert out['candidate_hashes'] == [build_typestore().hash_rihs01(
+        'diffdesign_msgs/msg/DesignBatch')]
+    assert out['candidate_hashes'][0] in meta
+
+
+def test_bad_requests_get_error_codes_and_nodes_keep_serving(graph):
+    d = 16
+    good = {'task': 'contain', 'batch_size': 1, 'dim': d, 'data': [0.0] * d}
+    reqs = [
+        {**good, 'task': 'no_such_task'},
+        {**good, 'dim': d - 1, 'data': [0.0] * (d - 1)},                  # wrong length
+        {**good, 'data': [float('nan')] + [0.0] * (d - 1)},                 # NaN
+        {**good, 'data': [5.0] + [0.0] * (d - 1)},                          # out of bounds
+        {**good, 'batch_size': 0, 'data': []},                              # empty batch
+        {**good, 'batch_size': 2},                                          # sizes disagree
+        {**good, 'backend': 'quantum'},                                     # unknown backend
+        {**good, 'want_gradient': True},                                    # gradient on GT
+        good,                                                               # still serving
+    ]
+    got = run_child('evaluate', {'requests': reqs}, graph.env)['responses']
+    codes = [r['error_code'] for r in got]
+    assert codes == [E_UNKNOWN_TASK, E_INVALID_DESIGN, E_INVALID_DESIGN, E_INVALID_DESIGN,
+                     E_INVALID_DESIGN, E_INVALID_DESIGN, E_INVALID_REQUEST, E_INVALID_REQUEST,
+                     E_NONE], got
+    assert all(r['error_msg'] for r in got[:-1])
+    assert 'design length 15' in got[1]['error_msg'] and 'NaN' in got[2]['error_msg']
+    assert len(got[-1]['energies']) == 1 and got[-1]['simulator_calls'] == 1
+
+    goals = [
+        {'task': 'no_such_task'},
+        {'method': 'gradient_descent_by_hand'},
+        {'budget': 0},
+        {'budget': 10**8},
+        {'options_json': '{"population": "many"}'},
+        {'options_json': 'not json'},
+        {'options_json': '{"no_such_option": 1}'},
+        {'task': 'contain', 'goal': [5.0, 5.0]},
+        {'method': 'random', 'budget': 4, 'options_json': '{"batch": 4}'},  # still serving
+    ]
+    res = run_child('goals', {'goals': goals}, graph.env)['results']
+    assert [r['error_code'] for r in res] == [
+        R_UNKNOWN_TASK, R_UNKNOWN_METHOD, R_INVALID_BUDGET, R_INVALID_BUDGET,
+        R_INVALID_OPTIONS, R_INVALID_OPTIONS, R_INVALID_OPTIONS, R_UNKNOWN_TASK, R_NONE], res
+    assert all(r['aborted'] and r['error_msg'] for r in res[:-1])
+    assert res[-1]['calls_used'] == 4 and res[-1]['bag_path']
+
+
+def test_concurrent_goals_all_finish(graph):
+    goals = [{'method': 'random', 'budget': 24, 'seed': s, 'options_json': '{"batch": 8}'}
+             for s in range(3)]
+    goals.append({'method': 'cem', 'budget': 16, 'options_json': '{"population": 8}'})
+    res = run_child('goals', {'goals': goals}, graph.env)['results']
+    assert [r['error_code'] for r in res] == [R_NONE] * 4, res
+    assert [r['calls_used'] for r in res] == [24, 24, 24, 16]
+    assert len({r['bag_path'] for r in res}) == 4  # one bag each
+    for r in res:
+        assert read_run(r['bag_path']).complete
+
+
+def test_cancel_ends_within_one_iteration_and_is_recorded(graph):
+    out = run_child('optimize', {'task': 'contain', 'method': 'cem', 'budget': 2000,
+                                 'options': {'population': 8}, 'cancel_after': 2}, graph.env)
+    res = out['result']
+    assert res['status'] == 'canceled' and res['error_code'] == R_CANCELED, res
+    # cancelled after the 2nd feedback: the 3rd iteration may have been in flight, no more
+    assert 2 <= res['iterations'] <= 3 and res['calls_used'] == 8 * res['iterations']
+    log = read_run(res['bag_path'])
+    assert log.complete and log.result['error_code'] == R_CANCELED
+    assert len(log.iterations) == res['iterations']
+
+
+def test_simulator_publishes_states_for_rviz(graph):
+    from diffdesign_ros.physics.tasks import load_task
+
+    task = load_task('contain')
+    designs = np.concatenate([task.flat_design(1), task.random_design(1, seed=2)])
+    out = run_child('simulate', {'task': 'contain', 'batch_size': 2, 'dim': task.design_dim,
+                                 'data': designs.reshape(-1).tolist()}, graph.env)
+    assert out['error_code'] == 0, out['error_msg']
+    n = out['n_particles']
+    assert n == len(task.initial_positions())
+    assert out['final_len'] == 2 * n * 2
+    assert out['n_frames'] == task.sim.frames + 1
+    assert out['frames_len'] == 2 * out['n_frames'] * n * 2
+    assert out['cloud_fields'] == ['x', 'y', 'z', 'design'] and out['cloud_width'] == 2 * n
+    assert out['cloud_frame'] == 'world' and out['clouds'] >= 2
+    assert {'tool', 'goal_region', 'goal_points'} <= set(out['marker_namespaces'])
+    # the last cloud is the final state: design d shifted by d * design_spacing in x
+    pts = np.frombuffer(bytes.fromhex(out['cloud_data']), np.float32).reshape(2, n, 4)
+    final = np.asarray(out['final_positions'], np.float32).reshape(2, n, 2)
+    np.testing.assert_allclose(pts[1, :, 0] - 1.1, final[1, :, 0], atol=1e-6)
+    np.testing.assert_array_equal(pts[..., 1], final[..., 1])
+    np.testing.assert_array_equal(pts[:, 0, 3], [0.0, 1.0])
+
+
+def test_sigkill_of_design_server_leaves_every_completed_iteration(install_prefix, tmp_path):
+    g = Graph(tmp_path, run_domain(1), evaluator=['-p', 'mode:=in_process'])
+    g.graph.start()
+    client = None
+    try:
+        payload = {'task': 'contain', 'method': 'cem', 'budget': 5000,
+                   'options': {'population': 4}}
+        client = subprocess.Popen([sys.executable, str(CHILD), 'optimize'], env=g.env,
+                                  cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                  stderr=subprocess.DEVNULL, text=True)
+        client.stdin.write(json.dumps(payload))
+        client.stdin.close()
+        seen = []
+        deadline = time.monotonic() + 240
+        while len(seen) < 3 and time.monotonic() < deadline:
+            line = client.stdout.readline()
+            if not line:
+                break
+            if line.startswith('FEEDBACK '):
+                seen.append(json.loads(line[len('FEEDBACK '):]))
+        assert len(seen) >= 3, f'no feedback from the run\n{g.logs()}'
+        os.kill(g.graph.procs['design_server'].pid, signal.SIGKILL)
+        g.graph.procs['design_server'].wait(timeout=30)
+    finally:
+        if client is not None:
+            client.kill()
+            client.wait()
+        g.graph.stop(grace=20)
+    bags = list(g.bags.iterdir())
+    assert len(bags) == 1
+    log = read_run(bags[0])
+    assert not log.complete  # killed: no result
+    assert len(log.iterations) >= len(seen) >= 3
+    for k, it in enumerate(log.iterations):
+        assert it.iteration == k and it.designs.shape == (4, 16) and it.energies.shape == (4,)
+    for fb in seen:  # what the client saw is in the bag
+        it = log.iterations[fb['iteration'] - 1]
+        assert fb['calls_used'] == 4 * fb['iteration']
+        assert fb['mean_energy'] == pytest.approx(float(it.energies.mean()), abs=1e-12)
+    # the second reader: mcap + mcap-ros2-support decode every file the metadata lists
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from diffdesign_ros.bags.recorder import DESIGNS_TYPE
+
+    decoded = []
+    for name in _metadata_files(bags[0]):
+        with open(bags[0] / name, 'rb') as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            decoded += [(s.name, m) for s, _c, _m, m in reader.iter_decoded_messages()]
+    batches = [m for name, m in decoded if name == DESIGNS_TYPE]
+    assert [b.iteration for b in batches] == list(range(len(log.iterations)))
+    np.testing.assert_array_equal(np.reshape(batches[-1].data, (4, 16)),
+                                  log.iterations[-1].designs)
+
+
+def _metadata_files(bag: Path) -> list[str]:
+    import yaml
+
+    meta = yaml.safe_load((bag / 'metadata.yaml').read_text())
+    return meta['rosbag2_bagfile_information']['relative_file_paths']
