@@ -11,6 +11,9 @@ Examples::
     diffdesign optimize --task contain --method cem --budget 256
     diffdesign optimize --up --task contain --budget 256 --png out/best.png
     diffdesign bag info bags/<run_id>
+    diffdesign dataset generate --out data/bags --tasks contain contain_shift --goals 8
+    diffdesign dataset build data/bags/* --out data/prior.npz --max-percentile 0.5
+    diffdesign replay bags/<run_id> --rate 2
 """
 
 from __future__ import annotations
@@ -167,6 +170,41 @@ def cmd_bag(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_dataset(args: argparse.Namespace) -> int:
+    """Generate run bags (campaign) or build a training set from bags."""
+    if args.what == 'generate':
+        from diffdesign_ros.optim.campaign import CampaignConfig, run_campaign  # noqa: PLC0415
+
+        options = json.loads(args.options) if args.options else {'cem': {'population': 16}}
+        cfg = CampaignConfig(tasks=tuple(args.tasks), methods=tuple(args.methods),
+                             goals_per_task=args.goals, seeds_per_goal=args.seeds,
+                             budget=args.budget, backend=args.backend, options=options,
+                             seed=args.seed)
+        summary = run_campaign(cfg, args.out, progress=not args.quiet)
+        print(json.dumps({k: v for k, v in summary.items() if k != 'bags'}))
+        return 0 if summary['failed'] == 0 else 1
+    from diffdesign_ros.bags.dataset import DatasetFilter, build_dataset  # noqa: PLC0415
+
+    bags = [Path(b) for b in args.bags]
+    flt = DatasetFilter(max_energy=args.max_energy, max_percentile=args.max_percentile,
+                        tasks=args.tasks, target_task=args.target_task,
+                        allow_incomplete=args.allow_incomplete)
+    ds = build_dataset(bags, flt)
+    print('wrote', ds.save(args.out))
+    print(json.dumps(ds.summary))
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Republish a recorded run on its topics."""
+    from diffdesign_ros.nodes.replay import replay  # noqa: PLC0415
+
+    out = replay(args.bag, rate=args.rate, wait_subscribers=args.wait_subscribers,
+                 wait_timeout=args.wait_timeout, progress=not args.quiet)
+    print(json.dumps(out))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser of ``diffdesign``."""
     parser = argparse.ArgumentParser(
@@ -237,6 +275,52 @@ def _add_ros_parsers(sub) -> None:
     p.add_argument('--json', action='store_true', help='print the result as JSON')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     p.set_defaults(func=cmd_optimize)
+
+    p = sub.add_parser('replay', help='republish a recorded run on its topics',
+                       description='Publish every message of a run bag on its recorded topic '
+                       'with the recorded timing (like `ros2 bag play`), for nodes that '
+                       'consume runs, e.g. online retraining.')
+    p.add_argument('bag', help='bag directory')
+    p.add_argument('--rate', type=float, default=1.0,
+                   help='speed factor (default 1 = recorded timing; 0 = as fast as possible)')
+    p.add_argument('--wait-subscribers', type=int, default=0, metavar='N',
+                   help='first wait until every topic has N subscriptions')
+    p.add_argument('--wait-timeout', type=float, default=30.0, help='seconds for that wait')
+    p.add_argument('--quiet', action='store_true', help='no progress bar')
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser('dataset', help='generate run bags or build a training set from bags',
+                       description='generate: a campaign of optimisation runs from flat tools '
+                       '(tasks x goals c x methods x seeds), each recorded to OUT/<run_id>/, '
+                       'resumable. build: read bags into an .npz training set (designs, '
+                       'energies, task, goal c, cost percentile within its task and c) with '
+                       'the paper\'s filters.')
+    dsub = p.add_subparsers(dest='what', required=True)
+    g = dsub.add_parser('generate', help='run a campaign of recorded optimisations')
+    g.add_argument('--out', required=True, help='bag directory of the campaign')
+    g.add_argument('--tasks', nargs='+', default=['contain', 'contain_shift'])
+    g.add_argument('--methods', nargs='+', default=['cem'])
+    g.add_argument('--goals', type=int, default=8, help='goals c per task that has one')
+    g.add_argument('--seeds', type=int, default=1, help='runs per task, c and method')
+    g.add_argument('--budget', type=int, default=64, help='simulator calls per run')
+    g.add_argument('--backend', default='ground_truth', help='ground_truth | learned')
+    g.add_argument('--options', help='method options by method as JSON, e.g. '
+                   '\'{"cem": {"population": 16}}\' (init defaults to flat)')
+    g.add_argument('--seed', type=int, default=0, help='seed of the draw of the goals c')
+    g.add_argument('--quiet', action='store_true', help='no progress bar')
+    g.set_defaults(func=cmd_dataset)
+    b = dsub.add_parser('build', help='read bags into a training set (.npz)')
+    b.add_argument('bags', nargs='+', help='run bag directories')
+    b.add_argument('--out', required=True, help='output .npz')
+    b.add_argument('--max-energy', type=float, help='keep energies <= this')
+    b.add_argument('--max-percentile', type=float,
+                   help='keep cost percentiles (within task and c, 0 = best) <= this')
+    b.add_argument('--tasks', default='both', choices=['both', 'matching', 'non-matching'],
+                   help='keep the target task, the others, or both (default)')
+    b.add_argument('--target-task', help='the target task of --tasks matching/non-matching')
+    b.add_argument('--allow-incomplete', action='store_true',
+                   help='use runs without a recorded result (killed), else they are an error')
+    b.set_defaults(func=cmd_dataset)
 
     p = sub.add_parser('bag', help='inspect a recorded run bag')
     p.add_argument('what', choices=['info'], help='info: summary of the run')

@@ -44,8 +44,9 @@ class Spinner:
         self.thread.start()
 
     def close(self) -> None:
-        """Stop spinning and destroy the node."""
+        """Stop spinning (join the thread first) and destroy the node."""
         self.executor.shutdown(timeout_sec=2.0)
+        self.thread.join(timeout=10.0)
         self.node.destroy_node()
 
 
@@ -183,6 +184,29 @@ def mode_simulate(payload: dict) -> dict:
             'marker_namespaces': sorted({m.ns for m in markers[-1].markers if m.ns})}
 
 
+def mode_listen(payload: dict) -> dict:
+    """Subscribe raw to topics; return every sample's bytes once `count` samples arrived."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from diffdesign_ros.nodes.replay import message_class
+
+    spin = Spinner('test_listener')
+    got: dict[str, list[str]] = {t: [] for t in payload['topics']}
+    lock = threading.Lock()
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    for topic, msgtype in payload['topics'].items():
+        def on_msg(raw, topic=topic):
+            with lock:
+                got[topic].append(bytes(raw).hex())
+        spin.node.create_subscription(message_class(msgtype), topic, on_msg, qos, raw=True)
+    print('LISTENING', flush=True)
+    wait_for(lambda: sum(len(v) for v in got.values()) >= payload['count'],
+             payload.get('timeout', 120), f'{payload["count"]} samples')
+    time.sleep(0.5)
+    spin.close()
+    return {'received': got}
+
+
 if __name__ == '__main__':
     ensure_ros_environment()
     import rclpy
@@ -190,7 +214,7 @@ if __name__ == '__main__':
     rclpy.init()
     try:
         modes = {'optimize': mode_optimize, 'goals': mode_goals, 'evaluate': mode_evaluate,
-                 'simulate': mode_simulate}
+                 'simulate': mode_simulate, 'listen': mode_listen}
         result = modes[sys.argv[1]](json.loads(sys.stdin.read()))
     finally:
         rclpy.try_shutdown()

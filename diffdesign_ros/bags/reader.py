@@ -97,12 +97,18 @@ def _stamp(header) -> int:
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
-def _messages(path: Path):
-    """Yield ``(msgtype, message)`` in log order; BagError for unreadable bags."""
+def raw_messages(path: str | Path, *, require_run: bool = True):
+    """Yield ``(topic, msgtype, log_time_ns, cdr_bytes)`` of a bag in log-time order.
+
+    With ``require_run`` the bag must hold a diffdesign run (a goal and candidate batches).
+    Raises BagError naming the bag for a missing metadata.yaml, a truncated or corrupt file
+    or (``require_run``) a bag of other topics.
+    """
     from rosbags.highlevel import AnyReader, AnyReaderError  # noqa: PLC0415
     from rosbags.rosbag2.errors import ReaderError  # noqa: PLC0415
     from rosbags.serde import SerdeError  # noqa: PLC0415
 
+    path = Path(path)
     if not path.is_dir():
         raise BagError(f'{path}: not a bag directory')
     if not (path / 'metadata.yaml').is_file():
@@ -110,22 +116,35 @@ def _messages(path: Path):
                        'died before its first flush)')
     try:
         with AnyReader([path]) as reader:
-            wanted = [c for c in reader.connections
-                      if c.msgtype in (GOAL_TYPE, TASK_TYPE, DESIGNS_TYPE, ENERGIES_TYPE,
-                                       RESULT_TYPE)]
-            if not any(c.msgtype == DESIGNS_TYPE for c in reader.connections) or not any(
-                    c.msgtype == GOAL_TYPE for c in reader.connections):
-                types = sorted({c.msgtype for c in reader.connections})
+            types = {c.msgtype for c in reader.connections}
+            if require_run and not {GOAL_TYPE, DESIGNS_TYPE} <= types:
                 raise BagError(f'{path}: not a diffdesign run (no {GOAL_TYPE} and '
-                               f'{DESIGNS_TYPE} topics; it has: {", ".join(types) or "none"})')
-            for conn, _t, raw in reader.messages(connections=wanted):
-                yield conn.msgtype, reader.deserialize(raw, conn.msgtype)
+                               f'{DESIGNS_TYPE} topics; it has: '
+                               f'{", ".join(sorted(types)) or "none"})')
+            for conn, stamp, raw in reader.messages():
+                yield conn.topic, conn.msgtype, int(stamp), bytes(raw)
     except BagError:
         raise
     except (AnyReaderError, ReaderError, SerdeError, OSError, ValueError, KeyError,
             AssertionError) as exc:  # rosbags asserts on some malformed records
         raise BagError(f'{path}: unreadable bag (truncated or corrupt?): '
                        f'{type(exc).__name__}: {exc}') from None
+
+
+_RUN_TYPES = (GOAL_TYPE, TASK_TYPE, DESIGNS_TYPE, ENERGIES_TYPE, RESULT_TYPE)
+
+
+def _messages(path: Path):
+    """Yield ``(msgtype, message)`` of the run's types in log order; BagError if unreadable."""
+    from diffdesign_ros.bags.typestore import default_typestore  # noqa: PLC0415
+
+    store = default_typestore()
+    for _topic, msgtype, _t, raw in raw_messages(path):
+        if msgtype in _RUN_TYPES:
+            try:
+                yield msgtype, store.deserialize_cdr(raw, msgtype)
+            except Exception as exc:  # noqa: BLE001 - any decode failure is a corrupt bag
+                raise BagError(f'{path}: cannot decode a {msgtype} message: {exc}') from None
 
 
 def read_run(path: str | Path) -> RunLog:

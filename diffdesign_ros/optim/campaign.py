@@ -1,0 +1,151 @@
+"""Dataset campaign: many optimisation runs from flat tools, each recorded to its own bag.
+
+The paper trains its prior on optimisation trajectories of Adam and CEM started from flat
+tools for many task parameters c, of mixed quality. :func:`run_campaign` plans the runs
+(tasks x task parameters c x methods x seeds), gives each a deterministic run id and bag
+directory, and runs the missing ones in process with the same run loop and recorder as the
+design server. It is resumable: a run whose bag is complete is skipped; a run whose bag is
+incomplete (the campaign was killed) is moved aside to ``<out>/.partial/`` and run again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from diffdesign_ros.bags import BagError, RunRecorder, read_run
+from diffdesign_ros.optim.methods import get_method
+from diffdesign_ros.optim.run import RunResult, RunSpec, run_optimization
+from diffdesign_ros.physics.tasks import load_task
+
+
+@dataclass(frozen=True)
+class CampaignConfig:
+    """What to run.
+
+    Attributes:
+        tasks: task names.
+        methods: optimisers (each needs a recorder-compatible method of ``METHODS``).
+        goals_per_task: task parameters c per task that has one, drawn uniformly from its
+            in-distribution ``goal_range`` under ``seed`` (tasks without c get one run set).
+        seeds_per_goal: runs per (task, c, method), seeds 0..n-1.
+        budget: simulator calls per run.
+        backend: simulator backend (``ground_truth`` or ``learned``).
+        options: method options by method name (``init``, where a method has it, defaults
+            to ``'flat'``).
+        seed: seed of the draw of c.
+
+    """
+
+    tasks: tuple[str, ...] = ('contain', 'contain_shift')
+    methods: tuple[str, ...] = ('cem',)
+    goals_per_task: int = 8
+    seeds_per_goal: int = 1
+    budget: int = 64
+    backend: str = 'ground_truth'
+    options: dict = field(default_factory=lambda: {'cem': {'population': 16}})
+    seed: int = 0
+
+    def validate(self) -> None:
+        """Raise ValueError for an unusable configuration."""
+        if not self.tasks or not self.methods:
+            raise ValueError('a campaign needs at least one task and one method')
+        if self.goals_per_task < 1 or self.seeds_per_goal < 1:
+            raise ValueError('goals_per_task and seeds_per_goal must be >= 1')
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    """One run of the campaign: its id and spec."""
+
+    run_id: str
+    spec: RunSpec
+
+
+def plan_campaign(cfg: CampaignConfig) -> list[PlannedRun]:
+    """Expand the configuration into runs with deterministic ids (same config = same plan)."""
+    cfg.validate()
+    rng = np.random.default_rng(cfg.seed)
+    plan = []
+    for task_name in cfg.tasks:
+        task = load_task(task_name)
+        if task.goal_range is not None:
+            (xl, xh), (yl, yh) = task.goal_range
+            goals = [(round(float(x), 6), round(float(y), 6)) for x, y in
+                     rng.uniform([xl, yl], [xh, yh], size=(cfg.goals_per_task, 2))]
+        else:
+            goals = [None]
+        for gi, goal in enumerate(goals):
+            for method in cfg.methods:
+                opts = dict(cfg.options.get(method, {}))
+                if 'init' in {f.name for f in dataclasses.fields(get_method(method).options_type)}:
+                    opts.setdefault('init', 'flat')  # the paper's data: runs from flat tools
+                for s in range(cfg.seeds_per_goal):
+                    run_id = f'{task_name}-c{gi:03d}-{method}-s{s}'
+                    plan.append(PlannedRun(run_id, RunSpec(
+                        task=task_name, goal=goal, backend=cfg.backend, method=method,
+                        budget=cfg.budget, seed=s, options=opts)))
+    return plan
+
+
+def _status(bag: Path) -> str:
+    """``'missing'``, ``'complete'`` or ``'partial'`` (exists but no result / unreadable)."""
+    if not bag.exists():
+        return 'missing'
+    try:
+        return 'complete' if read_run(bag).complete else 'partial'
+    except BagError:
+        return 'partial'
+
+
+def run_campaign(cfg: CampaignConfig, out_dir: str | Path, *, progress: bool = True,
+                 simulator=None) -> dict:
+    """Run every planned run whose bag is not complete; return a summary.
+
+    ``simulator`` overrides the backend (an object with ``energy(task, designs)``); by default
+    ``diffdesign_ros.backends.make_simulator(cfg.backend)``.
+    """
+    from diffdesign_ros.backends import make_simulator  # noqa: PLC0415
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    plan = plan_campaign(cfg)
+    sim = simulator or make_simulator(cfg.backend)
+    summary = {'planned': len(plan), 'skipped_complete': 0, 'moved_partial': 0, 'ran': 0,
+               'failed': 0, 'bags': []}
+    runs = plan
+    if progress:
+        from tqdm import tqdm  # noqa: PLC0415
+
+        runs = tqdm(plan, desc='campaign', unit='run')
+    for item in runs:
+        bag = out / item.run_id
+        status = _status(bag)
+        if status == 'complete':
+            summary['skipped_complete'] += 1
+            summary['bags'].append(str(bag))
+            continue
+        if status == 'partial':
+            aside = out / '.partial' / f'{item.run_id}-{time.strftime("%Y%m%dT%H%M%S")}'
+            aside.parent.mkdir(parents=True, exist_ok=True)
+            shutil.move(str(bag), str(aside))
+            summary['moved_partial'] += 1
+        task = load_task(item.spec.task, goal=item.spec.goal)
+
+        def evaluate(designs, _iteration, task=task):
+            return sim.energy(task, designs), len(designs)
+
+        result: RunResult = run_optimization(
+            item.spec, task, evaluate, run_id=item.run_id,
+            observers=(RunRecorder(bag, item.spec, item.run_id),))
+        summary['ran'] += 1
+        summary['failed'] += result.status != 'succeeded'
+        summary['bags'].append(str(bag))
+        if progress:
+            runs.set_postfix(run=item.run_id, best=f'{result.best_energy:.4f}')
+    return summary
