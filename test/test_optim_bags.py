@@ -83,6 +83,29 @@ def test_cem_improves_and_is_deterministic_under_a_seed():
     assert not np.array_equal(other.best_design, a.best_design)
 
 
+def quadratic_grad(designs: np.ndarray, iteration: int):
+    """Return the quadratic's energies, exact gradients and calls."""
+    e, n = quadratic(designs, iteration)
+    return e, 2 * (designs - TARGET), n
+
+
+def test_adam_descends_with_gradients_and_counts_them():
+    spec = RunSpec(task='contain', method='adam', budget=400, seed=1,
+                   options={'batch': 4, 'lr': 0.05})
+    log = Log()
+    res = run_optimization(spec, TASK, None, evaluate_grad=quadratic_grad, observers=(log,))
+    first = [b for k, b in log.events if k == 'energies'][0].energies
+    assert res.best_energy < 0.05 * first.min()
+    assert res.calls_used == res.gradient_calls == 400 and res.iterations == 100
+    for kind, b in log.events:
+        if kind == 'candidates':
+            TASK.validate_designs(b.designs)  # projected onto the bounds
+        if kind == 'energies':
+            assert b.gradient_calls == b.simulator_calls == 4
+    with pytest.raises(ValueError, match='needs gradients'):
+        run_optimization(spec, TASK, quadratic)
+
+
 def test_cem_from_flat_starts_at_the_flat_tool():
     state = get_method('cem').init(TASK, parse_options(get_method('cem'), {'init': 'flat'}), 0)
     np.testing.assert_array_equal(state.mean, TASK.flat_design(1)[0])
@@ -97,6 +120,7 @@ def test_cem_from_flat_starts_at_the_flat_tool():
     ({'options': {'population': 'x'}}, 'must be int'),
     ({'options': {'popsize': 3}}, 'unknown option'),
     ({'options': {'init': 'zeros'}}, "init must be 'flat' or 'random'"),
+    ({'method': 'adam', 'options': {'lr': -1.0}}, 'lr must be > 0'),
 ])
 def test_bad_specs_raise_before_anything_runs(bad, match):
     calls = []

@@ -36,6 +36,7 @@ class IterationLog:
         simulator_calls: rollouts spent on the batch.
         compute_seconds: evaluation wall time [s].
         stamp_ns: header stamp of the candidate batch [ns].
+        gradient_calls: how many of the calls were gradient evaluations.
 
     """
 
@@ -45,6 +46,7 @@ class IterationLog:
     simulator_calls: int
     compute_seconds: float
     stamp_ns: int
+    gradient_calls: int = 0
 
 
 @dataclass
@@ -187,12 +189,15 @@ def read_run(path: str | Path) -> RunLog:
                 iteration=int(msg.iteration),
                 designs=np.asarray(cand.data, np.float64).reshape(cand.batch_size, cand.dim),
                 energies=e, simulator_calls=int(msg.simulator_calls),
-                compute_seconds=float(msg.compute_seconds), stamp_ns=_stamp(cand.header)))
+                compute_seconds=float(msg.compute_seconds), stamp_ns=_stamp(cand.header),
+                gradient_calls=int(msg.gradient_calls)))
         elif msgtype == RESULT_TYPE:
             log.result = {'error_code': int(msg.error_code), 'error_msg': msg.error_msg,
                           'best_design': np.asarray(msg.best_design, np.float64),
                           'best_energy': float(msg.best_energy),
-                          'calls_used': int(msg.calls_used), 'iterations': int(msg.iterations),
+                          'calls_used': int(msg.calls_used),
+                          'gradient_calls': int(msg.gradient_calls),
+                          'iterations': int(msg.iterations),
                           'bag_path': msg.bag_path}
     if log is None:
         raise BagError(f'{path}: no run goal recorded')

@@ -245,7 +245,7 @@ def energies_fields(spec, batch) -> dict:
     return {'header': _header(batch.stamp_ns), 'run_id': batch.run_id,
             'iteration': batch.iteration, 'task': task_fields(spec),
             'energies': batch.energies, 'simulator_calls': batch.simulator_calls,
-            'compute_seconds': batch.compute_seconds}
+            'compute_seconds': batch.compute_seconds, 'gradient_calls': batch.gradient_calls}
 
 
 #: Optimize.Result error codes of the run statuses (msg_defs/action/Optimize.action).
@@ -257,7 +257,8 @@ def result_fields(result, bag_path: str = '') -> dict:
     return {'error_code': STATUS_CODES[result.status], 'error_msg': result.message,
             'best_design': np.asarray(result.best_design, np.float64),
             'best_energy': float(result.best_energy), 'calls_used': result.calls_used,
-            'iterations': result.iterations, 'bag_path': bag_path}
+            'gradient_calls': result.gradient_calls, 'iterations': result.iterations,
+            'bag_path': bag_path}
 
 
 def goal_fields(spec) -> dict:

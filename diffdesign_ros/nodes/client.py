@@ -109,6 +109,7 @@ def optimize(task: str, method: str = 'cem', budget: int = 256, *, seed: int = 0
         return {'status': status, 'error_code': int(res.error_code),
                 'error_msg': res.error_msg, 'best_design': list(res.best_design),
                 'best_energy': float(res.best_energy), 'calls_used': int(res.calls_used),
+                'gradient_calls': int(res.gradient_calls),
                 'iterations': int(res.iterations), 'bag_path': res.bag_path,
                 'feedback': feedback}
     finally:

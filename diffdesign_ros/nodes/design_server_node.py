@@ -1,10 +1,11 @@
 """design_server node: the ``optimize`` action, every run recorded to a rosbag2 MCAP bag.
 
 Action ``optimize`` (diffdesign_msgs/action/Optimize): a goal names a task, a method of
-:data:`diffdesign_ros.optim.METHODS` (``cem``, ``random``), a simulator-call budget, a seed and
-method options (JSON). Each iteration asks the evaluator's ``evaluate`` service for the
-energies of the method's candidates, publishes feedback, and publishes and records the
-batches on ``~/candidates`` / ``~/energies`` (plus ``~/goal``, ``~/task``, ``~/result``).
+:data:`diffdesign_ros.optim.METHODS` (``cem``, ``random``, ``adam``), a simulator-call budget,
+a seed and method options (JSON). Each iteration asks the evaluator's ``evaluate`` service for
+the energies (Adam: and gradients) of the method's candidates, publishes feedback, and
+publishes and records the batches on ``~/candidates`` / ``~/energies`` (plus ``~/goal``,
+``~/task``, ``~/result``).
 Invalid goals are accepted and then aborted with an error code and message (nav2 style), so
 the caller always learns why. Cancel takes effect before the next iteration; the partial
 result is recorded. Goals run concurrently (MultiThreadedExecutor, reentrant group).
@@ -118,12 +119,12 @@ def build_node():
             task_msg = TaskSpec(name=spec.task, goal=list(spec.goal or ()),
                                 backend=spec.backend)
 
-            def evaluate(designs, iteration):
+            def call(designs, iteration, want_gradient: bool):
                 if not self.evaluate.wait_for_service(timeout_sec=min(self.timeout, 10.0)):
                     raise EvaluationError(f'evaluator service {self.evaluate.srv_name} is '
                                           'not available')
                 b, d = designs.shape
-                req = Evaluate.Request(task=task_msg, want_gradient=False)
+                req = Evaluate.Request(task=task_msg, want_gradient=want_gradient)
                 fill(req.designs, {'run_id': '', 'iteration': iteration, 'batch_size': b,
                                    'dim': d, 'data': designs.reshape(-1)})
                 req.designs.task = task_msg
@@ -140,9 +141,17 @@ def build_node():
                 if resp.error_code != Evaluate.Response.NONE:
                     raise EvaluationError(f'evaluator error {resp.error_code}: '
                                           f'{resp.error_msg}')
+                return resp
+
+            def evaluate(designs, iteration):
+                resp = call(designs, iteration, False)
                 return list(resp.energies), int(resp.simulator_calls)
 
-            return evaluate
+            def evaluate_grad(designs, iteration):
+                resp = call(designs, iteration, True)
+                return list(resp.energies), list(resp.gradients), int(resp.simulator_calls)
+
+            return evaluate, evaluate_grad
 
         # ----------------------------------------------------------- the action
         def _reject(self, goal_handle, code: int, message: str):
@@ -202,8 +211,10 @@ def build_node():
             self.get_logger().info(f'run {run_id}: {spec.method} on {spec.task}, budget '
                                    f'{spec.budget}, seed {spec.seed}')
             start = time.monotonic()
+            evaluate, evaluate_grad = self._evaluate(spec)
             result = run_optimization(
-                spec, task, self._evaluate(spec), observers=tuple(observers), run_id=run_id,
+                spec, task, evaluate, evaluate_grad=evaluate_grad, observers=tuple(observers),
+                run_id=run_id,
                 should_stop=lambda: goal_handle.is_cancel_requested or self._stopping.is_set(),
                 max_budget=self.max_budget)
             out = fill(R(), rec.result_fields(result, bag_path))

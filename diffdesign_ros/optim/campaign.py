@@ -140,8 +140,13 @@ def run_campaign(cfg: CampaignConfig, out_dir: str | Path, *, progress: bool = T
         def evaluate(designs, _iteration, task=task):
             return sim.energy(task, designs), len(designs)
 
+        def evaluate_grad(designs, _iteration, task=task):
+            e, g = sim.energy_and_grad(task, designs)
+            return e, g, len(designs)
+
         result: RunResult = run_optimization(
             item.spec, task, evaluate, run_id=item.run_id,
+            evaluate_grad=evaluate_grad if hasattr(sim, 'energy_and_grad') else None,
             observers=(RunRecorder(bag, item.spec, item.run_id),))
         summary['ran'] += 1
         summary['failed'] += result.status != 'succeeded'

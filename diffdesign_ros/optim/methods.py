@@ -4,11 +4,12 @@ Every method is a pair of pure functions over an explicit state (optax style):
 
 * ``init(task, options, seed) -> State``
 * ``ask(state, n) -> designs [n, D]``: at most ``n`` candidates (``n`` = calls left);
-* ``tell(state, designs [B, D], energies [B]) -> State``.
+* ``tell(state, designs [B, D], energies [B], grads [B, D] | None) -> State``.
 
 Energies are costs (lower is better). One rollout of one design is one simulator call, so a
-batch of B candidates spends B calls of the budget (see :mod:`diffdesign_ros.optim.run`).
-Adam and diffusion sampling plug into :data:`METHODS` the same way.
+batch of B candidates spends B calls of the budget (see :mod:`diffdesign_ros.optim.run`); a
+method with ``needs_gradient`` (Adam) gets ``dE/dx`` too, one gradient evaluation counting as
+one call. Diffusion sampling plugs into :data:`METHODS` the same way.
 """
 
 from __future__ import annotations
@@ -105,7 +106,8 @@ def cem_ask(state: CEMState, n: int) -> np.ndarray:
     return np.clip(x, t.lower, t.upper)
 
 
-def cem_tell(state: CEMState, designs: np.ndarray, energies: np.ndarray) -> CEMState:
+def cem_tell(state: CEMState, designs: np.ndarray, energies: np.ndarray,
+             grads: np.ndarray | None = None) -> CEMState:
     """Refit the Gaussian to the lowest-energy ``elite_frac`` of the batch, with smoothing."""
     o, t = state.options, state.task
     n_elite = max(1, int(round(o.elite_frac * len(energies))))
@@ -156,8 +158,86 @@ def random_ask(state: RandomState, n: int) -> np.ndarray:
     return state.rng.uniform(t.lower, t.upper, size=(min(state.options.batch, n), t.design_dim))
 
 
-def random_tell(state: RandomState, designs: np.ndarray, energies: np.ndarray) -> RandomState:
+def random_tell(state: RandomState, designs: np.ndarray, energies: np.ndarray,
+                grads: np.ndarray | None = None) -> RandomState:
     """Random search learns nothing from energies."""
+    return state
+
+
+# ------------------------------------------------------------------------------------ Adam
+@dataclass(frozen=True)
+class AdamOptions:
+    """Adam through the learned simulator's gradients (``torch.optim.Adam``), projected.
+
+    Attributes:
+        batch: designs optimised side by side (independent runs; one call each per step).
+        lr: learning rate [design units, rad for joint angles].
+        beta1: first-moment decay.
+        beta2: second-moment decay.
+        init: start designs, ``'random'`` (uniform, evaluation) or ``'flat'`` (data).
+
+    """
+
+    batch: int = 8
+    lr: float = 0.03
+    beta1: float = 0.9
+    beta2: float = 0.999
+    init: str = 'random'
+
+    def validate(self) -> None:
+        """Raise ValueError for settings the method cannot run with."""
+        if self.batch < 1:
+            raise ValueError(f'batch must be >= 1, got {self.batch}')
+        if not self.lr > 0:
+            raise ValueError(f'lr must be > 0, got {self.lr}')
+        if not (0 <= self.beta1 < 1 and 0 <= self.beta2 < 1):
+            raise ValueError('beta1 and beta2 must be in [0, 1)')
+
+
+@dataclass
+class AdamState:
+    """State of Adam: the designs being optimised ``x [batch, D]`` and torch's optimiser."""
+
+    task: Task
+    options: AdamOptions
+    x: Any  # torch.Tensor [batch, D], requires_grad
+    optimizer: Any  # torch.optim.Adam over x
+
+
+def adam_init(task: Task, options: AdamOptions, seed: int) -> AdamState:
+    """Start ``batch`` designs at the flat tool or uniformly within the bounds."""
+    import torch  # noqa: PLC0415
+
+    options.validate()
+    x0 = _initial_designs(task, options.init, options.batch, np.random.default_rng(seed))
+    x = torch.tensor(x0, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.Adam([x], lr=options.lr, betas=(options.beta1, options.beta2))
+    return AdamState(task, options, x, opt)
+
+
+def adam_ask(state: AdamState, n: int) -> np.ndarray:
+    """Return the current designs (the first ``n`` of them if fewer calls are left)."""
+    return state.x.detach().numpy()[:n].copy()
+
+
+def adam_tell(state: AdamState, designs: np.ndarray, energies: np.ndarray,
+              grads: np.ndarray | None = None) -> AdamState:
+    """One Adam step on ``dE/dx`` (rows not evaluated get no gradient), then project.
+
+    Projection onto the box bounds keeps every proposal valid (bounds are hard constraints).
+    """
+    import torch  # noqa: PLC0415
+
+    if grads is None:
+        raise ValueError('adam needs gradients (the learned backend)')
+    g = torch.zeros_like(state.x)
+    g[:len(grads)] = torch.as_tensor(np.asarray(grads, np.float64))
+    state.optimizer.zero_grad(set_to_none=False)
+    state.x.grad = g
+    state.optimizer.step()
+    t = state.task
+    with torch.no_grad():
+        state.x.copy_(torch.clamp(state.x, torch.as_tensor(t.lower), torch.as_tensor(t.upper)))
     return state
 
 
@@ -170,8 +250,9 @@ class Method:
     options_type: type
     init: Callable[[Task, Any, int], Any]
     ask: Callable[[Any, int], np.ndarray]
-    tell: Callable[[Any, np.ndarray, np.ndarray], Any]
+    tell: Callable[..., Any]
     description: str = ''
+    needs_gradient: bool = False
 
 
 METHODS: dict[str, Method] = {
@@ -179,6 +260,9 @@ METHODS: dict[str, Method] = {
                   'cross-entropy method, diagonal Gaussian over the design'),
     'random': Method('random', RandomOptions, random_init, random_ask, random_tell,
                      'uniform random search within the bounds'),
+    'adam': Method('adam', AdamOptions, adam_init, adam_ask, adam_tell,
+                   'Adam on dE/dx through the differentiable learned simulator',
+                   needs_gradient=True),
 }
 
 

@@ -105,9 +105,10 @@ class Energies:
         run_id: identifier of the run.
         iteration: 0-based iteration.
         energies: float64 ``[B]`` (lower is better).
-        simulator_calls: rollouts spent on the batch.
+        simulator_calls: rollouts spent on the batch (gradient evaluations included).
         compute_seconds: wall-clock seconds of the evaluation.
         stamp_ns: wall-clock time the energies arrived [ns since the epoch].
+        gradient_calls: how many of ``simulator_calls`` were gradient evaluations.
 
     """
 
@@ -117,6 +118,7 @@ class Energies:
     simulator_calls: int
     compute_seconds: float
     stamp_ns: int
+    gradient_calls: int = 0
 
 
 @dataclass(frozen=True)
@@ -146,6 +148,7 @@ class RunResult:
         calls_used: simulator calls spent.
         iterations: iterations completed (proposal and energies both done).
         stamp_ns: wall-clock end of the run [ns since the epoch].
+        gradient_calls: how many of ``calls_used`` were gradient evaluations.
 
     """
 
@@ -157,6 +160,7 @@ class RunResult:
     calls_used: int
     iterations: int
     stamp_ns: int
+    gradient_calls: int = 0
 
 
 class RunObserver(Protocol):
@@ -177,6 +181,8 @@ class RunObserver(Protocol):
 
 #: ``evaluate(designs [B, D], iteration) -> (energies [B], simulator_calls)``
 Evaluate = Callable[[np.ndarray, int], tuple[np.ndarray, int]]
+#: ``evaluate_grad(designs [B, D], iteration) -> (energies [B], dE/dx [B, D], calls)``
+EvaluateGrad = Callable[[np.ndarray, int], tuple[np.ndarray, np.ndarray, int]]
 
 
 def validate_budget(budget: int, max_budget: int = DEFAULT_MAX_BUDGET) -> int:
@@ -204,25 +210,42 @@ def _check_energies(energies, n: int) -> np.ndarray:
     return e
 
 
-def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate, *,
+def _check_grads(grads, shape: tuple[int, int]) -> np.ndarray:
+    g = np.asarray(grads, dtype=np.float64)
+    if g.size != shape[0] * shape[1]:
+        raise EvaluationError(f'evaluator returned {g.size} gradient values for designs of '
+                              f'shape {shape}')
+    g = g.reshape(shape)
+    if not np.isfinite(g).all():
+        raise EvaluationError('evaluator returned non-finite gradients')
+    return g
+
+
+def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate | None, *,
+                     evaluate_grad: EvaluateGrad | None = None,
                      observers: tuple[RunObserver, ...] = (), run_id: str | None = None,
                      should_stop: Callable[[], bool] = lambda: False,
                      max_budget: int = DEFAULT_MAX_BUDGET) -> RunResult:
     """Run ``spec.method`` on ``task`` until the budget is spent, a stop or a failure.
 
-    Raises ValueError *before anything runs* for an unknown method, bad options or a budget
-    outside ``[1, max_budget]``. Failures during the run (``EvaluationError``) end it with
-    status ``'simulation_failed'``; ``should_stop()`` (checked before each iteration) ends it
-    with ``'canceled'``. Either way the result holds the best design so far, and observers get
-    ``on_result``.
+    Methods with ``needs_gradient`` (Adam) are evaluated with ``evaluate_grad``, others with
+    ``evaluate``. Raises ValueError *before anything runs* for an unknown method, bad options,
+    a budget outside ``[1, max_budget]`` or a missing evaluate function. Failures during the
+    run (``EvaluationError``) end it with status ``'simulation_failed'``; ``should_stop()``
+    (checked before each iteration) ends it with ``'canceled'``. Either way the result holds
+    the best design so far, and observers get ``on_result``.
     """
     method = get_method(spec.method)
     options = parse_options(method, spec.options)
     budget = validate_budget(spec.budget, max_budget)
+    if method.needs_gradient and evaluate_grad is None:
+        raise ValueError(f'method {method.name!r} needs gradients: the learned backend')
+    if not method.needs_gradient and evaluate is None:
+        raise ValueError('no evaluate function given')
     run_id = run_id or new_run_id(spec.method, task.name)
     state = method.init(task, options, int(spec.seed))
     best_x, best_e = np.zeros(0), float('inf')
-    calls, iteration = 0, 0
+    calls, grad_total, iteration = 0, 0, 0
     status, message = SUCCEEDED, ''
 
     while calls < budget:
@@ -234,18 +257,26 @@ def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate, *,
         for obs in observers:
             obs.on_candidates(cand)
         start = time.perf_counter()
+        grads, grad_calls = None, 0
         try:
-            energies, used = evaluate(designs, iteration)
+            if method.needs_gradient:
+                energies, grads, used = evaluate_grad(designs, iteration)
+                grads = _check_grads(grads, designs.shape)
+                grad_calls = int(used)
+            else:
+                energies, used = evaluate(designs, iteration)
             energies = _check_energies(energies, len(designs))
         except EvaluationError as exc:
             status, message = SIMULATION_FAILED, f'iteration {iteration}: {exc}'
             break
         seconds = time.perf_counter() - start
         calls += int(used)
-        batch = Energies(run_id, iteration, energies, int(used), seconds, time.time_ns())
+        grad_total += grad_calls
+        batch = Energies(run_id, iteration, energies, int(used), seconds, time.time_ns(),
+                         grad_calls)
         for obs in observers:
             obs.on_energies(batch)
-        state = method.tell(state, designs, energies)
+        state = method.tell(state, designs, energies, grads)
         i = int(np.argmin(energies))
         if energies[i] < best_e:
             best_x, best_e = designs[i].copy(), float(energies[i])
@@ -255,7 +286,7 @@ def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate, *,
             obs.on_iteration(progress)
 
     result = RunResult(run_id, status, message, best_x, best_e, calls, iteration,
-                       time.time_ns())
+                       time.time_ns(), grad_total)
     for obs in observers:
         obs.on_result(result)
     return result

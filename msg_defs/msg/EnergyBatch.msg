@@ -14,3 +14,5 @@ float64[] energies
 uint32 simulator_calls
 # Wall-clock seconds spent computing the batch [s].
 float64 compute_seconds
+# Of simulator_calls, how many were gradient evaluations dE/dx (Adam); 0 for CEM and random.
+uint32 gradient_calls
