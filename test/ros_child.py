@@ -184,6 +184,26 @@ def mode_simulate(payload: dict) -> dict:
             'marker_namespaces': sorted({m.ns for m in markers[-1].markers if m.ns})}
 
 
+def mode_topic_evaluate(payload: dict) -> dict:
+    """Publish a DesignBatch on the evaluator's ~/designs; wait for its EnergyBatch."""
+    from diffdesign_msgs.msg import DesignBatch, EnergyBatch
+
+    spin = Spinner('test_topic_evaluate')
+    replies = []
+    sub = spin.node.create_subscription(EnergyBatch, '/evaluator/energies', replies.append, 10)
+    pub = spin.node.create_publisher(DesignBatch, '/evaluator/designs', 10)
+    wait_for(lambda: pub.get_subscription_count() > 0 and sub.get_publisher_count() > 0, 60,
+             'evaluator topics')
+    msg = DesignBatch(run_id=payload['run_id'], iteration=payload['iteration'],
+                      batch_size=payload['batch_size'], dim=payload['dim'],
+                      data=[float(x) for x in payload['data']])
+    msg.task.name = payload['task']
+    pub.publish(msg)
+    wait_for(lambda: replies, 300, 'EnergyBatch')
+    spin.close()
+    return {'reply': _plain(replies[0])}
+
+
 def mode_listen(payload: dict) -> dict:
     """Subscribe raw to topics; return every sample's bytes once `count` samples arrived."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -214,7 +234,8 @@ if __name__ == '__main__':
     rclpy.init()
     try:
         modes = {'optimize': mode_optimize, 'goals': mode_goals, 'evaluate': mode_evaluate,
-                 'simulate': mode_simulate, 'listen': mode_listen}
+                 'simulate': mode_simulate, 'listen': mode_listen,
+                 'topic_evaluate': mode_topic_evaluate}
         result = modes[sys.argv[1]](json.loads(sys.stdin.read()))
     finally:
         rclpy.try_shutdown()

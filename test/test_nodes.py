@@ -158,6 +158,22 @@ def test_bad_requests_get_error_codes_and_nodes_keep_serving(graph):
     assert res[-1]['calls_used'] == 4 and res[-1]['bag_path']
 
 
+def test_evaluator_topic_interface(graph):
+    """Candidate designs in on /evaluator/designs, their energies out on /evaluator/energies."""
+    from diffdesign_ros.physics.simulator import GroundTruthSimulator
+    from diffdesign_ros.physics.tasks import load_task
+
+    task = load_task('contain')
+    designs = task.random_design(2, seed=5)
+    out = run_child('topic_evaluate', {'task': 'contain', 'run_id': 'topic-run', 'iteration': 7,
+                                       'batch_size': 2, 'dim': task.design_dim,
+                                       'data': designs.reshape(-1).tolist()}, graph.env)
+    reply = out['reply']
+    assert reply['run_id'] == 'topic-run' and reply['iteration'] == 7
+    assert reply['simulator_calls'] == 2 and reply['task']['name'] == 'contain'
+    np.testing.assert_array_equal(reply['energies'], GroundTruthSimulator().energy(task, designs))
+
+
 def test_concurrent_goals_all_finish(graph):
     goals = [{'method': 'random', 'budget': 24, 'seed': s, 'options_json': '{"batch": 8}'}
              for s in range(3)]

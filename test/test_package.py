@@ -126,3 +126,14 @@ def test_installed_node_runs_and_stops_cleanly(colcon_install: Path, install_pre
     proc.send_signal(signal.SIGINT)
     rest = proc.communicate(timeout=60)[0]
     assert proc.returncode == 0, ''.join(lines) + rest
+
+
+def test_launch_file_starts_the_three_executables():
+    """launch_ros is not on PyPI: check the file's structure without running it."""
+    import ast
+
+    tree = ast.parse((ROOT / 'launch' / 'diffdesign.launch.py').read_text())
+    funcs = {n.name for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)}
+    assert 'generate_launch_description' in funcs
+    names = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant)}
+    assert set(NODE_EXECUTABLES) <= names and 'nodes.yaml' in names
