@@ -14,6 +14,7 @@ Examples::
     diffdesign dataset generate --out data/bags --tasks contain contain_shift --goals 8
     diffdesign dataset build data/bags/* --out data/prior.npz --max-percentile 0.5
     diffdesign replay bags/<run_id> --rate 2
+    diffdesign baselines --tasks 8 --budget 1000 --out out/baselines
 """
 
 from __future__ import annotations
@@ -195,6 +196,24 @@ def cmd_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_baselines(args: argparse.Namespace) -> int:
+    """Adam and CEM from random designs on held-out Contain tasks: curves, table, plot."""
+    from diffdesign_ros.backends import make_simulator  # noqa: PLC0415
+    from diffdesign_ros.optim.baselines import BaselineConfig, run_baselines, save  # noqa: PLC0415
+
+    checkpoints = tuple(c for c in BaselineConfig().checkpoints if c < args.budget)
+    cfg = BaselineConfig(variants=tuple(args.variants), methods=tuple(args.methods),
+                         n_tasks=args.tasks, budget=args.budget,
+                         checkpoints=(*checkpoints, args.budget), seed=args.seed)
+    model = make_simulator('learned', weights=args.weights or '')
+    summary = run_baselines(cfg, model, bag_dir=args.bags, progress=not args.quiet)
+    paths = save(summary, args.out)
+    print((Path(paths['md'])).read_text(), end='')
+    for kind, path in paths.items():
+        print(f'wrote {kind}: {path}')
+    return 0
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     """Republish a recorded run on its topics."""
     from diffdesign_ros.nodes.replay import replay  # noqa: PLC0415
@@ -321,6 +340,22 @@ def _add_ros_parsers(sub) -> None:
     b.add_argument('--allow-incomplete', action='store_true',
                    help='use runs without a recorded result (killed), else they are an error')
     b.set_defaults(func=cmd_dataset)
+
+    p = sub.add_parser('baselines', help='Adam and CEM curves on held-out Contain tasks',
+                       description='Run Adam and CEM from random designs through the learned '
+                       'simulator on held-out Contain tasks (without and with shift), track '
+                       'the best energy against simulator calls, re-score the best designs on '
+                       'the ground truth, and write baselines.{json,md,png} to --out.')
+    p.add_argument('--tasks', type=int, default=8, help='held-out goals c per variant')
+    p.add_argument('--budget', type=int, default=1000, help='simulator calls per run')
+    p.add_argument('--variants', nargs='+', default=['contain', 'contain_shift'])
+    p.add_argument('--methods', nargs='+', default=['adam', 'cem'])
+    p.add_argument('--seed', type=int, default=4242, help='seed of the held-out goals')
+    p.add_argument('--weights', help='learned simulator weights (default: shipped)')
+    p.add_argument('--bags', help='also record every run to a bag in this directory')
+    p.add_argument('--out', default='out/baselines', help='output directory')
+    p.add_argument('--quiet', action='store_true', help='no progress bar')
+    p.set_defaults(func=cmd_baselines)
 
     p = sub.add_parser('bag', help='inspect a recorded run bag')
     p.add_argument('what', choices=['info'], help='info: summary of the run')

@@ -270,3 +270,41 @@ def test_writer_refuses_to_overwrite(tmp_path):
     (tmp_path / 'bag').mkdir()
     with pytest.raises(BagError, match='exists already'):
         BagWriter(tmp_path / 'bag')
+
+
+class StubModel:
+    """A smooth, differentiable stand-in for the learned simulator (energy depends on c)."""
+
+    def _centre(self, task):
+        return 0.3 * np.sin(np.arange(task.design_dim) + 10 * task.goal[0])
+
+    def energy(self, task, designs):
+        """Return a quadratic bowl around a goal-dependent centre."""
+        return ((designs - self._centre(task)) ** 2).sum(1)
+
+    def energy_and_grad(self, task, designs):
+        """Return the energies and their exact gradients."""
+        return self.energy(task, designs), 2 * (designs - self._centre(task))
+
+
+def test_baseline_curves_are_measured_monotone_and_saved(tmp_path):
+    from diffdesign_ros.optim.baselines import BaselineConfig, heldout_goals, run_baselines, save
+
+    cfg = BaselineConfig(n_tasks=2, budget=64, checkpoints=(16, 32, 64),
+                         options={'adam': {'batch': 4, 'lr': 0.05}, 'cem': {'population': 8}})
+    model = StubModel()
+    summary = run_baselines(cfg, model, ground_truth=model, progress=False,
+                            bag_dir=tmp_path / 'bags')
+    assert len(summary['runs']) == 2 * 2 * 2
+    for r in summary['runs']:
+        for kind in ('learned', 'ground_truth'):
+            vals = r[kind]
+            assert all(b <= a + 1e-12 for a, b in zip(vals, vals[1:], strict=False)), r
+        assert r['ground_truth'] == pytest.approx(r['learned'])  # same model both ways here
+        assert r['ground_truth'][-1] < r['initial_ground_truth']  # both methods improve
+    assert summary['failures']['contain/adam'] == {'failed': 0, 'runs': 2}
+    goals = heldout_goals('contain', 2, cfg.seed)
+    assert [r['goal'] for r in summary['runs'][:4:2]] == [list(g) for g in goals]
+    paths = save(summary, tmp_path / 'out')
+    assert paths['png'].stat().st_size > 10_000 and '| contain | adam |' in paths['md'].read_text()
+    assert len(list((tmp_path / 'bags').iterdir())) == 8
