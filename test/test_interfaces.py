@@ -97,19 +97,6 @@ def _interface_files() -> list[Path]:
     return sorted(p for sub in ('msg', 'srv', 'action') for p in (MSG_DEFS / sub).glob(f'*.{sub}'))
 
 
-def _sections(path: Path) -> list[str]:
-    """Split a .srv/.action file at its `---` lines."""
-    parts, cur = [], []
-    for line in path.read_text().splitlines():
-        if line.strip() == '---':
-            parts.append('\n'.join(cur) + '\n')
-            cur = []
-        else:
-            cur.append(line)
-    parts.append('\n'.join(cur) + '\n')
-    return parts
-
-
 _FIELD = re.compile(r'^\s*([A-Za-z][\w/]*(?:\[[^\]]*\])?)\s+([a-z]\w*)\s*(?:#.*)?$')
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import array
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -39,6 +40,33 @@ def fill(msg, fields: dict):
         else:
             setattr(msg, name, _ros_value(getattr(msg, name), value))
     return msg
+
+
+class ServiceCallError(RuntimeError):
+    """A service was not available, timed out or returned nothing."""
+
+
+def call_service(client, request, timeout: float):
+    """Call ``client`` and wait for the response, from an executor callback.
+
+    Waiting on a threading.Event works because the node spins in a MultiThreadedExecutor
+    and the client is in a reentrant group: another thread processes the response. Raises
+    ServiceCallError if the service does not appear within ``min(timeout, 10)`` s, does not
+    answer within ``timeout`` s, or fails.
+    """
+    if not client.wait_for_service(timeout_sec=min(timeout, 10.0)):
+        raise ServiceCallError(f'service {client.srv_name} is not available')
+    done = threading.Event()
+    future = client.call_async(request)
+    future.add_done_callback(lambda _f: done.set())
+    if not done.wait(timeout):
+        future.cancel()
+        client.remove_pending_request(future)
+        raise ServiceCallError(f'{client.srv_name} timed out after {timeout:.0f} s')
+    resp = future.result()
+    if resp is None:
+        raise ServiceCallError(f'{client.srv_name} call failed')
+    return resp
 
 
 def designs_array(batch) -> np.ndarray:

@@ -18,7 +18,7 @@ import threading
 import time
 from pathlib import Path
 
-from diffdesign_ros.nodes.common import declare, fill, run_node
+from diffdesign_ros.nodes.common import ServiceCallError, call_service, declare, fill, run_node
 
 
 def build_node():
@@ -120,24 +120,15 @@ def build_node():
                                 backend=spec.backend)
 
             def call(designs, iteration, want_gradient: bool):
-                if not self.evaluate.wait_for_service(timeout_sec=min(self.timeout, 10.0)):
-                    raise EvaluationError(f'evaluator service {self.evaluate.srv_name} is '
-                                          'not available')
                 b, d = designs.shape
                 req = Evaluate.Request(task=task_msg, want_gradient=want_gradient)
                 fill(req.designs, {'run_id': '', 'iteration': iteration, 'batch_size': b,
                                    'dim': d, 'data': designs.reshape(-1)})
                 req.designs.task = task_msg
-                done = threading.Event()
-                future = self.evaluate.call_async(req)
-                future.add_done_callback(lambda _f: done.set())
-                if not done.wait(self.timeout):
-                    future.cancel()
-                    self.evaluate.remove_pending_request(future)
-                    raise EvaluationError(f'evaluate timed out after {self.timeout:.0f} s')
-                resp = future.result()
-                if resp is None:
-                    raise EvaluationError('evaluate call failed')
+                try:
+                    resp = call_service(self.evaluate, req, self.timeout)
+                except ServiceCallError as exc:
+                    raise EvaluationError(str(exc)) from None
                 if resp.error_code != Evaluate.Response.NONE:
                     raise EvaluationError(f'evaluator error {resp.error_code}: '
                                           f'{resp.error_msg}')

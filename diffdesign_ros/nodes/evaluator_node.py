@@ -16,7 +16,15 @@ import time
 
 import numpy as np
 
-from diffdesign_ros.nodes.common import declare, designs_array, fill, run_node, task_goal
+from diffdesign_ros.nodes.common import (
+    ServiceCallError,
+    call_service,
+    declare,
+    designs_array,
+    fill,
+    run_node,
+    task_goal,
+)
 
 MODES = ('ros', 'in_process')
 
@@ -118,21 +126,11 @@ def build_node():
                 raise EvaluationFailed(codes.SIMULATION_FAILED, str(exc)) from None
 
         def _simulate_over_ros(self, task_msg, batch_msg, n: int):
-            if not self.simulate.wait_for_service(timeout_sec=min(self.timeout, 10.0)):
-                raise EvaluationFailed(codes.SIMULATION_FAILED, 'simulator service '
-                                       f'{self.simulate.srv_name} is not available')
             req = Simulate.Request(task=task_msg, designs=batch_msg, return_frames=False)
-            done = threading.Event()
-            future = self.simulate.call_async(req)
-            future.add_done_callback(lambda _f: done.set())
-            if not done.wait(self.timeout):
-                future.cancel()
-                self.simulate.remove_pending_request(future)
-                raise EvaluationFailed(codes.SIMULATION_FAILED, f'simulate timed out after '
-                                       f'{self.timeout:.0f} s')
-            resp = future.result()
-            if resp is None:
-                raise EvaluationFailed(codes.SIMULATION_FAILED, 'simulate call failed')
+            try:
+                resp = call_service(self.simulate, req, self.timeout)
+            except ServiceCallError as exc:
+                raise EvaluationFailed(codes.SIMULATION_FAILED, str(exc)) from None
             if resp.error_code != Simulate.Response.NONE:
                 raise EvaluationFailed(int(resp.error_code), resp.error_msg)
             return np.asarray(resp.energies, np.float64), None, n
