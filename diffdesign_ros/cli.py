@@ -118,6 +118,11 @@ def cmd_up(args: argparse.Namespace) -> int:
 def cmd_optimize(args: argparse.Namespace) -> int:
     """Send an optimize goal to the design server, show progress, print the result."""
     from diffdesign_ros.nodes.client import optimize  # noqa: PLC0415
+    from diffdesign_ros.nodes.rosenv import ensure_ros_environment  # noqa: PLC0415
+
+    # Before anything starts: this may re-execute the process (and would orphan nodes that
+    # --up had started already).
+    ensure_ros_environment()
 
     options = json.loads(args.options) if args.options else None
     if options is not None and not isinstance(options, dict):
@@ -217,6 +222,9 @@ def cmd_baselines(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     """Republish a recorded run on its topics."""
     from diffdesign_ros.nodes.replay import replay  # noqa: PLC0415
+    from diffdesign_ros.nodes.rosenv import ensure_ros_environment  # noqa: PLC0415
+
+    ensure_ros_environment()  # may re-execute the process: do it before reading the bag
 
     out = replay(args.bag, rate=args.rate, wait_subscribers=args.wait_subscribers,
                  wait_timeout=args.wait_timeout, progress=not args.quiet)

@@ -283,3 +283,56 @@ def _metadata_files(bag: Path) -> list[str]:
 
     meta = yaml.safe_load((bag / 'metadata.yaml').read_text())
     return meta['rosbag2_bagfile_information']['relative_file_paths']
+
+
+def _procs_in(cwd: Path) -> list[int]:
+    """PIDs of processes whose working directory is ``cwd``."""
+    pids = []
+    for p in Path('/proc').iterdir():
+        if p.name.isdigit():
+            try:
+                if Path(os.readlink(p / 'cwd')) == cwd:
+                    pids.append(int(p.name))
+            except OSError:
+                pass
+    return pids
+
+
+def _wait_gone(cwd: Path, timeout: float) -> list[int]:
+    deadline = time.monotonic() + timeout
+    while _procs_in(cwd) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    return _procs_in(cwd)
+
+
+def test_optimize_up_brings_the_graph_up_and_down_with_no_orphans(install_prefix, tmp_path):
+    """`diffdesign optimize --up` from a process without the ROS environment (re-executes)."""
+    env = dds_env(tmp_path, run_domain(4))
+    proc = subprocess.run(
+        [sys.executable, '-m', 'diffdesign_ros.cli', 'optimize', '--up', '--task', 'contain',
+         '--method', 'random', '--budget', '8', '--options', '{"batch": 8}', '--json',
+         '--quiet', '--log-dir', str(tmp_path / 'logs')],
+        env=env, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert res['error_code'] == 0 and res['calls_used'] == 8
+    assert Path(res['bag_path']).parent == tmp_path / 'bags'
+    assert _wait_gone(tmp_path, 30) == []  # every node stopped; none orphaned
+    assert len(list((tmp_path / 'bags').iterdir())) == 1  # one design server served it
+
+
+def test_nodes_stop_when_the_launcher_is_killed(install_prefix, tmp_path):
+    env = dds_env(tmp_path, run_domain(5))
+    up = subprocess.Popen([sys.executable, '-m', 'diffdesign_ros.cli', 'up', '--log-dir',
+                           str(tmp_path / 'logs')], env=env, cwd=tmp_path,
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    logs = tmp_path / 'logs'
+    while time.monotonic() < deadline and not all(
+            (logs / f'{n}.log').is_file() and 'ready' in (logs / f'{n}.log').read_text()
+            for n in ('simulator', 'evaluator', 'design_server')):
+        time.sleep(0.3)
+    assert len(_procs_in(tmp_path)) == 4  # launcher + three nodes
+    up.kill()
+    up.wait()
+    assert _wait_gone(tmp_path, 60) == []

@@ -7,6 +7,7 @@ a message a node publishes and the one the recorder writes are built from the sa
 from __future__ import annotations
 
 import array
+import os
 import signal
 import sys
 import threading
@@ -113,6 +114,21 @@ def ros_args_with_defaults(argv: list[str]) -> list[str]:
     return [*argv, '--params-file', str(path)]
 
 
+def _die_with_parent() -> None:
+    """Ask Linux for SIGTERM when the parent (``diffdesign up``) dies, if it asked for that."""
+    if os.environ.get('DIFFDESIGN_DIE_WITH_PARENT') != '1':
+        return
+    try:
+        import ctypes  # noqa: PLC0415
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL('libc.so.6', use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+    except OSError:  # not Linux: no parent-death signal; Ctrl-C still stops the nodes
+        pass
+    if os.getppid() == 1:  # the parent died before prctl: stop now
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def run_node(make_node, argv: list[str] | None = None, threads: int = 8,
              drain_seconds: float = 30.0) -> int:
     """Entry point of a node process: rclpy up, spin a MultiThreadedExecutor, clean shutdown.
@@ -125,6 +141,7 @@ def run_node(make_node, argv: list[str] | None = None, threads: int = 8,
     import rclpy  # noqa: PLC0415
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor  # noqa: PLC0415
 
+    _die_with_parent()
     args = ros_args_with_defaults(list(sys.argv if argv is None else argv))
     rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     executor = MultiThreadedExecutor(num_threads=threads)

@@ -46,6 +46,8 @@ class NodeGraph:
         self.log_dir = Path(log_dir) if log_dir else None
         self.echo = echo
         self.env = dict(os.environ if env is None else env)
+        # The nodes get SIGTERM (a clean shutdown) if this launcher dies (nodes/common.py).
+        self.env['DIFFDESIGN_DIE_WITH_PARENT'] = '1'
         self.cwd = cwd
         self.procs: dict[str, subprocess.Popen] = {}
         self._threads: list[threading.Thread] = []
@@ -58,7 +60,14 @@ class NodeGraph:
         return cmd + list(self.extra.get(name, []))
 
     def start(self) -> NodeGraph:
-        """Start the three processes."""
+        """Start the three processes.
+
+        First makes sure this process has the ROS environment (``ensure_ros_environment``
+        may re-execute it): a re-execution after the start would leave a second graph behind.
+        """
+        from diffdesign_ros.nodes.rosenv import ensure_ros_environment  # noqa: PLC0415
+
+        ensure_ros_environment()
         if self.log_dir:
             self.log_dir.mkdir(parents=True, exist_ok=True)
         for name in NODES:
