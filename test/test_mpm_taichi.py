@@ -8,6 +8,7 @@ collider band, friction and walls are all in play. The Taichi kernels take ndarr
 of several batch sizes and particle counts share one compilation in this process.
 """
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -105,6 +106,27 @@ def test_taichi_agrees_with_warp_in_a_stress_scene():
     t_state = tai.state_from_arrays(x0, v0, np.zeros((B, len(pos), 2, 2), np.float32),
                                     np.ones((B, len(pos)), np.float32))
     _compare(warp, w_col, w_state, tai, t_col, t_state, 'stress scene')
+
+
+@pytest.mark.parametrize(('n_grid', 'n'), [(48, 250), (80, 13)])
+def test_taichi_agrees_with_warp_off_the_fast_paths(n_grid, n):
+    # A grid size that is no power of two (divisions instead of exact multiplications by dx),
+    # more than 64 columns (two words per row of the occupancy bitmask) and particle counts
+    # that leave the last packet of LANES part empty (its padding lanes must not scatter).
+    task = load_task('contain')
+    sim = dataclasses.replace(task.sim, n_grid=n_grid)
+    args = (sim, B, n, task.particle_volume())
+    warp, tai = MPMSolver(*args), TaichiMPMSolver(*args)
+    seg = collider_segments(task, task.random_design(B, seed=4))
+    w_col, t_col = warp.colliders(seg), tai.colliders(seg)
+    pos = task.initial_positions()[:n]
+    w_state, t_state = warp.init_state(pos), tai.init_state(pos)
+    _compare(warp, w_col, w_state, tai, t_col, t_state, f'G={n_grid}, N={n}')
+    assert t_state.positions().shape == (B, n, 2)
+    assert np.abs(t_state.positions() - pos).max() > 0.05  # the fluid fell
+
+    mass = tai.grid_mass()
+    np.testing.assert_allclose(mass.sum(axis=(1, 2)), n * tai.p_mass, rtol=1e-5)
 
 
 def test_grid_mass_is_conserved():
