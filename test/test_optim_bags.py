@@ -308,3 +308,16 @@ def test_baseline_curves_are_measured_monotone_and_saved(tmp_path):
     paths = save(summary, tmp_path / 'out')
     assert paths['png'].stat().st_size > 10_000 and '| contain | adam |' in paths['md'].read_text()
     assert len(list((tmp_path / 'bags').iterdir())) == 8
+
+
+def test_pytest_process_refuses_to_reexecute():
+    """The conftest guard: a re-exec here would run the suite into pytest's captured output."""
+    from diffdesign_ros.nodes.rosenv import ensure_ros_environment
+
+    try:
+        import diffdesign_msgs.msg  # noqa: F401
+    except ImportError:
+        with pytest.raises(RuntimeError, match='cannot re-execute'):
+            ensure_ros_environment()
+    else:
+        pytest.skip('diffdesign_msgs importable in this process: nothing to re-execute')

@@ -62,12 +62,14 @@ class NodeGraph:
     def start(self) -> NodeGraph:
         """Start the three processes.
 
-        First makes sure this process has the ROS environment (``ensure_ros_environment``
-        may re-execute it): a re-execution after the start would leave a second graph behind.
+        The launcher itself needs no ROS. While the graph runs, this process must not
+        re-execute itself (``ensure_ros_environment``): its nodes would be orphaned and a second
+        graph started, so rosenv refuses to until :meth:`stop`. Callers that need rclpy too
+        (``diffdesign optimize --up``) call ``ensure_ros_environment()`` before this.
         """
-        from diffdesign_ros.nodes.rosenv import ensure_ros_environment  # noqa: PLC0415
+        from diffdesign_ros.nodes import rosenv  # noqa: PLC0415
 
-        ensure_ros_environment()
+        rosenv.forbid_reexec(self, 'a NodeGraph of this process is running')
         if self.log_dir:
             self.log_dir.mkdir(parents=True, exist_ok=True)
         for name in NODES:
@@ -112,6 +114,9 @@ class NodeGraph:
                 proc.wait()
         for t in self._threads:
             t.join(timeout=2.0)
+        from diffdesign_ros.nodes import rosenv  # noqa: PLC0415
+
+        rosenv.allow_reexec(self)
         return {n: p.returncode for n, p in self.procs.items()}
 
     def __enter__(self) -> NodeGraph:

@@ -18,6 +18,17 @@ from pathlib import Path
 
 _GUARD = '_DIFFDESIGN_ROS_ENV_REEXEC'
 PKG = 'diffdesign_msgs'
+_NO_REEXEC: dict[int, str] = {}  # id(owner) -> why this process must not re-execute now
+
+
+def forbid_reexec(owner: object, reason: str) -> None:
+    """Make :func:`ensure_ros_environment` raise instead of re-executing, until allowed."""
+    _NO_REEXEC[id(owner)] = reason
+
+
+def allow_reexec(owner: object) -> None:
+    """Undo :func:`forbid_reexec` for ``owner``."""
+    _NO_REEXEC.pop(id(owner), None)
 
 
 def install_candidates() -> list[Path]:
@@ -38,13 +49,19 @@ def ensure_ros_environment() -> None:
     """Return if ``diffdesign_msgs`` imports; otherwise re-execute with the install tree.
 
     Raises RuntimeError (naming the places it looked and the command that builds the package)
-    if the package is not found or the re-executed process still cannot import it.
+    if the package is not found, if the re-executed process still cannot import it, or if a
+    re-execution is forbidden now (:func:`forbid_reexec`, e.g. while this process runs a
+    NodeGraph). Never call it where re-executing is wrong (inside pytest, a library host).
     """
     try:
         importlib.import_module(f'{PKG}.msg')
         return
     except ImportError as exc:
         error = exc
+    if _NO_REEXEC:
+        raise RuntimeError(f'{PKG} is not importable here and this process cannot re-execute '
+                           f'itself now ({"; ".join(_NO_REEXEC.values())}): call '
+                           'ensure_ros_environment() first')
     if os.environ.get(_GUARD):
         raise RuntimeError(f'{PKG} still not importable after setting up the environment '
                            f'from {os.environ[_GUARD]}: {error}')
