@@ -195,3 +195,11 @@ def test_replay_delivers_every_message_of_the_bag(campaign, install_prefix, tmp_
         for a, b in zip(have, want, strict=True):
             # DDS pads the serialized payload to a multiple of 4 bytes with zeros
             assert a[:len(b)] == b and set(a[len(b):]) <= {0} and len(a) - len(b) < 4, topic
+
+
+def test_gradient_methods_need_a_differentiable_backend(tmp_path):
+    cfg = CampaignConfig(tasks=('contain',), methods=('cem', 'adam'), goals_per_task=1,
+                         budget=8)
+    with pytest.raises(ValueError, match='adam need gradients'):
+        run_campaign(cfg, tmp_path, progress=False, simulator=StubSimulator())
+    assert list(tmp_path.iterdir()) == []  # refused before any bag was made

@@ -174,8 +174,11 @@ def build_node():
                 parse_options(method, options)
             except ValueError as exc:
                 return self._reject(goal_handle, R.INVALID_OPTIONS, str(exc))
+            # Gradient methods (Adam) need the differentiable backend: the default for them.
+            backend = g.task.backend or self.default_backend or (
+                'learned' if method.needs_gradient else '')
             spec = RunSpec(task=task.name, goal=task.goal if len(g.task.goal) else None,
-                           backend=g.task.backend or self.default_backend, method=g.method,
+                           backend=backend, method=g.method,
                            budget=int(g.budget), seed=int(g.seed), options=options)
             run_id = new_run_id(spec.method, spec.task)
             with self._active_lock:
