@@ -7,6 +7,8 @@ Examples::
     diffdesign simulate --task contain_shift --design random --seed 3 --png out/c.png
     diffdesign simulate --task ramp --design my_design.npy --gif out/ramp.gif
     diffdesign bench sim --json
+    diffdesign data gns && diffdesign train gns && diffdesign eval gns --gif-dir out
+    diffdesign bench gns --json
     diffdesign up                                   # the three ROS 2 nodes, until Ctrl-C
     diffdesign optimize --task contain --method cem --budget 256
     diffdesign optimize --up --task contain --budget 256 --png out/best.png
@@ -105,6 +107,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from diffdesign_ros.benchmarks.dds import main as bench_dds  # noqa: PLC0415
 
         return bench_dds(['--json'] if args.json else [])
+    if args.what == 'gns':
+        from diffdesign_ros.learned.commands import cmd_bench as bench_gns  # noqa: PLC0415
+
+        return bench_gns(args)
     raise ValueError(f'unknown benchmark {args.what!r}')
 
 
@@ -263,12 +269,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser('bench', help='benchmarks (see BENCHMARKS.md)')
-    p.add_argument('what', choices=['sim', 'dds'],
-                   help='sim: ground-truth simulator vs NumPy; dds: evaluate over DDS vs in '
-                   'process')
+    p.add_argument('what', choices=['sim', 'gns', 'dds'],
+                   help='sim: ground-truth simulator vs NumPy; gns: learned simulator vs '
+                   'ground truth; dds: evaluate over DDS vs in process')
+    p.add_argument('--weights', help='gns: weights file (default: the shipped file)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=cmd_bench)
     _add_ros_parsers(sub)
+    from diffdesign_ros.learned.commands import add_parsers as add_gns_parsers  # noqa: PLC0415
+
+    add_gns_parsers(sub)  # data gns, train gns, eval gns
     return parser
 
 

@@ -1,0 +1,121 @@
+"""Argparse wiring of the GNS commands: ``data gns``, ``train gns``, ``eval gns``, ``bench gns``.
+
+Kept out of :mod:`diffdesign_ros.cli` so that the CLI only adds these parsers; nothing heavy is
+imported until a command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def cmd_data(args: argparse.Namespace) -> int:
+    """Generate the GNS training and held-out data from the ground truth."""
+    from diffdesign_ros.learned.dataset import DatasetConfig, generate  # noqa: PLC0415
+
+    cfg = DatasetConfig(out_dir=args.out, tasks=tuple(args.tasks or ()),
+                        n_random_train=args.n_random, n_structured=args.n_structured,
+                        n_heldout=args.n_heldout, seed=args.seed)
+    generate(cfg, progress=not args.quiet)
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train the GNS (or resume) and write the weights file."""
+    from diffdesign_ros.learned.train import config_from_args, train  # noqa: PLC0415
+
+    kw = dict(latent=args.latent, mp_steps=args.mp_steps, radius=args.radius,
+              collider_radius=args.collider_radius,
+              frame_stride=args.frame_stride, history=args.history,
+              noise_std=args.noise_std, data_dir=args.data_dir, run_dir=args.run_dir,
+              tasks=tuple(args.tasks or ()), steps=args.steps, minutes=args.minutes,
+              batch=args.batch, lr=args.lr, lr_final=args.lr_final, seed=args.seed,
+              threads=args.threads, resume=args.resume)
+    if args.weights:
+        kw['weights'] = args.weights
+    meta = train(config_from_args(**kw), progress=not args.quiet)
+    print(json.dumps(meta))
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """Evaluate the GNS on held-out designs, per task."""
+    from diffdesign_ros.learned.evaluate import evaluate  # noqa: PLC0415
+    from diffdesign_ros.physics.tasks import available_tasks  # noqa: PLC0415
+
+    res = evaluate(args.weights, args.data_dir, tuple(args.tasks or available_tasks()),
+                   n=args.n, gif_dir=args.gif_dir, threads=args.threads)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    print(f'weights {res["weights"]}  config {res["config"]}')
+    print(f'{"task":14s} {"1-step MSE":>11s} {"rollout err":>11s} {"final err":>9s} '
+          f'{"|dE|":>7s} {"spearman":>8s}')
+    for r in res['tasks']:
+        print(f'{r["task"]:14s} {r["one_step_mse"]:11.3e} {r["rollout_pos_err"]:11.4f} '
+              f'{r["final_pos_err"]:9.4f} {r["energy_mae"]:7.4f} {r["spearman"]:8.3f}'
+              + (f'  {r["gif"]}' if 'gif' in r else ''))
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    """Benchmark the GNS against the ground truth on one batch (see learned/bench.py)."""
+    from diffdesign_ros.learned.bench import main as bench_main  # noqa: PLC0415
+
+    argv = ['--json'] if args.json else []
+    if getattr(args, 'weights', None):
+        argv += ['--weights', args.weights]
+    return bench_main(argv)
+
+
+def add_parsers(sub) -> None:
+    """Add ``data``, ``train`` and ``eval`` (each with the target ``gns``) to ``sub``."""
+    p = sub.add_parser('data', help='generate training data (gns: ground-truth rollouts)')
+    p.add_argument('what', choices=['gns'])
+    p.add_argument('--out', default='out/gns_data', help='output folder (default out/gns_data)')
+    p.add_argument('--tasks', nargs='*', help='tasks (default: all)')
+    p.add_argument('--n-random', type=int, default=96, help='random training designs per task')
+    p.add_argument('--n-structured', type=int, default=24,
+                   help='structured training designs per task (flat, cups, ramps, shifts)')
+    p.add_argument('--n-heldout', type=int, default=64, help='held-out random designs per task')
+    p.add_argument('--seed', type=int, default=1234)
+    p.add_argument('--quiet', action='store_true')
+    p.set_defaults(func=cmd_data)
+
+    p = sub.add_parser('train', help='train a model (gns: the learned simulator)')
+    p.add_argument('what', choices=['gns'])
+    p.add_argument('--data-dir', default='out/gns_data')
+    p.add_argument('--run-dir', default='out/gns_train', help='checkpoint folder')
+    p.add_argument('--weights', help='output weights file (default: the shipped file)')
+    p.add_argument('--tasks', nargs='*', help='tasks (default: all)')
+    p.add_argument('--latent', type=int, default=32)
+    p.add_argument('--mp-steps', type=int, default=2)
+    p.add_argument('--radius', type=float, default=0.015, help='graph connectivity radius')
+    p.add_argument('--collider-radius', type=float, default=0.04,
+                   help='range of the wall and collider node features')
+    p.add_argument('--frame-stride', type=int, default=1, help='ground-truth frames a step')
+    p.add_argument('--history', type=int, default=3, help='past velocities in the features')
+    p.add_argument('--noise-std', type=float, default=3e-4)
+    p.add_argument('--steps', type=int, default=80000)
+    p.add_argument('--minutes', type=float, default=0.0, help='wall-time limit (0: none)')
+    p.add_argument('--batch', type=int, default=4)
+    p.add_argument('--lr', type=float, default=1e-3)
+    p.add_argument('--lr-final', type=float, default=1e-4)
+    p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--threads', type=int, default=1,
+                   help='torch threads (default 1: 2 threads ran 5x slower on a busy 2-core box)')
+    p.add_argument('--resume', action='store_true', help='continue from the checkpoint')
+    p.add_argument('--quiet', action='store_true')
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser('eval', help='evaluate a model (gns: on held-out designs)')
+    p.add_argument('what', choices=['gns'])
+    p.add_argument('--weights', help='weights file (default: the shipped file)')
+    p.add_argument('--data-dir', default='out/gns_data')
+    p.add_argument('--tasks', nargs='*', help='tasks (default: all)')
+    p.add_argument('--n', type=int, default=64, help='held-out designs per task')
+    p.add_argument('--gif-dir', help='write a ground truth | learned GIF per task here')
+    p.add_argument('--threads', type=int, default=2)
+    p.add_argument('--json', action='store_true')
+    p.set_defaults(func=cmd_eval)

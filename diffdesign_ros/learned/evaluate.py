@@ -1,0 +1,140 @@
+"""Evaluation of the learned simulator on held-out designs (``diffdesign eval gns``).
+
+Per task, on the held-out designs of ``{data_dir}/{task}_heldout.npz`` (uniform random designs
+never used in training):
+
+* ``one_step_mse``: mean squared position error of one learned step from ground-truth history
+  (every ``one_step_every``-th learned step of every held-out rollout);
+* ``rollout_pos_err``: mean particle position error ``|x_learned - x_true|`` over all learned
+  steps of the full rollout; ``final_pos_err``: the same at the last frame;
+* ``energy_mae``: mean absolute error of the energy; ``spearman``: rank correlation of learned
+  vs ground-truth energies over the held-out designs.
+
+Optionally writes a GIF per task: ground truth and learned rollout of one design side by side.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from diffdesign_ros.learned.dataset import load_split
+from diffdesign_ros.learned.simulator import LearnedSimulator, scene_geometry, walls
+from diffdesign_ros.physics.energy import energy as task_energy
+from diffdesign_ros.physics.tasks import Task
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman rank correlation of two 1D arrays (average ranks for ties)."""
+    def ranks(x):
+        x = np.asarray(x, np.float64)
+        order = np.argsort(x, kind='stable')
+        r = np.empty(len(x))
+        r[order] = np.arange(len(x))
+        for v in np.unique(x):  # average ranks of ties
+            tie = x == v
+            if tie.sum() > 1:
+                r[tie] = r[tie].mean()
+        return r
+    ra, rb = ranks(a), ranks(b)
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    den = np.sqrt((ra * ra).sum() * (rb * rb).sum())
+    return float((ra * rb).sum() / den) if den > 0 else float('nan')
+
+
+def one_step_mse(sim: LearnedSimulator, task: Task, designs: np.ndarray, frames: np.ndarray,
+                 every: int = 5, batch: int = 16) -> float:
+    """One-step position MSE from ground-truth history; ``frames`` ``[R, F + 1, N, 2]``."""
+    cfg, model = sim.config, sim.model
+    k, c = cfg.frame_stride, cfg.history
+    errs = []
+    with torch.no_grad():
+        for i in range(0, len(designs), batch):
+            d = torch.as_tensor(designs[i:i + batch], dtype=sim.dtype)
+            kin, kt, segs = scene_geometry(task, d, cfg.kinematic_spacing)
+            f = torch.as_tensor(frames[i:i + batch], dtype=sim.dtype)
+            for s in range(0, task.sim.frames // k, every):
+                t = s * k
+                idx = [max(t - k * j, 0) for j in range(c, -1, -1)]
+                hist = f[:, idx].permute(0, 2, 1, 3)
+                nv = torch.full((len(d),), min(s, c), dtype=torch.long)
+                out = model.step(hist, kin, kt, segs, walls(task), task.sim.tool_radius, nv)
+                errs.append(float(((out[:, :, -1] - f[:, t + k]) ** 2).mean()))
+    return float(np.mean(errs))
+
+
+def evaluate_task(sim: LearnedSimulator, data_dir: str | Path, task_name: str,
+                  n: int = 64, gif: str | Path | None = None, one_step_every: int = 5) -> dict:
+    """Figures of one task (see the module docstring); writes ``gif`` if given."""
+    data = load_split(data_dir, task_name, 'heldout')
+    task, k = data.task, sim.config.frame_stride
+    x, gt = data.designs[:n], data.frames[:n]
+    t0 = time.perf_counter()
+    roll = sim.rollout(task, x, return_frames=True)
+    wall = time.perf_counter() - t0
+    learned = np.swapaxes(roll.frames, 0, 1)  # [R, S + 1, N, 2]
+    true = gt[:, ::k]
+    err = np.linalg.norm(learned - true, axis=-1)  # [R, S + 1, N]
+    e_learned = task_energy(task, roll.final_positions)
+    e_true = data.energies[:n]
+    out = {'task': task_name, 'designs': len(x),
+           'one_step_mse': one_step_mse(sim, task, x, gt, every=one_step_every),
+           'rollout_pos_err': float(err.mean()), 'final_pos_err': float(err[:, -1].mean()),
+           'energy_mae': float(np.abs(e_learned - e_true).mean()),
+           'spearman': spearman(e_learned, e_true),
+           'energy_true_mean': float(e_true.mean()), 'energy_true_std': float(e_true.std()),
+           'rollout_seconds': round(wall, 2)}
+    if gif:
+        out['gif'] = str(save_comparison_gif(gif, task, true[0], learned[0], roll.segments[0],
+                                             roll.n_tool_segments, k))
+    return out
+
+
+def save_comparison_gif(path: str | Path, task: Task, true: np.ndarray, learned: np.ndarray,
+                        segments: np.ndarray, n_tool_segments: int, stride: int,
+                        fps: int = 12) -> Path:
+    """GIF of ground truth (left) and learned (right) rollouts, frames ``[S + 1, N, 2]`` each."""
+    import io  # noqa: PLC0415
+
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+    from PIL import Image  # noqa: PLC0415
+
+    from diffdesign_ros.physics.render import draw_state  # noqa: PLC0415
+
+    fig, axes = plt.subplots(1, 2, figsize=(7.2, 3.8), dpi=100)
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.02, top=0.9, wspace=0.04)
+    images = []
+    idx = list(range(0, len(true), 2)) + ([len(true) - 1] if (len(true) - 1) % 2 else [])
+    e_t = task_energy(task, true[-1:])[0]
+    e_l = task_energy(task, learned[-1:])[0]
+    for s in idx:
+        draw_state(axes[0], task, true[s], segments, n_tool_segments,
+                   f'ground truth  frame {s * stride}  E={e_t:.3f}')
+        draw_state(axes[1], task, learned[s], segments, n_tool_segments,
+                   f'learned GNS  frame {s * stride}  E={e_l:.3f}')
+        buf = io.BytesIO()
+        fig.savefig(buf, format='png')
+        buf.seek(0)
+        images.append(Image.open(buf).convert('P', palette=Image.ADAPTIVE, colors=64))
+    plt.close(fig)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps),
+                   loop=0)
+    return path
+
+
+def evaluate(weights: str | Path | None, data_dir: str | Path, tasks: tuple[str, ...],
+             n: int = 64, gif_dir: str | Path | None = None, threads: int = 2) -> dict:
+    """Evaluate every task; returns ``{'tasks': [per-task dicts], 'weights': ..., ...}``."""
+    torch.set_num_threads(max(1, threads))
+    sim = LearnedSimulator(weights)
+    rows = []
+    for name in tasks:
+        gif = Path(gif_dir) / f'gns_{name}.gif' if gif_dir else None
+        rows.append(evaluate_task(sim, data_dir, name, n=n, gif=gif))
+    return {'weights': str(sim.weights_path), 'config': sim.config.to_dict(),
+            'meta': sim.meta, 'tasks': rows}

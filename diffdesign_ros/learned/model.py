@@ -1,0 +1,260 @@
+"""Encode-process-decode graph network simulator (GNS, Sanchez-Gonzalez et al. 2020).
+
+One learned step advances the fluid by ``frame_stride`` ground-truth frames. Nodes are the
+fluid particles (updated) followed by kinematic particles sampled on the tool and obstacle
+segments (positions from the differentiable forward kinematics; they only send messages).
+
+* Node features: the last ``history`` velocities (displacements per learned step, normalised
+  by data statistics) with one flag each saying whether that velocity is real or padding before
+  the start (the fluid starts at rest in the air, which locally looks like fluid resting on a
+  tool), distances to the four walls (clipped at ``collider_radius``), the vector to the
+  closest collider point (tool or obstacle capsule axis, scaled by a smooth cutoff that vanishes
+  at ``collider_radius``) and a learned particle-type embedding (fluid, tool, obstacle).
+* Edge features: relative displacement ``(x_s - x_r) / R`` and distance ``|x_s - x_r| / R``.
+* Processor: ``mp_steps`` rounds of residual edge and node updates (MeshGraphNets style);
+  messages are summed at the receiver weighted by a smooth cutoff ``(1 - (d / R)^2)^2``, so the
+  learned dynamics are continuous when edges enter or leave the radius.
+* Decoder: fluid latent to normalised acceleration; semi-implicit Euler integration
+  ``v' = v + a``, ``x' = x + v'`` (in units of one learned step), then the same hard constraints
+  as the ground truth (no crossing of a collider segment within a step, capsule projection out
+  of colliders, wall clamp).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+import torch
+from torch import nn
+
+from diffdesign_ros.learned.graph import radius_graph
+
+FLUID, TOOL, OBSTACLE = 0, 1, 2
+N_TYPES = 3
+
+
+@dataclass(frozen=True)
+class GNSConfig:
+    """Architecture and time discretisation of the learned simulator."""
+
+    latent: int = 32  # latent size of every MLP
+    mp_steps: int = 2  # message-passing steps M
+    radius: float = 0.015  # connectivity radius R (unit-square domain)
+    collider_radius: float = 0.04  # walls and colliders are seen up to this distance
+    frame_stride: int = 1  # one learned step = frame_stride ground-truth frames
+    history: int = 3  # C: number of past velocities in the node features
+    type_embed: int = 8  # size of the particle-type embedding
+    kinematic_spacing: float = 0.01  # distance between kinematic particles on a segment
+    noise_std: float = 3e-4  # training noise on the last input position (GNS random walk)
+    layer_norm: bool = True  # LayerNorm after encoder and processor MLPs
+    project: bool = True  # hard constraints after each step (capsules, walls)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> GNSConfig:
+        """Build from a dict (e.g. a weights file); ValueError on unknown keys."""
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f'unknown GNS config keys: {sorted(unknown)}')
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        """Plain dict of the fields."""
+        return asdict(self)
+
+
+def mlp(n_in: int, hidden: int, n_out: int, layer_norm: bool) -> nn.Sequential:
+    """Two-layer MLP ``n_in -> hidden -> n_out`` with SiLU, optionally LayerNorm at the end."""
+    layers: list[nn.Module] = [nn.Linear(n_in, hidden), nn.SiLU(), nn.Linear(hidden, n_out)]
+    if layer_norm:
+        layers.append(nn.LayerNorm(n_out))
+    return nn.Sequential(*layers)
+
+
+def cutoff(dist_over_r: torch.Tensor) -> torch.Tensor:
+    """Smooth cutoff ``(1 - q^2)^2`` for ``q < 1``, else 0; C1 at ``q = 1``."""
+    q2 = (dist_over_r * dist_over_r).clamp(max=1.0)
+    return (1.0 - q2) ** 2
+
+
+def closest_points(x: torch.Tensor, segments: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Closest point of any segment to each point, and its distance.
+
+    Args:
+        x: points ``[B, N, 2]``.
+        segments: ``[B, K, 2, 2]`` (segment, end, xy), K >= 1.
+
+    Returns:
+        closest points ``[B, N, 2]`` and distances ``[B, N]``.
+
+    """
+    a = segments[:, None, :, 0]  # [B, 1, K, 2]
+    ab = segments[:, None, :, 1] - a
+    t = (((x[:, :, None] - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp(min=1e-12)).clamp(0, 1)
+    cp = a + t[..., None] * ab  # [B, N, K, 2]
+    d2 = ((x[:, :, None] - cp) ** 2).sum(-1)
+    k = d2.argmin(-1)  # [B, N]
+    idx = k[..., None, None].expand(-1, -1, 1, 2)
+    best = cp.gather(2, idx)[:, :, 0]
+    return best, torch.sqrt(((x - best) ** 2).sum(-1) + 1e-12)
+
+
+class GNS(nn.Module):
+    """The learned one-step model with its data normalisation statistics (buffers)."""
+
+    def __init__(self, cfg: GNSConfig) -> None:
+        """Create the networks of ``cfg``; statistics start at mean 0, std 1."""
+        super().__init__()
+        self.cfg = cfg
+        c, lat = cfg.history, cfg.latent
+        self.type_embedding = nn.Embedding(N_TYPES, cfg.type_embed)
+        n_node_in = 3 * c + 4 + 3 + cfg.type_embed
+        self.node_encoder = mlp(n_node_in, lat, lat, cfg.layer_norm)
+        self.edge_encoder = mlp(3, lat, lat, cfg.layer_norm)
+        # Edge update MLP([e, v_s, v_r]): its first layer is split so that the sender and
+        # receiver projections are computed per node, then gathered (fewer FLOPs per edge).
+        self.edge_e = nn.ModuleList(nn.Linear(lat, lat) for _ in range(cfg.mp_steps))
+        self.edge_s = nn.ModuleList(nn.Linear(lat, lat, bias=False) for _ in range(cfg.mp_steps))
+        self.edge_r = nn.ModuleList(nn.Linear(lat, lat, bias=False) for _ in range(cfg.mp_steps))
+        self.edge_out = nn.ModuleList(self._tail(lat) for _ in range(cfg.mp_steps))
+        self.node_mlp = nn.ModuleList(mlp(2 * lat, lat, lat, cfg.layer_norm)
+                                      for _ in range(cfg.mp_steps))
+        self.decoder = mlp(lat, lat, 2, False)
+        self.register_buffer('vel_mean', torch.zeros(2))
+        self.register_buffer('vel_std', torch.ones(2))
+        self.register_buffer('acc_mean', torch.zeros(2))
+        self.register_buffer('acc_std', torch.ones(2))
+
+    def _tail(self, lat: int) -> nn.Sequential:
+        layers: list[nn.Module] = [nn.SiLU(), nn.Linear(lat, lat)]
+        if self.cfg.layer_norm:
+            layers.append(nn.LayerNorm(lat))
+        return nn.Sequential(*layers)
+
+    # ------------------------------------------------------------------ features
+    def node_features(self, hist: torch.Tensor, kin: torch.Tensor, kin_type: torch.Tensor,
+                      segments: torch.Tensor, walls: tuple[float, float, float, float],
+                      n_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Node inputs ``[B, Nf + Nk, F_in]`` and all node positions ``[B, Nf + Nk, 2]``.
+
+        ``hist``: fluid positions ``[B, Nf, C + 1, 2]`` (oldest first); ``kin``: kinematic
+        positions ``[B, Nk, 2]`` with types ``kin_type`` ``[Nk]``; ``segments``: colliders
+        ``[B, K, 2, 2]``; ``walls``: ``(x_lo, x_hi, y_lo, y_hi)``; ``n_valid``: int ``[B]``,
+        how many of the C velocities are real (the rest is padding before the start).
+        """
+        cfg = self.cfg
+        r = cfg.collider_radius
+        b, nf = hist.shape[:2]
+        nk = kin.shape[1]
+        x = hist[:, :, -1]
+        vel = (hist[:, :, 1:] - hist[:, :, :-1] - self.vel_mean) / self.vel_std  # [B,Nf,C,2]
+        pos = torch.cat([x, kin], 1)
+        kin_vel = ((-self.vel_mean) / self.vel_std).expand(b, nk, cfg.history, 2)
+        vel = torch.cat([vel, kin_vel], 1).reshape(b, nf + nk, -1)
+        j = torch.arange(cfg.history, device=pos.device)
+        valid = (j[None] >= cfg.history - n_valid[:, None]).to(pos.dtype)  # [B, C]
+        valid = valid[:, None].expand(b, nf + nk, -1)
+        xlo, xhi, ylo, yhi = walls
+        wall = torch.stack([pos[..., 0] - xlo, xhi - pos[..., 0], pos[..., 1] - ylo,
+                            yhi - pos[..., 1]], -1).clamp(-r, r) / r
+        cp, d = closest_points(x, segments)
+        w = cutoff(d / r)
+        col = torch.cat([(cp - x) / r * w[..., None], w[..., None]], -1)  # [B, Nf, 3]
+        col = torch.cat([col, col.new_zeros(b, nk, 3)], 1)
+        types = torch.cat([kin_type.new_full((nf,), FLUID), kin_type])
+        emb = self.type_embedding(types).to(pos.dtype).expand(b, -1, -1)
+        return torch.cat([vel, valid, wall, col, emb], -1), pos
+
+    # ------------------------------------------------------------------ network
+    def forward(self, hist: torch.Tensor, kin: torch.Tensor, kin_type: torch.Tensor,
+                segments: torch.Tensor, walls: tuple[float, float, float, float],
+                n_valid: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalised accelerations of the fluid particles ``[B, Nf, 2]`` (see node_features).
+
+        ``n_valid`` defaults to all C velocities being real.
+        """
+        cfg = self.cfg
+        b, nf = hist.shape[:2]
+        if n_valid is None:
+            n_valid = torch.full((b,), cfg.history, dtype=torch.long, device=hist.device)
+        feats, pos = self.node_features(hist, kin, kin_type, segments, walls, n_valid)
+        n = pos.shape[1]
+        senders, receivers = radius_graph(pos.detach(), cfg.radius, n_receivers=nf)
+        flat = pos.reshape(-1, 2)
+        rel = (flat[senders] - flat[receivers]) / cfg.radius
+        dist = torch.sqrt((rel * rel).sum(-1, keepdim=True) + 1e-12)
+        weight = cutoff(dist)
+        e = self.edge_encoder(torch.cat([rel, dist], -1))
+        v = self.node_encoder(feats).reshape(b * n, -1)
+        fluid = (torch.arange(b * n, device=pos.device) % n) < nf
+        fluid_idx = fluid.nonzero(as_tuple=True)[0]
+        for m in range(cfg.mp_steps):
+            pre = self.edge_e[m](e) + self.edge_s[m](v)[senders] + self.edge_r[m](v)[receivers]
+            e = e + self.edge_out[m](pre)
+            agg = v.new_zeros(v.shape).index_add_(0, receivers, e * weight)
+            vf = v[fluid_idx]
+            vf = vf + self.node_mlp[m](torch.cat([vf, agg[fluid_idx]], -1))
+            v = v.index_copy(0, fluid_idx, vf)
+        out = self.decoder(v[fluid_idx])
+        return out.reshape(b, nf, 2)
+
+    # ------------------------------------------------------------------ integration
+    def step(self, hist: torch.Tensor, kin: torch.Tensor, kin_type: torch.Tensor,
+             segments: torch.Tensor, walls: tuple[float, float, float, float],
+             tool_radius: float, n_valid: torch.Tensor | None = None) -> torch.Tensor:
+        """Advance the fluid one learned step; returns the new history ``[B, Nf, C + 1, 2]``."""
+        acc = self(hist, kin, kin_type, segments, walls, n_valid) * self.acc_std + self.acc_mean
+        x = hist[:, :, -1]
+        x_new = x + (x - hist[:, :, -2]) + acc
+        if self.cfg.project:
+            x_new = project(x_new, segments, walls, tool_radius, x_old=x)
+        return torch.cat([hist[:, :, 1:], x_new[:, :, None]], 2)
+
+
+def stop_crossings(x_old: torch.Tensor, x: torch.Tensor, segments: torch.Tensor,
+                   radius: float) -> torch.Tensor:
+    """Stop moves ``x_old -> x`` (``[B, N, 2]``) that cross a collider segment ``[B, K, 2, 2]``.
+
+    A crossing move ends ``radius`` before its first crossing point (on the side it came from),
+    so a fast particle cannot tunnel through a thin tool within one learned step.
+    """
+    u = x - x_old  # [B, N, 2]
+    a = segments[:, None, :, 0]  # [B, 1, K, 2]
+    w = segments[:, None, :, 1] - a
+    q = a - x_old[:, :, None]  # [B, N, K, 2]
+    uu = u[:, :, None]
+
+    def cross(p, r):
+        return p[..., 0] * r[..., 1] - p[..., 1] * r[..., 0]
+
+    den = cross(uu, w)  # [B, N, K]
+    ok = den.abs() > 1e-12
+    den_safe = torch.where(ok, den, torch.ones_like(den))
+    s = cross(q, w) / den_safe  # position along the move
+    t = cross(q, uu) / den_safe  # position along the segment
+    hit = ok & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
+    if not bool(hit.any()):
+        return x
+    s_hit = torch.where(hit, s, torch.full_like(s, 2.0)).min(-1).values  # [B, N]
+    crossed = s_hit <= 1
+    length = torch.sqrt((u * u).sum(-1) + 1e-18)
+    s_stop = (s_hit - radius / length).clamp(min=0.0)
+    return torch.where(crossed[..., None], x_old + s_stop[..., None] * u, x)
+
+
+def project(x: torch.Tensor, segments: torch.Tensor, walls: tuple[float, float, float, float],
+            radius: float, x_old: torch.Tensor | None = None) -> torch.Tensor:
+    """Push points ``[B, N, 2]`` out of the collider capsules and clamp them to the walls.
+
+    The ground truth applies the same constraints to its particles (capsule projection to the
+    tool radius, wall clamp), so the learned model need not learn them exactly. With
+    ``x_old`` (positions before the step), moves through a segment are stopped first.
+    """
+    if x_old is not None:
+        x = stop_crossings(x_old, x, segments, radius)
+    cp, d = closest_points(x, segments)
+    inside = (d < radius)[..., None]
+    pushed = cp + (x - cp) / d[..., None] * radius
+    x = torch.where(inside, pushed, x)
+    xlo, xhi, ylo, yhi = walls
+    return torch.stack([x[..., 0].clamp(xlo, xhi), x[..., 1].clamp(ylo, yhi)], -1)

@@ -1,0 +1,214 @@
+"""Training of the GNS on ground-truth rollouts (``diffdesign train gns``), on the CPU.
+
+One model for all tasks: the physics (water, walls, capsule colliders) is the same in every
+task, only the tool geometry and the fluid boxes differ, so pooling the data of all tasks gives
+the model every kind of contact (cups, ramps, obstacles, sixteen small tools) at once.
+
+Each optimisation step draws one task (round robin), ``batch`` training rollouts of it and a
+time per rollout, builds the input history of ``history + 1`` positions ``frame_stride``
+frames apart, adds GNS random-walk noise to the fluid history and regresses the normalised
+acceleration that takes the noisy state to the true next state (Sanchez-Gonzalez et al. 2020,
+section "Training noise"). Checkpoints (model, optimiser, step) are written atomically every
+``checkpoint_every`` steps and at the end; ``resume`` continues from the checkpoint.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import torch
+
+from diffdesign_ros.learned.dataset import TaskData, load_split
+from diffdesign_ros.learned.model import GNS, GNSConfig
+from diffdesign_ros.learned.simulator import (
+    DEFAULT_WEIGHTS,
+    WEIGHTS_FORMAT,
+    WEIGHTS_VERSION,
+    save_weights,
+    scene_geometry,
+    walls,
+)
+from diffdesign_ros.physics.tasks import available_tasks
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of ``diffdesign train gns``."""
+
+    model: GNSConfig = field(default_factory=GNSConfig)
+    data_dir: str = 'out/gns_data'
+    run_dir: str = 'out/gns_train'  # checkpoint.pt lives here
+    weights: str = str(DEFAULT_WEIGHTS)  # final weights file
+    tasks: tuple[str, ...] = ()  # empty: every task with data
+    steps: int = 80000
+    minutes: float = 0.0  # stop (and checkpoint) after this wall time; 0: no limit
+    batch: int = 4  # rollouts (scenes) per step
+    early_fraction: float = 0.1  # share of samples from the first history + 1 learned steps
+    lr: float = 1e-3
+    lr_final: float = 1e-4  # exponential decay from lr to lr_final over ``steps``
+    seed: int = 0
+    checkpoint_every: int = 500
+    threads: int = 1
+    resume: bool = False
+
+
+@dataclass
+class _TaskTensors:
+    data: TaskData
+    frames: torch.Tensor  # [R, F + 1, N, 2]
+    kin: torch.Tensor  # [R, Nk, 2]
+    kin_type: torch.Tensor  # [Nk]
+    segments: torch.Tensor  # [R, K, 2, 2]
+
+
+def _prepare(cfg: TrainConfig) -> list[_TaskTensors]:
+    names = cfg.tasks or available_tasks()
+    out = []
+    for name in names:
+        d = load_split(cfg.data_dir, name, 'train')
+        with torch.no_grad():
+            x = torch.as_tensor(d.designs, dtype=torch.float32)
+            kin, kt, segs = scene_geometry(d.task, x, cfg.model.kinematic_spacing)
+        out.append(_TaskTensors(d, torch.from_numpy(d.frames), kin, kt, segs))
+    return out
+
+
+def statistics(tasks: list[_TaskTensors], cfg: GNSConfig) -> dict[str, torch.Tensor]:
+    """Velocity and acceleration mean/std per axis over the training data (GNS style).
+
+    The velocity variance includes the training noise, as in GNS.
+    """
+    k = cfg.frame_stride
+    vs, acc = [], []
+    for t in tasks:
+        f = t.frames
+        vs.append((f[:, k:] - f[:, :-k]).reshape(-1, 2))
+        acc.append((f[:, 2 * k:] - 2 * f[:, k:-k] + f[:, :-2 * k]).reshape(-1, 2))
+    v, a = torch.cat(vs).double(), torch.cat(acc).double()
+    vel_std = torch.sqrt(v.var(0) + cfg.noise_std ** 2)
+    return {'vel_mean': v.mean(0).float(), 'vel_std': vel_std.float(),
+            'acc_mean': a.mean(0).float(), 'acc_std': a.std(0).clamp(min=1e-8).float()}
+
+
+def sample_batch(t: _TaskTensors, cfg: GNSConfig, batch: int, gen: torch.Generator,
+                 noise: bool = True, early_fraction: float = 0.1) -> tuple[torch.Tensor, ...]:
+    """One training batch of a task: history, kinematics, segments, n_valid, target acc."""
+    k, c = cfg.frame_stride, cfg.history
+    n_roll, n_frames = t.frames.shape[:2]
+    r = torch.randint(n_roll, (batch,), generator=gen)
+    time_ = torch.randint(n_frames - k, (batch,), generator=gen)
+    # The first learned steps (from rest, padded history) are rare but decide the rollout:
+    # a fraction ``early_fraction`` of the samples is drawn from them.
+    early = torch.rand(batch, generator=gen) < early_fraction
+    time_ = torch.where(early, torch.randint(c + 1, (batch,), generator=gen) * k, time_)
+    time_ = torch.where(time_ < k * c, time_ - time_ % k, time_)  # early: on the rollout grid
+    n_valid = torch.clamp(time_ // k, max=c)
+    idx = (time_[:, None] - k * torch.arange(c, -1, -1)[None]).clamp(min=0)  # [B, C + 1]
+    hist = t.frames[r[:, None], idx].permute(0, 2, 1, 3)  # [B, N, C + 1, 2]
+    nxt = t.frames[r, time_ + k]  # [B, N, 2]
+    if noise and cfg.noise_std > 0:
+        step = torch.randn(hist[:, :, 1:].shape, generator=gen) * (cfg.noise_std / math.sqrt(c))
+        walk = torch.cat([torch.zeros_like(hist[:, :, :1]), torch.cumsum(step, 2)], 2)
+        hist = hist + walk
+        nxt = nxt + walk[:, :, -1]
+    acc = nxt - 2 * hist[:, :, -1] + hist[:, :, -2]
+    return hist, t.kin[r], t.segments[r], n_valid, acc
+
+
+def _lr(cfg: TrainConfig, step: int) -> float:
+    frac = min(step / max(cfg.steps, 1), 1.0)
+    return cfg.lr * (cfg.lr_final / cfg.lr) ** frac
+
+
+def _save_checkpoint(path: Path, model: GNS, opt, step: int, cfg: TrainConfig,
+                     elapsed: float) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix('.tmp')
+    torch.save({'format': WEIGHTS_FORMAT, 'version': WEIGHTS_VERSION,
+                'config': model.cfg.to_dict(), 'state_dict': model.state_dict(),
+                'optimizer': opt.state_dict(), 'step': step, 'elapsed_s': elapsed,
+                'train_config': {k: v for k, v in asdict(cfg).items() if k != 'model'}}, tmp)
+    os.replace(tmp, path)
+
+
+def train(cfg: TrainConfig, progress: bool = True) -> dict:
+    """Train (or resume) and write the weights file; returns a summary dict."""
+    from tqdm import tqdm  # noqa: PLC0415
+
+    torch.set_num_threads(max(1, cfg.threads))
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    tasks = _prepare(cfg)
+    ckpt_path = Path(cfg.run_dir) / 'checkpoint.pt'
+    model = GNS(cfg.model)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    start, elapsed0 = 0, 0.0
+    if cfg.resume and ckpt_path.is_file():
+        blob = torch.load(ckpt_path, map_location='cpu', weights_only=True)
+        if GNSConfig.from_dict(blob['config']) != cfg.model:
+            raise ValueError(f'{ckpt_path} was trained with another model config '
+                             f'{blob["config"]}; use the same --latent/--mp-steps/...')
+        model.load_state_dict(blob['state_dict'])
+        opt.load_state_dict(blob['optimizer'])
+        start, elapsed0 = int(blob['step']), float(blob.get('elapsed_s', 0.0))
+        gen.manual_seed(cfg.seed + start)
+        if progress:
+            print(f'resumed from {ckpt_path} at step {start}')
+    else:
+        for name, value in statistics(tasks, cfg.model).items():
+            getattr(model, name).copy_(value)
+    model.train()
+    t0 = time.perf_counter()
+    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc='train gns',
+               unit='step', disable=not progress, mininterval=2.0)
+    ema, step = None, start
+    for step in bar:
+        t = tasks[step % len(tasks)]
+        hist, kin, segs, n_valid, acc = sample_batch(t, cfg.model, cfg.batch, gen,
+                                                     early_fraction=cfg.early_fraction)
+        target = (acc - model.acc_mean) / model.acc_std
+        pred = model(hist, kin, t.kin_type, segs, walls(t.data.task), n_valid)
+        loss = ((pred - target) ** 2).mean()
+        for group in opt.param_groups:
+            group['lr'] = _lr(cfg, step)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        value = float(loss.detach())
+        ema = value if ema is None else 0.98 * ema + 0.02 * value
+        bar.set_postfix(loss=f'{ema:.4f}', lr=f'{_lr(cfg, step):.1e}', refresh=False)
+        done = step + 1
+        out_of_time = cfg.minutes > 0 and (time.perf_counter() - t0) / 60 >= cfg.minutes
+        if done % cfg.checkpoint_every == 0 or out_of_time:
+            _save_checkpoint(ckpt_path, model, opt, done, cfg, elapsed0 + time.perf_counter() - t0)
+        if out_of_time:
+            break
+    bar.close()
+    done = step + 1 if cfg.steps > start else start
+    elapsed = elapsed0 + time.perf_counter() - t0
+    _save_checkpoint(ckpt_path, model, opt, done, cfg, elapsed)
+    meta = {'steps': done, 'train_seconds': round(elapsed, 1), 'loss_ema': ema or float('nan'),
+            'tasks': ','.join(t.data.task.name for t in tasks),
+            'train_rollouts': int(sum(len(t.frames) for t in tasks)), 'batch': cfg.batch,
+            'lr': cfg.lr, 'lr_final': cfg.lr_final, 'seed': cfg.seed,
+            'target_steps': cfg.steps}
+    model.eval()
+    save_weights(cfg.weights, model, meta)
+    if progress:
+        print(f'step {done}/{cfg.steps}, loss(ema) {ema}, {elapsed / 60:.1f} min; '
+              f'wrote {cfg.weights}')
+    return meta
+
+
+def config_from_args(**kw) -> TrainConfig:
+    """Build a TrainConfig; model fields and training fields come from keyword arguments."""
+    model_keys = set(GNSConfig.__dataclass_fields__)
+    model = replace(GNSConfig(), **{k: v for k, v in kw.items() if k in model_keys})
+    rest = {k: v for k, v in kw.items() if k not in model_keys}
+    return replace(TrainConfig(), model=model, **rest)
+
+

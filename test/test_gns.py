@@ -1,0 +1,190 @@
+"""Learned GNS simulator: graph, invariances, kinematics, batching, gradients, weights files."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from diffdesign_ros.learned.graph import brute_force_graph, radius_graph
+from diffdesign_ros.learned.model import GNS, TOOL, GNSConfig
+from diffdesign_ros.learned.simulator import (
+    LearnedSimulator,
+    load_weights,
+    rollout_tensor,
+    save_weights,
+    scene_geometry,
+    walls,
+)
+from diffdesign_ros.physics.energy import energy
+from diffdesign_ros.physics.kinematics import tool_segments, tool_vertices
+from diffdesign_ros.physics.tasks import load_task
+
+TINY = GNSConfig(latent=8, mp_steps=2, radius=0.02, frame_stride=2, history=2, type_embed=4,
+                 kinematic_spacing=0.01)
+
+
+def tiny_model(dtype=torch.float64, cfg=TINY, seed=0) -> GNS:
+    torch.manual_seed(seed)
+    m = GNS(cfg)
+    # statistics of the order of the real data (displacements per learned step)
+    m.vel_std.fill_(0.01)
+    m.acc_std.fill_(0.002)
+    m.acc_mean.copy_(torch.tensor([0.0, -0.001]))
+    return m.to(dtype).eval()
+
+
+def edge_set(s, r):
+    return set(zip(s.tolist(), r.tolist(), strict=True))
+
+
+def test_radius_graph_matches_brute_force():
+    gen = torch.Generator().manual_seed(0)
+    pos = torch.rand(3, 200, 2, generator=gen) * 0.3 + 0.2
+    pos[1] += 5.0  # scenes far apart and overlapping ones must both stay separate
+    for nr in (200, 150):
+        s, r = radius_graph(pos, 0.03, n_receivers=nr)
+        sb, rb = brute_force_graph(pos, 0.03, n_receivers=nr)
+        assert edge_set(s, r) == edge_set(sb, rb)
+        assert len(s) > 0
+        assert (s // 200 == r // 200).all()  # no edge between scenes
+        assert ((r % 200) < nr).all()
+
+
+def test_translation_of_whole_scene_changes_nothing():
+    task = load_task('contain')
+    m = tiny_model()
+    d = torch.as_tensor(task.random_design(2, seed=1))
+    kin, kt, segs = scene_geometry(task, d, TINY.kinematic_spacing)
+    x0 = torch.as_tensor(task.initial_positions())
+    gen = torch.Generator().manual_seed(1)
+    hist = x0[None, :, None].repeat(2, 1, 3, 1) + 0.002 * torch.randn(
+        2, len(x0), 3, 2, generator=gen, dtype=torch.float64)
+    # bring the tool next to the fluid so that fluid-tool edges and collider features matter
+    shift_tool = torch.tensor([0.0, 0.14], dtype=torch.float64)
+    kin, segs = kin + shift_tool, segs + shift_tool
+    box = walls(task)
+    a = m(hist, kin, kt, segs, box)
+    off = torch.tensor([0.3137, -0.271], dtype=torch.float64)
+    box2 = (box[0] + 0.3137, box[1] + 0.3137, box[2] - 0.271, box[3] - 0.271)
+    b = m(hist + off, kin + off, kt, segs + off, box2)
+    assert torch.allclose(a, b, atol=1e-9)
+    # ... while moving the walls alone (what the model should see) changes the prediction
+    c = m(hist, kin, kt, segs, (box[0] + 0.2, box[1], box[2] + 0.45, box[3]))
+    assert not torch.allclose(a, c, atol=1e-6)
+
+
+@pytest.mark.parametrize('name', ['contain_shift', 'obstacle', 'multitool'])
+def test_kinematic_particles_follow_the_design_exactly(name):
+    task = load_task(name)
+    d = torch.as_tensor(task.random_design(3, seed=2), dtype=torch.float64)
+    kin, kt, segs = scene_geometry(task, d, 0.01)
+    tool = tool_segments(task, d)
+    n_tool = int((kt == TOOL).sum())
+    assert torch.equal(segs[:, :tool.shape[1]], tool)
+    # every tool particle lies on its segment, and the segment ends are particles
+    per = n_tool // tool.shape[1]
+    pts = kin[:, :n_tool].reshape(3, tool.shape[1], per, 2)
+    assert torch.allclose(pts[:, :, 0], tool[:, :, 0], atol=1e-12)
+    assert torch.allclose(pts[:, :, -1], tool[:, :, 1], atol=1e-12)
+    ab = tool[:, :, None, 1] - tool[:, :, None, 0]
+    ap = pts - tool[:, :, None, 0]
+    cross = ab[..., 0] * ap[..., 1] - ab[..., 1] * ap[..., 0]
+    assert cross.abs().max() < 1e-12
+    if task.tool.kind == 'chain':
+        v = tool_vertices(task, d)[:, 0]
+        assert torch.allclose(pts[:, :, 0], v[:, :-1], atol=1e-12)
+    # obstacle particles do not move with the design
+    if n_tool < kin.shape[1]:
+        assert torch.equal(kin[0, n_tool:], kin[2, n_tool:])
+
+
+def test_batch_equals_loop():
+    task = load_task('contain_shift')
+    m = tiny_model(torch.float32)
+    d = torch.as_tensor(task.random_design(4, seed=3), dtype=torch.float32)
+    with torch.no_grad():
+        batch, _ = rollout_tensor(m, task, d, n_steps=6)
+        loop = torch.cat([rollout_tensor(m, task, d[i:i + 1], n_steps=6)[0] for i in range(4)])
+    assert torch.allclose(batch, loop, atol=1e-6)
+
+
+def _contact_design(task):
+    d = np.zeros(task.design_dim)
+    d[0] = np.pi / 4  # a straight tool at 45 degrees runs under the fluid's corner
+    return d
+
+
+def test_gradients_finite_and_match_finite_differences():
+    task = load_task('contain')
+    m = tiny_model(torch.float64)
+    base = torch.as_tensor(_contact_design(task))[None]
+
+    def e_of(x):
+        final, _ = rollout_tensor(m, task, x, n_steps=3)
+        return energy(task, final)
+
+    x = base.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(e_of(x).sum(), x)
+    assert torch.isfinite(g).all()
+    assert g.abs().sum() > 0
+    eps = 1e-6
+    with torch.no_grad():
+        for j in (0, 3):
+            dx = torch.zeros_like(base)
+            dx[0, j] = eps
+            fd = (e_of(base + dx) - e_of(base - dx)) / (2 * eps)
+            assert abs(float(fd[0]) - float(g[0, j])) <= 1e-4 * abs(float(fd[0])) + 1e-9
+    # with gradient checkpointing the gradient is the same
+    x2 = base.clone().requires_grad_(True)
+    final, _ = rollout_tensor(m, task, x2, n_steps=3, checkpoint=True)
+    (g2,) = torch.autograd.grad(energy(task, final).sum(), x2)
+    assert torch.allclose(g, g2, atol=1e-12)
+
+
+def test_learned_simulator_api(tmp_path):
+    path = save_weights(tmp_path / 'w.pt', tiny_model(torch.float32,
+                                                      cfg=replace(TINY, frame_stride=50)))
+    sim = LearnedSimulator(path)
+    assert sim.name == 'learned'
+    task = load_task('ramp')
+    d = task.random_design(3, seed=4)
+    roll = sim.rollout(task, d, return_frames=True)
+    assert roll.final_positions.shape == (3, len(task.initial_positions()), 2)
+    assert roll.frames.shape[:2] == (task.sim.frames // 50 + 1, 3)
+    e = sim.energy(task, d)
+    e2, g = sim.energy_and_grad(task, d)
+    assert e.shape == (3,) and g.shape == (3, task.design_dim)
+    assert np.allclose(e, e2, atol=1e-6)
+    assert np.isfinite(g).all()
+    with pytest.raises(ValueError, match='outside its bounds'):
+        sim.energy(task, task.upper[None] + 1.0)
+
+
+def test_bad_weights_files_give_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match='not found'):
+        LearnedSimulator(tmp_path / 'missing.pt')
+    junk = tmp_path / 'junk.pt'
+    junk.write_bytes(b'this is not a torch file')
+    with pytest.raises(ValueError, match='not a readable GNS weights file'):
+        load_weights(junk)
+    other = tmp_path / 'other.pt'
+    torch.save({'hello': torch.zeros(2)}, other)
+    with pytest.raises(ValueError, match='format tag'):
+        load_weights(other)
+    good = save_weights(tmp_path / 'good.pt', tiny_model(torch.float32))
+    blob = torch.load(good, weights_only=True)
+    blob['config']['latent'] = 12  # tensors no longer fit the config
+    torch.save(blob, tmp_path / 'mismatch.pt')
+    with pytest.raises(ValueError, match='does not match'):
+        load_weights(tmp_path / 'mismatch.pt')
+    blob = torch.load(good, weights_only=True)
+    blob['state_dict']['decoder.0.weight'][0, 0] = float('nan')
+    torch.save(blob, tmp_path / 'nan.pt')
+    with pytest.raises(ValueError, match='NaN'):
+        load_weights(tmp_path / 'nan.pt')
+    blob = torch.load(good, weights_only=True)
+    blob['version'] = 99
+    torch.save(blob, tmp_path / 'v99.pt')
+    with pytest.raises(ValueError, match='version'):
+        load_weights(tmp_path / 'v99.pt')

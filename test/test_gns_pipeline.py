@@ -1,0 +1,67 @@
+"""GNS commands end to end on a tiny data set: data -> train (+ resume) -> eval -> weights."""
+
+import json
+
+import numpy as np
+import pytest
+
+from diffdesign_ros.cli import main
+from diffdesign_ros.learned.dataset import DatasetConfig, generate, load_split
+from diffdesign_ros.learned.simulator import DEFAULT_WEIGHTS, LearnedSimulator
+
+
+@pytest.fixture(scope='module')
+def data_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp('gns_data')
+    generate(DatasetConfig(out_dir=str(out), tasks=('contain',), n_random_train=1,
+                           n_structured=2, n_heldout=2, batch=4), progress=False)
+    return out
+
+
+def test_data_files_are_compact_and_split(data_dir):
+    train = load_split(data_dir, 'contain', 'train')
+    held = load_split(data_dir, 'contain', 'heldout')
+    assert train.frames.shape == (3, 151, 256, 2)
+    assert held.frames.shape[0] == 2
+    assert set(train.kinds) >= {'flat', 'random'}
+    # held-out designs never appear in the training split
+    assert not any(np.allclose(h, t) for h in held.designs for t in train.designs)
+    with np.load(data_dir / 'contain_train.npz') as z:
+        assert z['frames'].dtype == np.uint16
+    with pytest.raises(ValueError, match='diffdesign data gns'):
+        load_split(data_dir, 'ramp', 'train')
+
+
+def test_train_resume_eval(data_dir, tmp_path, capsys):
+    weights = tmp_path / 'w.pt'
+    common = ['train', 'gns', '--data-dir', str(data_dir), '--run-dir', str(tmp_path / 'run'),
+              '--weights', str(weights), '--tasks', 'contain', '--latent', '8',
+              '--mp-steps', '1', '--history', '2', '--frame-stride', '30', '--batch', '2',
+              '--threads', '1', '--quiet']
+    assert main(common + ['--steps', '4']) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])['steps'] == 4
+    assert main(common + ['--steps', '7', '--resume']) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])['steps'] == 7
+    assert weights.stat().st_size < 1_000_000
+    assert main(['eval', 'gns', '--weights', str(weights), '--data-dir', str(data_dir),
+                 '--tasks', 'contain', '--n', '2', '--gif-dir', str(tmp_path), '--json',
+                 '--threads', '1']) == 0
+    res = json.loads(capsys.readouterr().out)
+    row = res['tasks'][0]
+    for key in ('one_step_mse', 'rollout_pos_err', 'final_pos_err', 'energy_mae', 'spearman'):
+        assert key in row
+    assert np.isfinite(row['rollout_pos_err'])
+    assert (tmp_path / 'gns_contain.gif').stat().st_size > 0
+
+
+def test_eval_reports_missing_weights(data_dir, tmp_path, capsys):
+    assert main(['eval', 'gns', '--weights', str(tmp_path / 'nope.pt'),
+                 '--data-dir', str(data_dir), '--tasks', 'contain']) == 2
+    assert 'not found' in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason='no shipped weights yet')
+def test_shipped_weights_load_and_are_small():
+    sim = LearnedSimulator()
+    assert DEFAULT_WEIGHTS.stat().st_size <= 10 * 2**20
+    assert sim.meta.get('steps', 0) > 0
