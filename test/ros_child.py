@@ -163,6 +163,7 @@ def mode_simulate(payload: dict) -> dict:
     time.sleep(1.0)
     req = Simulate.Request(return_frames=True)
     req.task.name = payload['task']
+    req.task.backend = payload.get('backend', '')
     req.designs.batch_size, req.designs.dim = payload['batch_size'], payload['dim']
     req.designs.data = [float(x) for x in payload['data']]
     future = client.call_async(req)

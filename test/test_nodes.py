@@ -222,6 +222,31 @@ def test_simulator_publishes_states_for_rviz(graph):
     np.testing.assert_array_equal(pts[:, 0, 3], [0.0, 1.0])
 
 
+def test_learned_backend_simulates_and_adam_gets_gradients_over_dds(graph):
+    """The simulator node's `learned` backend, and Adam's dE/dx through evaluator over DDS."""
+    from diffdesign_ros.learned import LearnedSimulator
+    from diffdesign_ros.physics.tasks import load_task
+
+    task = load_task('contain')
+    x = task.random_design(1, seed=4)
+    out = run_child('simulate', {'task': 'contain', 'backend': 'learned', 'batch_size': 1,
+                                 'dim': task.design_dim, 'data': x.reshape(-1).tolist()},
+                    graph.env)
+    assert out['error_code'] == 0, out['error_msg']
+    np.testing.assert_allclose(out['energies'], LearnedSimulator().energy(task, x), atol=1e-6)
+
+    goals = [{'method': 'adam', 'budget': 4, 'seed': 1,
+              'options_json': '{"batch": 2, "lr": 0.05}'}]  # backend: learned by default
+    res = run_child('goals', {'goals': goals}, graph.env)['results'][0]
+    assert res['error_code'] == R_NONE, res
+    assert res['calls_used'] == res['gradient_calls'] == 4 and res['iterations'] == 2
+    log = read_run(res['bag_path'])
+    assert log.backend == 'learned' and log.method == 'adam'
+    assert [it.gradient_calls for it in log.iterations] == [2, 2]
+    # the second batch is the first after one projected Adam step: it moved
+    assert not np.array_equal(log.iterations[0].designs, log.iterations[1].designs)
+
+
 def test_sigkill_of_design_server_leaves_every_completed_iteration(install_prefix, tmp_path):
     g = Graph(tmp_path, run_domain(1), evaluator=['-p', 'mode:=in_process'])
     g.graph.start()
