@@ -97,12 +97,13 @@ def save_comparison_gif(path: str | Path, task: Task, true: np.ndarray, learned:
                         segments: np.ndarray, n_tool_segments: int, stride: int,
                         fps: int = 12) -> Path:
     """GIF of ground truth (left) and learned (right) rollouts, frames ``[S + 1, N, 2]`` each."""
-    import io  # noqa: PLC0415
-
     import matplotlib.pyplot as plt  # noqa: PLC0415
-    from PIL import Image  # noqa: PLC0415
 
-    from diffdesign_ros.physics.render import draw_state  # noqa: PLC0415
+    from diffdesign_ros.physics.render import (  # noqa: PLC0415
+        draw_state,
+        figure_frame,
+        write_gif,
+    )
 
     fig, axes = plt.subplots(1, 2, figsize=(7.2, 3.8), dpi=100)
     fig.subplots_adjust(left=0.01, right=0.99, bottom=0.02, top=0.9, wspace=0.04)
@@ -115,16 +116,9 @@ def save_comparison_gif(path: str | Path, task: Task, true: np.ndarray, learned:
                    f'ground truth  frame {s * stride}  E={e_t:.3f}')
         draw_state(axes[1], task, learned[s], segments, n_tool_segments,
                    f'learned GNS  frame {s * stride}  E={e_l:.3f}')
-        buf = io.BytesIO()
-        fig.savefig(buf, format='png')
-        buf.seek(0)
-        images.append(Image.open(buf).convert('P', palette=Image.ADAPTIVE, colors=64))
+        images.append(figure_frame(fig))
     plt.close(fig)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps),
-                   loop=0)
-    return path
+    return write_gif(path, images, fps)
 
 
 def evaluate(weights: str | Path | None, data_dir: str | Path, tasks: tuple[str, ...],

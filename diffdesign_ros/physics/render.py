@@ -73,6 +73,23 @@ def save_png(path: str | Path, task: Task, positions: np.ndarray, segments: np.n
     return path
 
 
+def figure_frame(fig) -> Image.Image:
+    """Rasterise a matplotlib figure to a 64-colour palette image (one GIF frame)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format='png')
+    buf.seek(0)
+    return Image.open(buf).convert('P', palette=Image.ADAPTIVE, colors=64)
+
+
+def write_gif(path: str | Path, images: list[Image.Image], fps: int) -> Path:
+    """Write ``images`` as an endlessly looping GIF at ``fps``; return the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps),
+                   loop=0, optimize=False)
+    return path
+
+
 def save_gif(path: str | Path, task: Task, frames: np.ndarray, segments: np.ndarray,
              n_tool_segments: int, *, stride: int = 2, fps: int = 25, title: str = '') -> Path:
     """Render frames ``[F, N, 2]`` of one rollout to an animated GIF and return its path."""
@@ -88,13 +105,6 @@ def save_gif(path: str | Path, task: Task, frames: np.ndarray, segments: np.ndar
     for f in idx:
         label = f'{title}  frame {f}/{len(frames) - 1}'.strip()
         draw_state(ax, task, frames[f], segments, n_tool_segments, label)
-        buf = io.BytesIO()
-        fig.savefig(buf, format='png')
-        buf.seek(0)
-        images.append(Image.open(buf).convert('P', palette=Image.ADAPTIVE, colors=64))
+        images.append(figure_frame(fig))
     plt.close(fig)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps),
-                   loop=0, optimize=False)
-    return path
+    return write_gif(path, images, fps)
