@@ -22,11 +22,15 @@ _TYPECODES = {np.dtype(np.float64): 'd', np.dtype(np.float32): 'f',
               np.dtype(np.uint32): 'I', np.dtype(np.int32): 'i', np.dtype(np.uint8): 'B'}
 
 
+def as_array(values: np.ndarray, typecode: str) -> array.array:
+    """Convert a numpy array to a flat ``array.array`` (fast for rclpy sequence fields)."""
+    return array.array(typecode, np.ascontiguousarray(values, dtype=typecode).tobytes())
+
+
 def _ros_value(current, value):
     if isinstance(value, np.ndarray):
         if isinstance(current, array.array):
-            return array.array(current.typecode,
-                               np.ascontiguousarray(value, dtype=current.typecode).tobytes())
+            return as_array(value, current.typecode)
         return value.tolist()
     if isinstance(value, np.generic):
         return value.item()

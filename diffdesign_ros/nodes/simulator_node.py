@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from diffdesign_ros.nodes.common import declare, designs_array, run_node, task_goal
+from diffdesign_ros.nodes.common import as_array, declare, designs_array, run_node, task_goal
 
 
 def _error(resp, code: int, message: str):
@@ -107,12 +107,12 @@ def build_node():
             b, n = roll.final_positions.shape[:2]
             resp.error_code = e.NONE
             resp.n_particles = n
-            resp.final_positions = viz.as_array(roll.final_positions, 'f')
-            resp.energies = viz.as_array(np.asarray(energies, np.float64), 'd')
+            resp.final_positions = as_array(roll.final_positions, 'f')
+            resp.energies = as_array(np.asarray(energies, np.float64), 'd')
             if req.return_frames:
                 frames = np.ascontiguousarray(np.swapaxes(roll.frames, 0, 1))  # [B, T, N, 2]
                 resp.n_frames = frames.shape[1]
-                resp.frames = viz.as_array(frames, 'f')
+                resp.frames = as_array(frames, 'f')
             self.get_logger().info(f'simulated {b} design(s) of {task.name} on {name} in '
                                    f'{time.perf_counter() - start:.2f} s')
             if self.publish:

@@ -2,14 +2,7 @@
 
 from __future__ import annotations
 
-import array
-
 import numpy as np
-
-
-def as_array(values: np.ndarray, typecode: str) -> array.array:
-    """Convert a numpy array to a flat ``array.array`` (fast for rclpy sequence fields)."""
-    return array.array(typecode, np.ascontiguousarray(values, dtype=typecode).tobytes())
 
 
 def point_cloud(positions: np.ndarray, frame_id: str, stamp, spacing: float):

@@ -263,18 +263,12 @@ class MPMSolver:
         g = sim.n_grid
         self.grid_v = wp.zeros((batch, g, g), dtype=wp.vec2, device=DEVICE)
         self.grid_m = wp.zeros((batch, g, g), dtype=float, device=DEVICE)
-        self.lo = 2.0 * sim.dx
-        self.hi = 1.0 - 2.0 * sim.dx
-        self.vmax = 0.5 * sim.tool_radius / sim.dt
+        self.lo, self.hi = sim.particle_bounds
+        self.vmax = sim.max_particle_speed
 
     def init_state(self, positions: np.ndarray) -> MPMState:
         """State at rest at ``positions`` (``[N, 2]`` shared or ``[B, N, 2]``)."""
-        pos = np.broadcast_to(np.asarray(positions, np.float32),
-                              (self.batch, self.n_particles, 2)).copy()
-        if not np.isfinite(pos).all():
-            raise ValueError('initial positions contain NaN or inf')
-        if (pos < self.lo).any() or (pos > self.hi).any():
-            raise ValueError(f'initial positions must lie in [{self.lo}, {self.hi}]^2')
+        pos = self.sim.initial_state_positions(positions, self.batch, self.n_particles)
         shape = (self.batch, self.n_particles)
         zero_c = np.zeros((*shape, 2, 2), np.float32)
         return MPMState(

@@ -138,9 +138,8 @@ class NumpyMPMSolver:
         self.radius = f32(sim.tool_radius)
         self.friction = f32(sim.tool_friction)
         self.band = f32(sim.tool_radius + sim.dx)
-        self.lo = f32(2.0 * sim.dx)
-        self.hi = f32(1.0 - 2.0 * sim.dx)
-        self.vmax = f32(0.5 * sim.tool_radius / sim.dt)
+        self.lo, self.hi = (f32(b) for b in sim.particle_bounds)
+        self.vmax = f32(sim.max_particle_speed)
         # Flat node index of every particle's stencil node (i, j) relative to its base node.
         self._stencil = (np.arange(3)[:, None] * g + np.arange(3)[None, :]).astype(np.int64)
         self._scene_base = np.repeat(np.arange(batch, dtype=np.int64) * g * g, n_particles)
@@ -149,11 +148,7 @@ class NumpyMPMSolver:
     def init_state(self, positions: np.ndarray) -> NumpyMPMState:
         """State at rest at ``positions`` (``[N, 2]`` shared or ``[B, N, 2]``)."""
         shape = (self.batch, self.n_particles)
-        pos = np.broadcast_to(np.asarray(positions, f32), (*shape, 2)).copy()
-        if not np.isfinite(pos).all():
-            raise ValueError('initial positions contain NaN or inf')
-        if (pos < self.lo).any() or (pos > self.hi).any():
-            raise ValueError(f'initial positions must lie in [{self.lo}, {self.hi}]^2')
+        pos = self.sim.initial_state_positions(positions, *shape)
         return NumpyMPMState(x=pos, v=np.zeros((*shape, 2), f32),
                              C=np.zeros((*shape, 2, 2), f32), J=np.ones(shape, f32))
 

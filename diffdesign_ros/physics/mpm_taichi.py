@@ -223,6 +223,15 @@ def _kernels() -> dict:
         """Euclidean length of the 2-vector ``u``."""
         return ti.sqrt(u[0] * u[0] + u[1] * u[1])
 
+    @ti.func
+    def wall_clamp(x, v, lo, hi):
+        """Clamp packet coordinates ``x`` to [lo, hi], dropping velocity ``v`` pointing out."""
+        below = x < lo
+        xc = ti.select(below, lo, x)
+        vc = ti.select(below, ti.max(v, 0.0), v)
+        above = xc > hi
+        return ti.select(above, hi, xc), ti.select(above, ti.min(vc, 0.0), vc)
+
     @ti.kernel
     def node_field(seg_a: arr_v, seg_b: arr_v, n_seg: ti.i32, n_scenes: ti.i32, n_grid: ti.i32,
                    dx: ti.f32, mask_r: ti.f32, n_words: ti.i32, node_d: arr_f, node_n: arr_v,
@@ -508,18 +517,8 @@ def _kernels() -> dict:
                         xn1 = pd[X1, pi]
                     nv0 = pd[V0, pi]
                     nv1 = pd[V1, pi]
-                    below = xn0 < lo
-                    xn0 = ti.select(below, lo, xn0)
-                    nv0 = ti.select(below, ti.max(nv0, 0.0), nv0)
-                    above = xn0 > hi
-                    xn0 = ti.select(above, hi, xn0)
-                    nv0 = ti.select(above, ti.min(nv0, 0.0), nv0)
-                    below = xn1 < lo
-                    xn1 = ti.select(below, lo, xn1)
-                    nv1 = ti.select(below, ti.max(nv1, 0.0), nv1)
-                    above = xn1 > hi
-                    xn1 = ti.select(above, hi, xn1)
-                    nv1 = ti.select(above, ti.min(nv1, 0.0), nv1)
+                    xn0, nv0 = wall_clamp(xn0, nv0, lo, hi)
+                    xn1, nv1 = wall_clamp(xn1, nv1, lo, hi)
                     pd[X0, pi] = xn0
                     pd[X1, pi] = xn1
                     pd[V0, pi] = nv0
@@ -685,9 +684,8 @@ class TaichiMPMSolver:
         self.box = _ndarray(np.tile(np.array([g, -1], np.int32), batch), 'i')
         self.n_cw = (g + 63) // 64
         self.occ = _ndarray(np.zeros(batch * g * self.n_cw, np.uint64), 'u')
-        self.lo = 2.0 * sim.dx
-        self.hi = 1.0 - 2.0 * sim.dx
-        self.vmax = 0.5 * sim.tool_radius / sim.dt
+        self.lo, self.hi = sim.particle_bounds
+        self.vmax = sim.max_particle_speed
         self._pow2 = g & (g - 1) == 0  # then r * dx == r / n_grid exactly
 
     def grid_mass(self) -> np.ndarray:
@@ -702,12 +700,7 @@ class TaichiMPMSolver:
 
     def init_state(self, positions: np.ndarray) -> TaichiMPMState:
         """State at rest at ``positions`` (``[N, 2]`` shared or ``[B, N, 2]``)."""
-        pos = np.broadcast_to(np.asarray(positions, np.float32),
-                              (self.batch, self.n_particles, 2)).copy()
-        if not np.isfinite(pos).all():
-            raise ValueError('initial positions contain NaN or inf')
-        if (pos < self.lo).any() or (pos > self.hi).any():
-            raise ValueError(f'initial positions must lie in [{self.lo}, {self.hi}]^2')
+        pos = self.sim.initial_state_positions(positions, self.batch, self.n_particles)
         shape = (self.batch, self.n_particles)
         return TaichiMPMState(
             data=_packed_state(pos, np.zeros((*shape, 2)), np.zeros((*shape, 2, 2)),

@@ -64,6 +64,31 @@ class SimConfig:
         """Grid spacing (domain size 1)."""
         return 1.0 / self.n_grid
 
+    @property
+    def particle_bounds(self) -> tuple[float, float]:
+        """Range ``(lo, hi)`` particles are kept in per axis: 2 cells off each wall."""
+        return 2.0 * self.dx, 1.0 - 2.0 * self.dx
+
+    @property
+    def max_particle_speed(self) -> float:
+        """Speed cap: half a capsule radius per substep, so no substep crosses a segment."""
+        return 0.5 * self.tool_radius / self.dt
+
+    def initial_state_positions(self, positions, batch: int, n_particles: int) -> np.ndarray:
+        """Broadcast initial positions (``[N, 2]`` or ``[B, N, 2]``) to float32 ``[B, N, 2]``.
+
+        Raises ValueError for NaN/inf or positions outside :attr:`particle_bounds` (all MPM
+        engines start from this check).
+        """
+        pos = np.broadcast_to(np.asarray(positions, np.float32),
+                              (batch, n_particles, 2)).copy()
+        if not np.isfinite(pos).all():
+            raise ValueError('initial positions contain NaN or inf')
+        lo, hi = self.particle_bounds
+        if (pos < lo).any() or (pos > hi).any():
+            raise ValueError(f'initial positions must lie in [{lo}, {hi}]^2')
+        return pos
+
     def validate(self) -> None:
         """Raise ValueError if a setting is out of its meaningful range."""
         positive_int = ('frames', 'substeps_per_frame', 'n_grid', 'particles_per_box_side',
