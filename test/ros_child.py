@@ -171,7 +171,8 @@ def mode_simulate(payload: dict) -> dict:
     resp = future.result()
     wait_for(lambda: clouds and markers, 30, 'published states')
     time.sleep(1.0)
-    cloud = clouds[-1]
+    # the final frame has the latest stamp (callbacks of 4 threads may append out of order)
+    cloud = max(clouds, key=lambda c: (c.header.stamp.sec, c.header.stamp.nanosec))
     spin.close()
     return {'error_code': resp.error_code, 'error_msg': resp.error_msg,
             'n_particles': resp.n_particles, 'n_frames': resp.n_frames,

@@ -3,9 +3,9 @@
 Service ``simulate`` (diffdesign_msgs/srv/Simulate): task + designs -> final positions,
 optionally every frame, and energies. After each request it publishes the rollout on
 ``~/particles`` (sensor_msgs/PointCloud2, fields x y z and ``design``, every
-``publish_stride``-th frame, design ``d`` shifted by ``d x design_spacing`` in x so a batch
-lies side by side) and tools, obstacles and goal region on ``~/markers``
-(visualization_msgs/MarkerArray), in frame ``frame_id``.
+``publish_stride``-th frame, stamped request time + the frame's simulated time, design ``d``
+shifted by ``d x design_spacing`` in x so a batch lies side by side) and tools, obstacles
+and goal region on ``~/markers`` (visualization_msgs/MarkerArray), in frame ``frame_id``.
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ def build_node():
             self.frame_id = declare(self, 'frame_id', 'world', 'frame of published states')
             if self.default_backend not in BACKENDS:
                 raise ValueError(f'default_backend must be one of {BACKENDS}')
-            self.particles = self.create_publisher(PointCloud2, '~/particles', 2)
+            self.particles = self.create_publisher(PointCloud2, '~/particles', 32)
             self.markers = self.create_publisher(MarkerArray, '~/markers', 2)
             # One rollout at a time: the MPM engines keep one set of device buffers.
             self.create_service(Simulate, 'simulate', self.on_simulate,
@@ -120,11 +120,16 @@ def build_node():
             return resp
 
         def publish_rollout(self, task, roll) -> None:
-            stamp = self.get_clock().now().to_msg()
+            """Markers, then clouds stamped request time + the frame's simulated time."""
+            from rclpy.duration import Duration  # noqa: PLC0415
+
+            now = self.get_clock().now()
             self.markers.publish(viz.markers(task, roll.segments, roll.n_tool_segments,
-                                             self.frame_id, stamp, self.spacing))
+                                             self.frame_id, now.to_msg(), self.spacing))
             frames = roll.frames if roll.frames is not None else roll.final_positions[None]
+            frame_s = task.sim.frames * task.sim.frame_dt / max(1, len(frames) - 1)
             for k in [*range(0, len(frames) - 1, self.stride), len(frames) - 1]:
+                stamp = (now + Duration(nanoseconds=int(k * frame_s * 1e9))).to_msg()
                 self.particles.publish(viz.point_cloud(frames[k], self.frame_id, stamp,
                                                        self.spacing))
 
