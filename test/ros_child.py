@@ -169,8 +169,12 @@ def mode_simulate(payload: dict) -> dict:
     future = client.call_async(req)
     wait_for(future.done, 300, 'simulate response')
     resp = future.result()
-    wait_for(lambda: clouds and markers, 30, 'published states')
-    time.sleep(1.0)
+    # every published frame (every stride-th and the last) must arrive before the final one is
+    # picked: the response can overtake the clouds, which travel on their own DDS writer
+    stride = int(payload.get('publish_stride', 10))
+    expected = len(range(0, resp.n_frames - 1, stride)) + 1
+    wait_for(lambda: markers and len(clouds) >= expected, 60,
+             f'{expected} published states')
     # the final frame has the latest stamp (callbacks of 4 threads may append out of order)
     cloud = max(clouds, key=lambda c: (c.header.stamp.sec, c.header.stamp.nanosec))
     spin.close()
