@@ -40,18 +40,52 @@ def test_train_resume_eval(data_dir, tmp_path, capsys):
               '--threads', '1', '--quiet']
     assert main(common + ['--steps', '4']) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])['steps'] == 4
-    assert main(common + ['--steps', '7', '--resume']) == 0
-    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])['steps'] == 7
+    assert main(common + ['--steps', '7', '--resume', '--pushforward', '0.5']) == 0
+    meta = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert meta['steps'] == 7 and meta['pushforward'] == 0.5
     assert weights.stat().st_size < 1_000_000
     assert main(['eval', 'gns', '--weights', str(weights), '--data-dir', str(data_dir),
                  '--tasks', 'contain', '--n', '2', '--gif-dir', str(tmp_path), '--json',
                  '--threads', '1']) == 0
     res = json.loads(capsys.readouterr().out)
     row = res['tasks'][0]
-    for key in ('one_step_mse', 'rollout_pos_err', 'final_pos_err', 'energy_mae', 'spearman'):
+    for key in ('one_step_mse', 'rollout_pos_err', 'final_pos_err', 'energy_mae', 'spearman',
+                'final_chamfer', 'gt_floor_final_pos_err', 'gt_floor_spearman'):
         assert key in row
     assert np.isfinite(row['rollout_pos_err'])
+    # a set distance never exceeds the matched (per-particle) distance
+    assert 0 <= row['final_chamfer'] <= row['final_pos_err'] + 1e-9
+    assert 0 <= row['gt_floor_final_chamfer'] <= row['gt_floor_final_pos_err'] + 1e-9
     assert (tmp_path / 'gns_contain.gif').stat().st_size > 0
+
+
+def test_pushforward_target_takes_the_rolled_state_to_the_true_next_frame(data_dir):
+    import torch
+
+    from diffdesign_ros.learned.model import GNS, GNSConfig
+    from diffdesign_ros.learned.simulator import walls
+    from diffdesign_ros.learned.train import TrainConfig, _prepare, pushforward_batch
+
+    cfg = TrainConfig(model=GNSConfig(latent=8, mp_steps=1, history=2, frame_stride=30),
+                      data_dir=str(data_dir), tasks=('contain',))
+    t = _prepare(cfg)[0]
+    model = GNS(cfg.model)
+    gen = torch.Generator().manual_seed(0)
+    task = t.data.task
+    for _ in range(6):
+        hist, kin, segs, n_valid, acc = pushforward_batch(t, model, 3, 3, gen, walls(task),
+                                                          task.sim.tool_radius)
+        assert hist.shape == (3, 256, 3, 2) and acc.shape == (3, 256, 2)
+        assert ((n_valid >= 1) & (n_valid <= 2)).all()
+        nxt = hist[:, :, -1] + (hist[:, :, -1] - hist[:, :, -2]) + acc
+        # the target lands on a ground-truth frame of the rollout grid
+        frames = t.frames[:, ::30]  # [R, S + 1, N, 2]
+        d = (frames[:, None] - nxt[None, :, None]).abs().amax((-1, -2))  # [R, B, S + 1]
+        assert (d.amin((0, 2)) < 1e-6).all()
+        # and the input state is the model's, not the ground truth's
+        assert not any(torch.allclose(hist[b, :, -1], frames[r, s])
+                       for b in range(3) for r in range(len(frames))
+                       for s in range(frames.shape[1]))
 
 
 def test_eval_reports_missing_weights(data_dir, tmp_path, capsys):

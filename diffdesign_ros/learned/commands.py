@@ -31,7 +31,8 @@ def cmd_train(args: argparse.Namespace) -> int:
               noise_std=args.noise_std, data_dir=args.data_dir, run_dir=args.run_dir,
               tasks=tuple(args.tasks or ()), steps=args.steps, minutes=args.minutes,
               batch=args.batch, lr=args.lr, lr_final=args.lr_final, seed=args.seed,
-              threads=args.threads, resume=args.resume)
+              threads=args.threads, resume=args.resume, pushforward=args.pushforward,
+              unroll=args.unroll)
     if args.weights:
         kw['weights'] = args.weights
     meta = train(config_from_args(**kw), progress=not args.quiet)
@@ -45,16 +46,21 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from diffdesign_ros.physics.tasks import available_tasks  # noqa: PLC0415
 
     res = evaluate(args.weights, args.data_dir, tuple(args.tasks or available_tasks()),
-                   n=args.n, gif_dir=args.gif_dir, threads=args.threads)
+                   n=args.n, gif_dir=args.gif_dir, threads=args.threads,
+                   floor_eps=args.floor_eps or None)
     if args.json:
         print(json.dumps(res))
         return 0
     print(f'weights {res["weights"]}  config {res["config"]}')
     print(f'{"task":14s} {"1-step MSE":>11s} {"rollout err":>11s} {"final err":>9s} '
-          f'{"|dE|":>7s} {"spearman":>8s}')
+          f'{"chamfer":>8s} {"|dE|":>7s} {"spearman":>8s} | ground truth floor: '
+          f'{"final err":>9s} {"chamfer":>8s} {"spearman":>8s}')
     for r in res['tasks']:
+        floor = (f'{r["gt_floor_final_pos_err"]:9.4f} {r["gt_floor_final_chamfer"]:8.4f} '
+                 f'{r["gt_floor_spearman"]:8.3f}' if 'gt_floor_eps' in r else '-')
         print(f'{r["task"]:14s} {r["one_step_mse"]:11.3e} {r["rollout_pos_err"]:11.4f} '
-              f'{r["final_pos_err"]:9.4f} {r["energy_mae"]:7.4f} {r["spearman"]:8.3f}'
+              f'{r["final_pos_err"]:9.4f} {r["final_chamfer"]:8.4f} {r["energy_mae"]:7.4f} '
+              f'{r["spearman"]:8.3f} | {"":19s}{floor}'
               + (f'  {r["gif"]}' if 'gif' in r else ''))
     return 0
 
@@ -106,6 +112,10 @@ def add_parsers(sub) -> None:
     p.add_argument('--threads', type=int, default=1,
                    help='torch threads (default 1: 2 threads ran 5x slower on a busy 2-core box)')
     p.add_argument('--resume', action='store_true', help='continue from the checkpoint')
+    p.add_argument('--pushforward', type=float, default=0.0,
+                   help='share of steps trained on the model\'s own 1..--unroll step rollout '
+                   '(pushforward trick; 0: noise injection only)')
+    p.add_argument('--unroll', type=int, default=3, help='longest pushforward rollout')
     p.add_argument('--quiet', action='store_true')
     p.set_defaults(func=cmd_train)
 
@@ -116,6 +126,9 @@ def add_parsers(sub) -> None:
     p.add_argument('--tasks', nargs='*', help='tasks (default: all)')
     p.add_argument('--n', type=int, default=64, help='held-out designs per task')
     p.add_argument('--gif-dir', help='write a ground truth | learned GIF per task here')
+    p.add_argument('--floor-eps', type=float, default=1e-3,
+                   help='also report the ground truth vs itself with every design parameter '
+                   'moved by N(0, eps^2) (its chaos floor); 0: skip')
     p.add_argument('--threads', type=int, default=2)
     p.add_argument('--json', action='store_true')
     p.set_defaults(func=cmd_eval)

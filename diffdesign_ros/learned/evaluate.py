@@ -7,8 +7,14 @@ never used in training):
   (every ``one_step_every``-th learned step of every held-out rollout);
 * ``rollout_pos_err``: mean particle position error ``|x_learned - x_true|`` over all learned
   steps of the full rollout; ``final_pos_err``: the same at the last frame;
+* ``final_chamfer``: symmetric mean nearest-neighbour distance between the learned and the
+  true final particle *sets* (permutation invariant: what the RBF energy sees);
 * ``energy_mae``: mean absolute error of the energy; ``spearman``: rank correlation of learned
-  vs ground-truth energies over the held-out designs.
+  vs ground-truth energies over the held-out designs;
+* ``gt_floor_*``: the same position figures and rank correlation for the *ground truth itself*
+  when every design parameter is moved by a tiny ``floor_eps`` (default 1e-3, i.e. 0.06 deg):
+  the splashing water is chaotic, so per-particle errors grow even between two ground-truth
+  runs; no surrogate can be expected below this floor.
 
 Optionally writes a GIF per task: ground truth and learned rollout of one design side by side.
 """
@@ -45,6 +51,36 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
     return float((ra * rb).sum() / den) if den > 0 else float('nan')
 
 
+def chamfer(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Symmetric mean nearest-neighbour distance of point sets ``[R, N, 2]`` and ``[R, M, 2]``.
+
+    Returns ``[R]``: ``(mean_i min_j |a_i - b_j| + mean_j min_i |a_i - b_j|) / 2``.
+    """
+    d = np.linalg.norm(a[:, :, None] - b[:, None], axis=-1)  # [R, N, M]
+    return 0.5 * (d.min(2).mean(1) + d.min(1).mean(1))
+
+
+def perturbed(task: Task, designs: np.ndarray, eps: float, seed: int = 0) -> np.ndarray:
+    """``designs + eps * N(0, 1)`` per parameter, kept inside the task's bounds."""
+    rng = np.random.default_rng(seed)
+    x = designs + eps * rng.standard_normal(designs.shape)
+    return np.clip(x, task.lower, task.upper)
+
+
+def ground_truth_floor(task: Task, designs: np.ndarray, final: np.ndarray, energies: np.ndarray,
+                       eps: float = 1e-3) -> dict:
+    """Ground truth vs itself under a tiny design perturbation (see the module docstring)."""
+    from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
+
+    roll = GroundTruthSimulator().rollout(task, perturbed(task, designs, eps))
+    e = task_energy(task, roll.final_positions)
+    return {'gt_floor_eps': eps,
+            'gt_floor_final_pos_err': float(
+                np.linalg.norm(roll.final_positions - final, axis=-1).mean()),
+            'gt_floor_final_chamfer': float(chamfer(roll.final_positions, final).mean()),
+            'gt_floor_spearman': spearman(e, energies)}
+
+
 def one_step_mse(sim: LearnedSimulator, task: Task, designs: np.ndarray, frames: np.ndarray,
                  every: int = 5, batch: int = 16) -> float:
     """One-step position MSE from ground-truth history; ``frames`` ``[R, F + 1, N, 2]``."""
@@ -67,7 +103,8 @@ def one_step_mse(sim: LearnedSimulator, task: Task, designs: np.ndarray, frames:
 
 
 def evaluate_task(sim: LearnedSimulator, data_dir: str | Path, task_name: str,
-                  n: int = 64, gif: str | Path | None = None, one_step_every: int = 5) -> dict:
+                  n: int = 64, gif: str | Path | None = None, one_step_every: int = 5,
+                  floor_eps: float | None = 1e-3) -> dict:
     """Figures of one task (see the module docstring); writes ``gif`` if given."""
     data = load_split(data_dir, task_name, 'heldout')
     task, k = data.task, sim.config.frame_stride
@@ -83,10 +120,13 @@ def evaluate_task(sim: LearnedSimulator, data_dir: str | Path, task_name: str,
     out = {'task': task_name, 'designs': len(x),
            'one_step_mse': one_step_mse(sim, task, x, gt, every=one_step_every),
            'rollout_pos_err': float(err.mean()), 'final_pos_err': float(err[:, -1].mean()),
+           'final_chamfer': float(chamfer(roll.final_positions, true[:, -1]).mean()),
            'energy_mae': float(np.abs(e_learned - e_true).mean()),
            'spearman': spearman(e_learned, e_true),
            'energy_true_mean': float(e_true.mean()), 'energy_true_std': float(e_true.std()),
            'rollout_seconds': round(wall, 2)}
+    if floor_eps:
+        out.update(ground_truth_floor(task, x, true[:, -1], e_true, floor_eps))
     if gif:
         out['gif'] = str(save_comparison_gif(gif, task, true[0], learned[0], roll.segments[0],
                                              roll.n_tool_segments, k))
@@ -122,13 +162,14 @@ def save_comparison_gif(path: str | Path, task: Task, true: np.ndarray, learned:
 
 
 def evaluate(weights: str | Path | None, data_dir: str | Path, tasks: tuple[str, ...],
-             n: int = 64, gif_dir: str | Path | None = None, threads: int = 2) -> dict:
+             n: int = 64, gif_dir: str | Path | None = None, threads: int = 2,
+             floor_eps: float | None = 1e-3) -> dict:
     """Evaluate every task; returns ``{'tasks': [per-task dicts], 'weights': ..., ...}``."""
     torch.set_num_threads(max(1, threads))
     sim = LearnedSimulator(weights)
     rows = []
     for name in tasks:
         gif = Path(gif_dir) / f'gns_{name}.gif' if gif_dir else None
-        rows.append(evaluate_task(sim, data_dir, name, n=n, gif=gif))
+        rows.append(evaluate_task(sim, data_dir, name, n=n, gif=gif, floor_eps=floor_eps))
     return {'weights': str(sim.weights_path), 'config': sim.config.to_dict(),
             'meta': sim.meta, 'tasks': rows}

@@ -54,6 +54,11 @@ class TrainConfig:
     checkpoint_every: int = 500
     threads: int = 1
     resume: bool = False
+    # Pushforward (Brandstetter et al. 2022, "Message passing neural PDE solvers"): this share
+    # of the steps starts ``1..unroll`` learned steps earlier and rolls the model forward
+    # without gradient, so the model learns to correct its own errors, not only random noise.
+    pushforward: float = 0.0
+    unroll: int = 3
 
 
 @dataclass
@@ -119,6 +124,36 @@ def sample_batch(t: _TaskTensors, cfg: GNSConfig, batch: int, gen: torch.Generat
     return hist, t.kin[r], t.segments[r], n_valid, acc
 
 
+@torch.no_grad()
+def pushforward_batch(t: _TaskTensors, model: GNS, batch: int, unroll: int,
+                      gen: torch.Generator, walls_: tuple[float, float, float, float],
+                      tool_radius: float) -> tuple[torch.Tensor, ...]:
+    """Return a batch whose last ``u`` (1..``unroll``) inputs are the model's own rollout.
+
+    Same outputs as :func:`sample_batch`; the target acceleration takes the rolled-out state
+    to the true next state, as the noise target does for the injected noise.
+    """
+    cfg = model.cfg
+    k, c = cfg.frame_stride, cfg.history
+    n_roll, n_frames = t.frames.shape[:2]
+    u = int(torch.randint(1, unroll + 1, (1,), generator=gen))
+    r = torch.randint(n_roll, (batch,), generator=gen)
+    # start (the last true frame) on the rollout grid, so the history is always defined
+    start = torch.randint((n_frames - 1) // k - u, (batch,), generator=gen) * k
+    idx = (start[:, None] - k * torch.arange(c, -1, -1)[None]).clamp(min=0)
+    hist = t.frames[r[:, None], idx].permute(0, 2, 1, 3)
+    kin, segs = t.kin[r], t.segments[r]
+    was_training = model.training
+    model.eval()
+    for i in range(u):
+        n_valid = torch.clamp(start // k + i, max=c)
+        hist = model.step(hist, kin, t.kin_type, segs, walls_, tool_radius, n_valid)
+    model.train(was_training)
+    nxt = t.frames[r, start + (u + 1) * k]
+    acc = nxt - 2 * hist[:, :, -1] + hist[:, :, -2]
+    return hist, kin, segs, torch.clamp(start // k + u, max=c), acc
+
+
 def _lr(cfg: TrainConfig, step: int) -> float:
     frac = min(step / max(cfg.steps, 1), 1.0)
     return cfg.lr * (cfg.lr_final / cfg.lr) ** frac
@@ -168,8 +203,13 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     ema, step = None, start
     for step in bar:
         t = tasks[step % len(tasks)]
-        hist, kin, segs, n_valid, acc = sample_batch(t, cfg.model, cfg.batch, gen,
-                                                     early_fraction=cfg.early_fraction)
+        if cfg.pushforward > 0 and float(torch.rand(1, generator=gen)) < cfg.pushforward:
+            hist, kin, segs, n_valid, acc = pushforward_batch(
+                t, model, cfg.batch, cfg.unroll, gen, walls(t.data.task),
+                t.data.task.sim.tool_radius)
+        else:
+            hist, kin, segs, n_valid, acc = sample_batch(t, cfg.model, cfg.batch, gen,
+                                                         early_fraction=cfg.early_fraction)
         target = (acc - model.acc_mean) / model.acc_std
         pred = model(hist, kin, t.kin_type, segs, walls(t.data.task), n_valid)
         loss = ((pred - target) ** 2).mean()
@@ -195,7 +235,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             'tasks': ','.join(t.data.task.name for t in tasks),
             'train_rollouts': int(sum(len(t.frames) for t in tasks)), 'batch': cfg.batch,
             'lr': cfg.lr, 'lr_final': cfg.lr_final, 'seed': cfg.seed,
-            'target_steps': cfg.steps}
+            'target_steps': cfg.steps, 'pushforward': cfg.pushforward, 'unroll': cfg.unroll}
     model.eval()
     save_weights(cfg.weights, model, meta)
     if progress:
