@@ -207,15 +207,34 @@ def cmd_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+def _method_table(items: list[str] | None, kind, flag: str) -> dict:
+    """``['adam=learned', ...]`` -> ``{'adam': 'learned'}``; SystemExit on a malformed item."""
+    out = {}
+    for item in items or []:
+        method, sep, value = item.partition('=')
+        try:
+            if not sep or not method:
+                raise ValueError
+            out[method] = kind(value)
+        except ValueError:
+            raise SystemExit(f'{flag}: expected METHOD=VALUE, got {item!r}') from None
+    return out
+
+
 def cmd_baselines(args: argparse.Namespace) -> int:
     """Adam and CEM from random designs on held-out Contain tasks: curves, table, plot."""
     from diffdesign_ros.backends import make_simulator  # noqa: PLC0415
     from diffdesign_ros.optim.baselines import BaselineConfig, run_baselines, save  # noqa: PLC0415
 
-    checkpoints = tuple(c for c in BaselineConfig().checkpoints if c < args.budget)
+    backends = _method_table(args.backends, str, '--backends')
+    budgets = _method_table(args.budgets, int, '--budgets')
+    ends = {args.budget, *budgets.values()}
+    checkpoints = sorted({c for c in BaselineConfig().checkpoints if c < args.budget} | ends)
     cfg = BaselineConfig(variants=tuple(args.variants), methods=tuple(args.methods),
                          n_tasks=args.tasks, budget=args.budget,
-                         checkpoints=(*checkpoints, args.budget), seed=args.seed)
+                         checkpoints=tuple(checkpoints), seed=args.seed,
+                         backends=backends, budgets=budgets)
+    cfg.validate()
     model = make_simulator('learned', weights=args.weights or '')
     summary = run_baselines(cfg, model, bag_dir=args.bags, progress=not args.quiet)
     paths = save(summary, args.out)
@@ -368,6 +387,13 @@ def _add_ros_parsers(sub) -> None:
     p.add_argument('--budget', type=int, default=1000, help='simulator calls per run')
     p.add_argument('--variants', nargs='+', default=['contain', 'contain_shift'])
     p.add_argument('--methods', nargs='+', default=['adam', 'cem'])
+    p.add_argument('--backends', nargs='+', metavar='METHOD=BACKEND',
+                   help='backend a method optimises on: learned (default; adam needs it) or '
+                   'ground_truth, e.g. cem=ground_truth; the best designs are re-scored on '
+                   'the other backend')
+    p.add_argument('--budgets', nargs='+', metavar='METHOD=CALLS',
+                   help='calls per run of a method, <= --budget (e.g. adam=96 where the '
+                   'learned gradients are too slow for --budget calls)')
     p.add_argument('--seed', type=int, default=4242, help='seed of the held-out goals')
     p.add_argument('--weights', help='learned simulator weights (default: shipped)')
     p.add_argument('--bags', help='also record every run to a bag in this directory')

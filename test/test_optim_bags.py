@@ -306,8 +306,52 @@ def test_baseline_curves_are_measured_monotone_and_saved(tmp_path):
     goals = heldout_goals('contain', 2, cfg.seed)
     assert [r['goal'] for r in summary['runs'][:4:2]] == [list(g) for g in goals]
     paths = save(summary, tmp_path / 'out')
-    assert paths['png'].stat().st_size > 10_000 and '| contain | adam |' in paths['md'].read_text()
+    md = paths['md'].read_text()
+    assert paths['png'].stat().st_size > 10_000 and '| contain | adam (learned) |' in md
     assert len(list((tmp_path / 'bags').iterdir())) == 8
+
+
+class OffsetModel(StubModel):
+    """A 'ground truth' that disagrees with StubModel by a constant, and counts its calls."""
+
+    def __init__(self):
+        """Start counting at zero."""
+        self.calls = 0
+
+    def energy(self, task, designs):
+        """Return StubModel's energy + 1."""
+        self.calls += len(designs)
+        return super().energy(task, designs) + 1.0
+
+
+def test_baselines_per_method_backend_and_budget():
+    from diffdesign_ros.optim.baselines import BaselineConfig, run_baselines, table
+
+    cfg = BaselineConfig(variants=('contain',), n_tasks=2, budget=64, checkpoints=(16, 32, 64),
+                         options={'adam': {'batch': 4, 'lr': 0.05}, 'cem': {'population': 8}},
+                         backends={'cem': 'ground_truth'}, budgets={'adam': 32})
+    gt = OffsetModel()
+    summary = run_baselines(cfg, StubModel(), ground_truth=gt, progress=False)
+    adam = [r for r in summary['runs'] if r['method'] == 'adam']
+    cem = [r for r in summary['runs'] if r['method'] == 'cem']
+    for r in adam:  # optimised on the learned model, re-scored on the ground truth
+        assert r['backend'] == 'learned' and r['budget'] == 32
+        assert r['learned'][-1] is None and r['ground_truth'][-1] is None  # past its budget
+        assert r['ground_truth'][:2] == pytest.approx([e + 1 for e in r['learned'][:2]])
+    for r in cem:  # optimised on the ground truth, re-scored on the learned model
+        assert r['backend'] == 'ground_truth' and r['budget'] == 64
+        assert r['learned'] == pytest.approx([e - 1 for e in r['ground_truth']])
+        assert r['ground_truth'][-1] < r['initial_ground_truth']
+    # CEM's 2 x 64 calls on the ground truth plus Adam's re-scoring (<= 3 designs a run)
+    assert 128 < gt.calls <= 128 + 2 * 3
+    assert summary['curves']['contain/adam']['ground_truth']['mean'][-1] is None
+    assert '| contain | cem (ground_truth) |' in table(summary)
+    with pytest.raises(ValueError, match='must be learned'):
+        run_baselines(BaselineConfig(backends={'adam': 'ground_truth'}), StubModel(), gt)
+    with pytest.raises(ValueError, match='budget of cem'):
+        run_baselines(BaselineConfig(budgets={'cem': 5000}), StubModel(), gt)
+    with pytest.raises(ValueError, match='methods not run'):
+        run_baselines(BaselineConfig(budgets={'random': 5}), StubModel(), gt)
 
 
 def test_pytest_process_refuses_to_reexecute():

@@ -1,13 +1,14 @@
 """Baseline curves: best energy vs simulator calls for Adam and CEM from random designs.
 
 The paper's baselines (its Figure "simple task"): Adam through the learned simulator and CEM
-over it, started from random designs, on held-out Contain tasks with and without the tool
-shift. For every (task variant, method, held-out goal c) one run of ``budget`` calls is made
+(over the learned or the ground-truth backend, ``backends``), started from random designs, on
+held-out Contain tasks with and without the tool shift. For every (task variant, method,
+held-out goal c) one run of ``budget`` calls (or the method's own entry in ``budgets``) is made
 with the same run loop as the design server (optionally recorded to bags); the best design so
-far is tracked against the calls spent, by the optimiser's own (learned) energy, and the best
-designs at the checkpoints are re-simulated on the ground truth, so each curve exists twice:
-learned and ground truth. Held-out goals are drawn from the in-distribution range with a seed
-(``seed``) different from the dataset campaign's.
+far is tracked against the calls spent by the optimiser's own energy, and the best designs at
+the checkpoints are re-simulated on the other backend, so each curve exists twice: learned and
+ground truth. Held-out goals are drawn from the in-distribution range with a seed (``seed``)
+different from the dataset campaign's.
 
 Everything is measured: the curves, the table and the "Adam fails with shift" count (runs
 whose ground-truth best never beats their initial design by ``fail_margin``) come from the runs.
@@ -36,6 +37,10 @@ class BaselineConfig:
         budget: simulator calls per run.
         checkpoints: calls at which the curves are read (must be <= budget).
         options: method options by method (``init`` is forced to ``'random'``).
+        backends: optimiser backend by method (``learned`` or ``ground_truth``; default
+            learned; Adam needs ``learned``: it takes the learned simulator's gradients).
+        budgets: calls per run by method, overriding ``budget`` (checkpoints past a method's
+            budget stay empty for it).
         seed: seed of the held-out goals (runs use seeds 0..n_tasks-1).
         fail_margin: a run "fails" if its ground-truth best improves on its initial
             (first-batch) ground-truth best by less than this.
@@ -50,8 +55,18 @@ class BaselineConfig:
                                     900, 1000)
     options: dict = field(default_factory=lambda: {'adam': {'batch': 8, 'lr': 0.03},
                                                    'cem': {'population': 16}})
+    backends: dict = field(default_factory=dict)
+    budgets: dict = field(default_factory=dict)
     seed: int = 4242
     fail_margin: float = 0.01
+
+    def backend_of(self, method: str) -> str:
+        """Return the backend ``method`` optimises on."""
+        return self.backends.get(method, 'learned')
+
+    def budget_of(self, method: str) -> int:
+        """Return the simulator calls of one run of ``method``."""
+        return int(self.budgets.get(method, self.budget))
 
     def validate(self) -> None:
         """Raise ValueError for an unusable configuration."""
@@ -59,6 +74,19 @@ class BaselineConfig:
             raise ValueError('n_tasks and budget must be >= 1')
         if not self.checkpoints or max(self.checkpoints) > self.budget:
             raise ValueError('checkpoints must be non-empty and <= budget')
+        for what, table_ in (('backends', self.backends), ('budgets', self.budgets)):
+            unknown = set(table_) - set(self.methods)
+            if unknown:
+                raise ValueError(f'{what} name methods not run: {sorted(unknown)}')
+        for m in self.methods:
+            if self.backend_of(m) not in ('learned', 'ground_truth'):
+                raise ValueError(f'backend of {m} must be learned or ground_truth, '
+                                 f'got {self.backend_of(m)!r}')
+            if not 1 <= self.budget_of(m) <= self.budget:
+                raise ValueError(f'budget of {m} must be in [1, {self.budget}]')
+        if 'adam' in self.methods and self.backend_of('adam') != 'learned':
+            raise ValueError('adam takes gradients of the learned simulator: its backend '
+                             'must be learned')
 
 
 def heldout_goals(task_name: str, n: int, seed: int) -> list[tuple[float, float]]:
@@ -104,14 +132,16 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
                   progress: bool = True) -> dict:
     """Run every (variant, method, goal) and return curves, per-run records and the table.
 
-    ``simulator`` is the optimisers' model (``energy`` and ``energy_and_grad``, the learned
-    backend); ``ground_truth`` (``energy``) re-scores the best designs (default: the MLS-MPM).
+    ``simulator`` is the learned backend (``energy`` and ``energy_and_grad``); ``ground_truth``
+    (``energy``) is the MLS-MPM (default: a new one). Each run optimises on its method's backend
+    (``cfg.backend_of``) and its best designs are re-scored on the other one.
     """
     cfg.validate()
     if ground_truth is None:
         from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
 
         ground_truth = GroundTruthSimulator()
+    models = {'learned': simulator, 'ground_truth': ground_truth}
     jobs = [(v, m, gi, g) for v in cfg.variants
             for gi, g in enumerate(heldout_goals(v, cfg.n_tasks, cfg.seed)) for m in cfg.methods]
     it = jobs
@@ -121,64 +151,91 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
         it = tqdm(jobs, desc='baselines', unit='run')
     runs = []
     for variant, method, gi, goal in it:
-        task = load_task(variant, goal=goal)
-        opts = {**cfg.options.get(method, {}), 'init': 'random'}
-        spec = RunSpec(task=variant, goal=goal, backend='learned', method=method,
-                       budget=cfg.budget, seed=gi, options=opts)
-        tracker = _Tracker()
-        observers = [tracker]
-        if bag_dir is not None:
-            from diffdesign_ros.bags import RunRecorder  # noqa: PLC0415
-
-            run_id = f'baseline-{variant}-{method}-c{gi:02d}'
-            observers.append(RunRecorder(Path(bag_dir) / run_id, spec, run_id))
-
-        def evaluate(x, _i, task=task):
-            return simulator.energy(task, x), len(x)
-
-        def evaluate_grad(x, _i, task=task):
-            e, g = simulator.energy_and_grad(task, x)
-            return e, g, len(x)
-
-        run_optimization(spec, task, evaluate, evaluate_grad=evaluate_grad,
-                         observers=tuple(observers))
-        idx = [tracker.at(c) for c in cfg.checkpoints]
-        first = tracker.best_x[0]
-        designs = [tracker.best_x[i] for i in idx if i >= 0]
-        uniq = {x.tobytes(): x for x in [first, *designs]}
-        gt = dict(zip(uniq, ground_truth.energy(task, np.stack(list(uniq.values()))),
-                      strict=True))
-        runs.append({
-            'variant': variant, 'method': method, 'goal': list(goal),
-            'learned': [tracker.best_e[i] if i >= 0 else None for i in idx],
-            'ground_truth': [float(gt[tracker.best_x[i].tobytes()]) if i >= 0 else None
-                             for i in idx],
-            'initial_ground_truth': float(gt[first.tobytes()]),
-        })
+        runs.append(_run_one(cfg, models, variant, method, gi, goal, bag_dir))
         if progress:
-            it.set_postfix(run=f'{variant}/{method}/c{gi}',
-                           gt=f'{runs[-1]["ground_truth"][-1]:.3f}')
+            last = [x for x in runs[-1]['ground_truth'] if x is not None]
+            it.set_postfix(run=f'{variant}/{method}/c{gi}', gt=f'{last[-1]:.3f}')
     return summarise(cfg, runs)
 
 
+def _run_one(cfg: BaselineConfig, models: dict, variant: str, method: str, gi: int,
+             goal: tuple[float, float], bag_dir) -> dict:
+    """One run on its backend; its best designs at the checkpoints scored on both backends."""
+    task = load_task(variant, goal=goal)
+    backend = cfg.backend_of(method)
+    model = models[backend]
+    opts = {**cfg.options.get(method, {}), 'init': 'random'}
+    spec = RunSpec(task=variant, goal=goal, backend=backend, method=method,
+                   budget=cfg.budget_of(method), seed=gi, options=opts)
+    tracker = _Tracker()
+    observers = [tracker]
+    if bag_dir is not None:
+        from diffdesign_ros.bags import RunRecorder  # noqa: PLC0415
+
+        run_id = f'baseline-{variant}-{method}-c{gi:02d}'
+        observers.append(RunRecorder(Path(bag_dir) / run_id, spec, run_id))
+
+    def evaluate(x, _i):
+        return model.energy(task, x), len(x)
+
+    def evaluate_grad(x, _i):
+        e, g = model.energy_and_grad(task, x)
+        return e, g, len(x)
+
+    run_optimization(spec, task, evaluate, evaluate_grad=evaluate_grad,
+                     observers=tuple(observers))
+    idx = [tracker.at(c) if c <= spec.budget else -1 for c in cfg.checkpoints]
+    first = tracker.best_x[0]
+    designs = [tracker.best_x[i] for i in idx if i >= 0]
+    uniq = {x.tobytes(): x for x in [first, *designs]}
+    other = 'ground_truth' if backend == 'learned' else 'learned'
+    scored = dict(zip(uniq, models[other].energy(task, np.stack(list(uniq.values()))),
+                      strict=True))
+    own = [tracker.best_e[i] if i >= 0 else None for i in idx]
+    rescored = [float(scored[tracker.best_x[i].tobytes()]) if i >= 0 else None for i in idx]
+    if backend == 'learned':
+        initial_gt = float(scored[first.tobytes()])
+    else:
+        initial_gt = float(tracker.best_e[0])
+    return {'variant': variant, 'method': method, 'backend': backend, 'goal': list(goal),
+            'budget': spec.budget, backend: own, other: rescored,
+            'initial_ground_truth': initial_gt}
+
+
+def _mean_std(rows: list[list]) -> dict:
+    """Mean and std over runs per checkpoint; None where no run reached the checkpoint."""
+    vals = np.array([[np.nan if x is None else x for x in r] for r in rows], dtype=float)
+    seen = ~np.isnan(vals).all(0)
+    mean, std = np.full(vals.shape[1], np.nan), np.full(vals.shape[1], np.nan)
+    mean[seen], std[seen] = np.nanmean(vals[:, seen], 0), np.nanstd(vals[:, seen], 0)
+    return {'mean': [float(x) if ok else None for x, ok in zip(mean, seen, strict=True)],
+            'std': [float(x) if ok else None for x, ok in zip(std, seen, strict=True)]}
+
+
+def _last(values: list) -> float:
+    return [x for x in values if x is not None][-1]
+
+
 def summarise(cfg: BaselineConfig, runs: list[dict]) -> dict:
-    """Mean and standard deviation over tasks per (variant, method, energy kind, checkpoint)."""
+    """Mean and standard deviation over tasks per (variant, method, energy kind, checkpoint).
+
+    A run fails if its final ground-truth best improves on its initial (first batch) ground
+    truth best by less than ``cfg.fail_margin``.
+    """
     curves = {}
     failures = {}
     for v in cfg.variants:
         for m in cfg.methods:
             sel = [r for r in runs if r['variant'] == v and r['method'] == m]
-            entry = {}
-            for kind in ('learned', 'ground_truth'):
-                vals = np.array([[np.nan if x is None else x for x in r[kind]] for r in sel])
-                entry[kind] = {'mean': np.nanmean(vals, 0).tolist(),
-                               'std': np.nanstd(vals, 0).tolist()}
-            curves[f'{v}/{m}'] = entry
-            fails = [r['initial_ground_truth'] - r['ground_truth'][-1] < cfg.fail_margin
+            curves[f'{v}/{m}'] = {kind: _mean_std([r[kind] for r in sel])
+                                  for kind in ('learned', 'ground_truth')}
+            fails = [r['initial_ground_truth'] - _last(r['ground_truth']) < cfg.fail_margin
                      for r in sel]
             failures[f'{v}/{m}'] = {'failed': int(sum(fails)), 'runs': len(sel)}
     return {'config': {'variants': list(cfg.variants), 'methods': list(cfg.methods),
                        'n_tasks': cfg.n_tasks, 'budget': cfg.budget,
+                       'budgets': {m: cfg.budget_of(m) for m in cfg.methods},
+                       'backends': {m: cfg.backend_of(m) for m in cfg.methods},
                        'checkpoints': list(cfg.checkpoints), 'seed': cfg.seed,
                        'options': cfg.options, 'fail_margin': cfg.fail_margin},
             'curves': curves, 'failures': failures, 'runs': runs}
@@ -200,8 +257,11 @@ def plot(summary: dict, path: str | Path) -> Path:
         for m in cfg['methods']:
             for kind, style in (('ground_truth', '-'), ('learned', '--')):
                 c = summary['curves'][f'{v}/{m}'][kind]
-                mean, std = np.asarray(c['mean']), np.asarray(c['std'])
-                ax.plot(x, mean, style, color=colours.get(m), label=f'{m} ({kind})')
+                mean = np.array([np.nan if y is None else y for y in c['mean']])
+                std = np.array([np.nan if y is None else y for y in c['std']])
+                on = cfg.get('backends', {}).get(m, 'learned')
+                ax.plot(x, mean, style, marker='.', color=colours.get(m),
+                        label=f'{m} on {on}: {kind} energy')
                 if kind == 'ground_truth':
                     ax.fill_between(x, mean - std, mean + std, color=colours.get(m), alpha=0.15)
         ax.set_title(f'{v}: {cfg["n_tasks"]} held-out goals, from random designs')
@@ -221,18 +281,22 @@ def table(summary: dict, at: tuple[int, ...] = (100, 250, 500, 1000)) -> str:
     """Markdown table: ground-truth (learned) best energy, mean +- std over tasks."""
     cfg = summary['config']
     cps = list(cfg['checkpoints'])
-    cols = [c for c in at if c in cps] or cps[-1:]
-    lines = ['| task | method | ' + ' | '.join(f'{c} calls' for c in cols) + ' | failed |',
-             '| --- | --- |' + ' ---: |' * (len(cols) + 1)]
+    ends = {b for b in cfg.get('budgets', {}).values() if b in cps}
+    cols = sorted({c for c in at if c in cps} | ends) or cps[-1:]
+    lines = ['| task | method (backend) | ' + ' | '.join(f'{c} calls' for c in cols)
+             + ' | failed |', '| --- | --- |' + ' ---: |' * (len(cols) + 1)]
     for key, entry in summary['curves'].items():
         v, m = key.split('/')
         cells = []
         for c in cols:
             k = cps.index(c)
             g, lrn = entry['ground_truth'], entry['learned']
-            cells.append(f'{g["mean"][k]:.3f} +- {g["std"][k]:.3f} ({lrn["mean"][k]:.3f})')
+            cells.append('-' if g['mean'][k] is None else
+                         f'{g["mean"][k]:.3f} +- {g["std"][k]:.3f} ({lrn["mean"][k]:.3f})')
         f = summary['failures'][key]
-        lines.append(f'| {v} | {m} | ' + ' | '.join(cells) + f' | {f["failed"]}/{f["runs"]} |')
+        on = cfg.get('backends', {}).get(m, 'learned')
+        lines.append(f'| {v} | {m} ({on}) | ' + ' | '.join(cells)
+                     + f' | {f["failed"]}/{f["runs"]} |')
     return '\n'.join(lines)
 
 
