@@ -230,10 +230,16 @@ def cmd_baselines(args: argparse.Namespace) -> int:
     budgets = _method_table(args.budgets, int, '--budgets')
     ends = {args.budget, *budgets.values()}
     checkpoints = sorted({c for c in BaselineConfig().checkpoints if c < args.budget} | ends)
+    options = BaselineConfig().options
+    if args.options:
+        try:
+            options = {**options, **json.loads(args.options)}
+        except json.JSONDecodeError as exc:
+            raise SystemExit(f'--options: not JSON: {exc}') from None
     cfg = BaselineConfig(variants=tuple(args.variants), methods=tuple(args.methods),
                          n_tasks=args.tasks, budget=args.budget,
                          checkpoints=tuple(checkpoints), seed=args.seed,
-                         backends=backends, budgets=budgets)
+                         backends=backends, budgets=budgets, options=options)
     cfg.validate()
     model = make_simulator('learned', weights=args.weights or '')
     summary = run_baselines(cfg, model, bag_dir=args.bags, progress=not args.quiet)
@@ -394,6 +400,9 @@ def _add_ros_parsers(sub) -> None:
     p.add_argument('--budgets', nargs='+', metavar='METHOD=CALLS',
                    help='calls per run of a method, <= --budget (e.g. adam=96 where the '
                    'learned gradients are too slow for --budget calls)')
+    p.add_argument('--options', help='method options by method as JSON, replacing the '
+                   'defaults per method, e.g. \'{"adam": {"batch": 4, "lr": 0.03}}\' '
+                   '(default adam batch 8 lr 0.03, cem population 16; init is random)')
     p.add_argument('--seed', type=int, default=4242, help='seed of the held-out goals')
     p.add_argument('--weights', help='learned simulator weights (default: shipped)')
     p.add_argument('--bags', help='also record every run to a bag in this directory')
