@@ -233,9 +233,15 @@ def cmd_baselines(args: argparse.Namespace) -> int:
     options = BaselineConfig().options
     if args.options:
         try:
-            options = {**options, **json.loads(args.options)}
+            given = json.loads(args.options)
         except json.JSONDecodeError as exc:
             raise SystemExit(f'--options: not JSON: {exc}') from None
+        if not isinstance(given, dict):
+            raise SystemExit('--options: expected a JSON object {"method": {...}}')
+        unknown = set(given) - set(args.methods)
+        if unknown:
+            raise SystemExit(f'--options: names methods not run: {sorted(unknown)}')
+        options = {**options, **given}
     cfg = BaselineConfig(variants=tuple(args.variants), methods=tuple(args.methods),
                          n_tasks=args.tasks, budget=args.budget,
                          checkpoints=tuple(checkpoints), seed=args.seed,

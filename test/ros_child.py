@@ -169,6 +169,9 @@ def mode_simulate(payload: dict) -> dict:
     future = client.call_async(req)
     wait_for(future.done, 300, 'simulate response')
     resp = future.result()
+    if resp.error_code != 0:
+        spin.close()
+        return {'error_code': resp.error_code, 'error_msg': resp.error_msg}
     # every published frame (every stride-th and the last) must arrive before the final one is
     # picked: the response can overtake the clouds, which travel on their own DDS writer
     stride = int(payload.get('publish_stride', 10))

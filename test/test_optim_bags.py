@@ -352,6 +352,11 @@ def test_baselines_per_method_backend_and_budget():
         run_baselines(BaselineConfig(budgets={'cem': 5000}), StubModel(), gt)
     with pytest.raises(ValueError, match='methods not run'):
         run_baselines(BaselineConfig(budgets={'random': 5}), StubModel(), gt)
+    with pytest.raises(ValueError, match='must be one of the checkpoints'):
+        run_baselines(BaselineConfig(budget=64, checkpoints=(16, 32, 64), budgets={'adam': 10}),
+                      StubModel(), gt)
+    with pytest.raises(ValueError, match='options of adam'):
+        run_baselines(BaselineConfig(options={'adam': 3}), StubModel(), gt)
 
 
 def test_pytest_process_refuses_to_reexecute():

@@ -174,10 +174,16 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     """Train (or resume) and write the weights file; returns a summary dict."""
     from tqdm import tqdm  # noqa: PLC0415
 
+    if not 0 <= cfg.pushforward <= 1:
+        raise ValueError(f'pushforward must be in [0, 1], got {cfg.pushforward}')
     torch.set_num_threads(max(1, cfg.threads))
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     tasks = _prepare(cfg)
+    if cfg.pushforward > 0:
+        shortest = min((t.frames.shape[1] - 1) // cfg.model.frame_stride for t in tasks)
+        if not 1 <= cfg.unroll < shortest:
+            raise ValueError(f'unroll must be in [1, {shortest - 1}], got {cfg.unroll}')
     ckpt_path = Path(cfg.run_dir) / 'checkpoint.pt'
     model = GNS(cfg.model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)

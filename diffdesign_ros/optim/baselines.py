@@ -72,18 +72,28 @@ class BaselineConfig:
         """Raise ValueError for an unusable configuration."""
         if self.n_tasks < 1 or self.budget < 1:
             raise ValueError('n_tasks and budget must be >= 1')
-        if not self.checkpoints or max(self.checkpoints) > self.budget:
-            raise ValueError('checkpoints must be non-empty and <= budget')
-        for what, table_ in (('backends', self.backends), ('budgets', self.budgets)):
+        for what, table_ in (('backends', self.backends), ('budgets', self.budgets),
+                             ('options', self.options)):
+            if not isinstance(table_, dict):
+                raise ValueError(f'{what} must map method names to values')
             unknown = set(table_) - set(self.methods)
-            if unknown:
+            if what != 'options' and unknown:
                 raise ValueError(f'{what} name methods not run: {sorted(unknown)}')
+        for m, opts in self.options.items():
+            if not isinstance(opts, dict):
+                raise ValueError(f'options of {m} must be a dict of option values, got {opts!r}')
         for m in self.methods:
             if self.backend_of(m) not in ('learned', 'ground_truth'):
                 raise ValueError(f'backend of {m} must be learned or ground_truth, '
                                  f'got {self.backend_of(m)!r}')
             if not 1 <= self.budget_of(m) <= self.budget:
                 raise ValueError(f'budget of {m} must be in [1, {self.budget}]')
+        if not self.checkpoints or max(self.checkpoints) > self.budget:
+            raise ValueError('checkpoints must be non-empty and <= budget')
+        for m in self.methods:
+            if self.budget_of(m) not in self.checkpoints:
+                raise ValueError(f'the budget of {m} ({self.budget_of(m)}) must be one of the '
+                                 'checkpoints, so its final best is on the curve')
         if 'adam' in self.methods and self.backend_of('adam') != 'learned':
             raise ValueError('adam takes gradients of the learned simulator: its backend '
                              'must be learned')
