@@ -186,6 +186,37 @@ def test_bag_round_trip_equals_the_run(tmp_path):
     assert sorted(p.name for p in (tmp_path / 'bag').iterdir()) == ['bag.mcap', 'metadata.yaml']
 
 
+def test_bag_of_an_older_interface_reads_with_its_own_schema(tmp_path, monkeypatch):
+    """A bag recorded before ``gradient_calls`` existed is decoded with the bag's schemas."""
+    import shutil
+
+    from diffdesign_ros.bags import recorder
+    from diffdesign_ros.bags.typestore import msg_defs_dir
+
+    old = tmp_path / 'old_defs'
+    shutil.copytree(msg_defs_dir(), old)
+    for f in (old / 'msg' / 'EnergyBatch.msg', old / 'action' / 'Optimize.action'):
+        text = f.read_text()
+        assert 'uint32 gradient_calls' in text
+        f.write_text(text.replace('uint32 gradient_calls\n', ''))
+    for name in ('energies_fields', 'result_fields'):
+        new_builder = getattr(recorder, name)
+        monkeypatch.setattr(recorder, name, lambda *a, _f=new_builder: {
+            k: v for k, v in _f(*a).items() if k != 'gradient_calls'})
+    spec = RunSpec(task='contain', goal=(0.5, 0.2), method='cem', budget=24, seed=1,
+                   options={'population': 8})
+    rec = RunRecorder(tmp_path / 'bag', spec, 'old-run', store=build_typestore(old))
+    log = Log()
+    run_optimization(spec, TASK, quadratic, observers=(rec, log), run_id='old-run')
+    run = read_run(tmp_path / 'bag')
+    assert run.complete and len(run.iterations) == 3
+    ens = [b for k, b in log.events if k == 'energies']
+    for it, e in zip(run.iterations, ens, strict=True):
+        np.testing.assert_array_equal(it.energies, e.energies)
+        assert it.simulator_calls == 8 and it.gradient_calls == 0
+    assert run.result['calls_used'] == 24 and run.result['gradient_calls'] == 0
+
+
 def test_bag_is_read_by_a_second_reader_with_rclpy_hashes(tmp_path):
     """The mcap library (mcap-ros2-support) decodes it; hashes are msg_defs' RIHS01."""
     import yaml

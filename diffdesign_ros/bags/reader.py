@@ -106,6 +106,12 @@ def raw_messages(path: str | Path, *, require_run: bool = True):
     Raises BagError naming the bag for a missing metadata.yaml, a truncated or corrupt file
     or (``require_run``) a bag of other topics.
     """
+    for topic, msgtype, stamp, raw, _reader in _read(path, require_run):
+        yield topic, msgtype, stamp, raw
+
+
+def _read(path: str | Path, require_run: bool):
+    """:func:`raw_messages`, plus the open AnyReader (whose type store is the bag's own)."""
     from rosbags.highlevel import AnyReader, AnyReaderError  # noqa: PLC0415
     from rosbags.rosbag2.errors import ReaderError  # noqa: PLC0415
     from rosbags.serde import SerdeError  # noqa: PLC0415
@@ -124,7 +130,7 @@ def raw_messages(path: str | Path, *, require_run: bool = True):
                                f'{DESIGNS_TYPE} topics; it has: '
                                f'{", ".join(sorted(types)) or "none"})')
             for conn, stamp, raw in reader.messages():
-                yield conn.topic, conn.msgtype, int(stamp), bytes(raw)
+                yield conn.topic, conn.msgtype, int(stamp), bytes(raw), reader
     except BagError:
         raise
     except (AnyReaderError, ReaderError, SerdeError, OSError, ValueError, KeyError,
@@ -137,14 +143,16 @@ _RUN_TYPES = (GOAL_TYPE, TASK_TYPE, DESIGNS_TYPE, ENERGIES_TYPE, RESULT_TYPE)
 
 
 def _messages(path: Path):
-    """Yield ``(msgtype, message)`` of the run's types in log order; BagError if unreadable."""
-    from diffdesign_ros.bags.typestore import default_typestore  # noqa: PLC0415
+    """Yield ``(msgtype, message)`` of the run's types in log order; BagError if unreadable.
 
-    store = default_typestore()
-    for _topic, msgtype, _t, raw in raw_messages(path):
+    Messages are decoded with the definitions stored in the bag (its MCAP schemas), not with
+    this package's current ``msg_defs/``: a bag recorded before a field was added still reads,
+    and the field is missing from its messages (read_run then uses the field's default).
+    """
+    for _topic, msgtype, _t, raw, reader in _read(path, True):
         if msgtype in _RUN_TYPES:
             try:
-                yield msgtype, store.deserialize_cdr(raw, msgtype)
+                yield msgtype, reader.typestore.deserialize_cdr(raw, msgtype)
             except Exception as exc:  # noqa: BLE001 - any decode failure is a corrupt bag
                 raise BagError(f'{path}: cannot decode a {msgtype} message: {exc}') from None
 
@@ -190,13 +198,13 @@ def read_run(path: str | Path) -> RunLog:
                 designs=np.asarray(cand.data, np.float64).reshape(cand.batch_size, cand.dim),
                 energies=e, simulator_calls=int(msg.simulator_calls),
                 compute_seconds=float(msg.compute_seconds), stamp_ns=_stamp(cand.header),
-                gradient_calls=int(msg.gradient_calls)))
+                gradient_calls=int(getattr(msg, 'gradient_calls', 0))))
         elif msgtype == RESULT_TYPE:
             log.result = {'error_code': int(msg.error_code), 'error_msg': msg.error_msg,
                           'best_design': np.asarray(msg.best_design, np.float64),
                           'best_energy': float(msg.best_energy),
                           'calls_used': int(msg.calls_used),
-                          'gradient_calls': int(msg.gradient_calls),
+                          'gradient_calls': int(getattr(msg, 'gradient_calls', 0)),
                           'iterations': int(msg.iterations),
                           'bag_path': msg.bag_path}
     if log is None:

@@ -280,15 +280,16 @@ class RunRecorder:
         run_id: the run's identifier (stored in ``custom_data``).
         topics: topic names by role (``goal task candidates energies result``), default
             :data:`DEFAULT_TOPICS`.
+        store: rosbags type store of the messages (default: this package's ``msg_defs/``).
 
     """
 
     def __init__(self, path: str | Path, spec, run_id: str,
-                 topics: dict[str, str] | None = None) -> None:
+                 topics: dict[str, str] | None = None, store=None) -> None:
         """Create the bag and write the goal and the task spec (flushed at once)."""
         self.spec = spec
         self.topics = {**DEFAULT_TOPICS, **(topics or {})}
-        self.bag = BagWriter(path, custom_data={
+        self.bag = BagWriter(path, store=store, custom_data={
             'diffdesign.run_id': run_id, 'diffdesign.method': spec.method,
             'diffdesign.task': spec.task, 'diffdesign.budget': str(spec.budget),
             'diffdesign.seed': str(spec.seed)})
