@@ -4,8 +4,9 @@ Nodes of scene ``b`` are rows ``b * N .. b * N + N - 1`` of the flattened ``[B *
 positions. Every node is hashed to a square cell of side ``radius``; the key
 ``(scene, cell_y, cell_x)`` is unique per scene, so graphs of different scenes never mix. The
 keys are sorted once; each receiver then looks up the 3 x 3 cells around its own by binary
-search (``torch.searchsorted``), gathers at most ``max occupancy`` candidates per cell and keeps
-those within the radius. Cost: ``O(B N log(B N) + R * 9 * occupancy)`` for ``R`` receivers.
+search (``torch.searchsorted``), gathers the nodes of those cells (concatenated ranges, no
+padding to the fullest cell) and keeps those within the radius. Cost:
+``O(B N log(B N) + R * 9 * mean occupancy)`` for ``R`` receivers.
 """
 
 from __future__ import annotations
@@ -54,16 +55,19 @@ def radius_graph(positions: torch.Tensor, radius: float,
             + torch.arange(nr, device=dev)[None]).reshape(-1)
     offs = torch.tensor([dy * gx + dx for dx, dy in _OFFSETS], device=dev)
     query = key[recv][:, None] + offs[None]  # [R, 9]
-    start = torch.searchsorted(skey, query)
-    count = torch.searchsorted(skey, query, right=True) - start
-    occ = int(count.max())
-    j = torch.arange(occ, device=dev)
-    slot = (start[..., None] + j).clamp(max=len(order) - 1)  # [R, 9, occ]
+    start = torch.searchsorted(skey, query).reshape(-1)
+    count = torch.searchsorted(skey, query, right=True).reshape(-1) - start  # [R * 9]
+    # every (receiver, cell) range of sorted nodes, concatenated without padding: candidate
+    # i of range r sits at slot start[r] + (i - first[r]), first[r] = the range's offset
+    total = int(count.sum())
+    first = torch.cumsum(count, 0) - count
+    rng = torch.arange(total, device=dev)
+    slot = rng + torch.repeat_interleave(start - first, count, output_size=total)
     cand = order[slot]
-    d2 = ((p[cand] - p[recv][:, None, None]) ** 2).sum(-1)
-    ok = (j < count[..., None]) & (d2 < radius * radius) & (cand != recv[:, None, None])
-    ri = ok.nonzero(as_tuple=True)[0]
-    return cand[ok], recv[ri]
+    rcv = torch.repeat_interleave(recv.repeat_interleave(9), count, output_size=total)
+    d2 = ((p[cand] - p[rcv]) ** 2).sum(-1)
+    ok = (d2 < radius * radius) & (cand != rcv)
+    return cand[ok], rcv[ok]
 
 
 def brute_force_graph(positions: torch.Tensor, radius: float,
