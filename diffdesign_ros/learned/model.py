@@ -181,7 +181,7 @@ class GNS(nn.Module):
         n = pos.shape[1]
         senders, receivers = radius_graph(pos.detach(), cfg.radius, n_receivers=nf)
         flat = pos.reshape(-1, 2)
-        rel = (flat[senders] - flat[receivers]) / cfg.radius
+        rel = (flat.index_select(0, senders) - flat.index_select(0, receivers)) / cfg.radius
         dist = torch.sqrt((rel * rel).sum(-1, keepdim=True) + 1e-12)
         weight = cutoff(dist)
         e = self.edge_encoder(torch.cat([rel, dist], -1))
@@ -189,7 +189,13 @@ class GNS(nn.Module):
         fluid = (torch.arange(b * n, device=pos.device) % n) < nf
         fluid_idx = fluid.nonzero(as_tuple=True)[0]
         for m in range(cfg.mp_steps):
-            pre = self.edge_e[m](e) + self.edge_s[m](v)[senders] + self.edge_r[m](v)[receivers]
+            # W_e e + b_e + W_s v_s + W_r v_r, with the bias added per node and the edge term
+            # accumulated by addmm into the gathered node terms (fewer passes over E x latent)
+            lin = self.edge_e[m]
+            nodes_s = self.edge_s[m](v) + lin.bias
+            gathered = nodes_s.index_select(0, senders) + self.edge_r[m](v).index_select(
+                0, receivers)
+            pre = torch.addmm(gathered, e, lin.weight.t())
             e = e + self.edge_out[m](pre)
             agg = v.new_zeros(v.shape).index_add_(0, receivers, e * weight)
             vf = v[fluid_idx]
