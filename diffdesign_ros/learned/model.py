@@ -166,12 +166,19 @@ class GNS(nn.Module):
         return torch.cat([vel, valid, wall, col, emb], -1), pos
 
     # ------------------------------------------------------------------ network
+    def graph(self, hist: torch.Tensor, kin: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Return the edges ``(senders, receivers)`` of the state ``hist``, ``kin`` (no grad)."""
+        pos = torch.cat([hist[:, :, -1], kin], 1).detach()
+        return radius_graph(pos, self.cfg.radius, n_receivers=hist.shape[1])
+
     def forward(self, hist: torch.Tensor, kin: torch.Tensor, kin_type: torch.Tensor,
                 segments: torch.Tensor, walls: tuple[float, float, float, float],
-                n_valid: torch.Tensor | None = None) -> torch.Tensor:
+                n_valid: torch.Tensor | None = None,
+                edges: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """Normalised accelerations of the fluid particles ``[B, Nf, 2]`` (see node_features).
 
-        ``n_valid`` defaults to all C velocities being real.
+        ``n_valid`` defaults to all C velocities being real; ``edges`` (from :meth:`graph` of
+        the same state) skips the radius query, e.g. when a checkpointed step is recomputed.
         """
         cfg = self.cfg
         b, nf = hist.shape[:2]
@@ -179,7 +186,7 @@ class GNS(nn.Module):
             n_valid = torch.full((b,), cfg.history, dtype=torch.long, device=hist.device)
         feats, pos = self.node_features(hist, kin, kin_type, segments, walls, n_valid)
         n = pos.shape[1]
-        senders, receivers = radius_graph(pos.detach(), cfg.radius, n_receivers=nf)
+        senders, receivers = self.graph(hist, kin) if edges is None else edges
         flat = pos.reshape(-1, 2)
         rel = (flat.index_select(0, senders) - flat.index_select(0, receivers)) / cfg.radius
         dist = torch.sqrt((rel * rel).sum(-1, keepdim=True) + 1e-12)
@@ -207,9 +214,11 @@ class GNS(nn.Module):
     # ------------------------------------------------------------------ integration
     def step(self, hist: torch.Tensor, kin: torch.Tensor, kin_type: torch.Tensor,
              segments: torch.Tensor, walls: tuple[float, float, float, float],
-             tool_radius: float, n_valid: torch.Tensor | None = None) -> torch.Tensor:
+             tool_radius: float, n_valid: torch.Tensor | None = None,
+             edges: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """Advance the fluid one learned step; returns the new history ``[B, Nf, C + 1, 2]``."""
-        acc = self(hist, kin, kin_type, segments, walls, n_valid) * self.acc_std + self.acc_mean
+        acc = self(hist, kin, kin_type, segments, walls, n_valid, edges)
+        acc = acc * self.acc_std + self.acc_mean
         x = hist[:, :, -1]
         x_new = x + (x - hist[:, :, -2]) + acc
         if self.cfg.project:

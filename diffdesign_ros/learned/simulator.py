@@ -144,13 +144,16 @@ def rollout_tensor(model: GNS, task: Task, designs: torch.Tensor, *, n_steps: in
     box, rad = walls(task), task.sim.tool_radius
     traj = [hist[:, :, -1]] if record else []
 
-    def one(h, k, s, nv):
-        return model.step(h, k, kin_type, s, box, rad, nv)
+    def one(h, k, s, nv, snd=None, rcv=None):
+        return model.step(h, k, kin_type, s, box, rad, nv, None if snd is None else (snd, rcv))
 
     for i in range(steps):
         n_valid = torch.full((designs.shape[0],), min(i, cfg.history), dtype=torch.long)
         if checkpoint and torch.is_grad_enabled():
-            hist = torch_checkpoint(one, hist, kin, segs, n_valid, use_reentrant=False)
+            # the radius query runs once; the recomputation in the backward pass reuses it
+            snd, rcv = model.graph(hist, kin)
+            hist = torch_checkpoint(one, hist, kin, segs, n_valid, snd, rcv,
+                                    use_reentrant=False)
         else:
             hist = one(hist, kin, segs, n_valid)
         if record:
