@@ -51,6 +51,20 @@ def test_radius_graph_matches_brute_force():
         assert ((r % 200) < nr).all()
 
 
+def test_radius_graph_with_clumps_and_empty_neighbourhoods():
+    """Cells of very different occupancy (a clump, sparse nodes, isolated ones), no edges."""
+    gen = torch.Generator().manual_seed(1)
+    pos = torch.rand(2, 300, 2, generator=gen)
+    pos[:, :120] = 0.5 + 0.004 * torch.rand(2, 120, 2, generator=gen)  # 120 nodes in one cell
+    s, r = radius_graph(pos, 0.02, n_receivers=250)
+    sb, rb = brute_force_graph(pos, 0.02, n_receivers=250)
+    assert edge_set(s, r) == edge_set(sb, rb)
+    assert (r[1:] >= r[:-1]).all()  # sorted by receiver
+    far = torch.tensor([[[0.1, 0.1], [0.9, 0.9], [0.1, 0.9]]])
+    s, r = radius_graph(far, 0.05)
+    assert len(s) == len(r) == 0
+
+
 def test_translation_of_whole_scene_changes_nothing():
     task = load_task('contain')
     m = tiny_model()
