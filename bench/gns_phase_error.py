@@ -18,33 +18,27 @@ import json
 import torch
 
 from diffdesign_ros.learned.dataset import load_split
-from diffdesign_ros.learned.simulator import LearnedSimulator, scene_geometry, walls
+from diffdesign_ros.learned.evaluate import one_step_predictions
+from diffdesign_ros.learned.simulator import LearnedSimulator
 
 PHASES = (('free fall', 3, 12), ('impact', 12, 30), ('spreading', 30, 60), ('late', 60, 150))
 
 
 def phase_errors(sim: LearnedSimulator, task_name: str, n: int, data_dir: str) -> list[dict]:
     """Return per phase the mean one-step position error and mean true acceleration size."""
-    model, cfg = sim.model, sim.config
-    if cfg.frame_stride != 1:
+    if sim.config.frame_stride != 1:
         raise SystemExit('this diagnostic assumes frame_stride 1')
     d = load_split(data_dir, task_name, 'heldout')
-    x = torch.as_tensor(d.designs[:n], dtype=torch.float32)
-    f = torch.as_tensor(d.frames[:n], dtype=torch.float32)  # [R, F + 1, N, 2]
-    kin, kt, segs = scene_geometry(d.task, x, cfg.kinematic_spacing)
-    err, acc = [], []
-    with torch.no_grad():
-        for t in range(d.task.sim.frames):
-            idx = [max(t - j, 0) for j in range(cfg.history, -1, -1)]
-            hist = f[:, idx].permute(0, 2, 1, 3)
-            nv = torch.full((len(x),), min(t, cfg.history), dtype=torch.long)
-            out = model.step(hist, kin, kt, segs, walls(d.task), d.task.sim.tool_radius, nv)
-            err.append(float((out[:, :, -1] - f[:, t + 1]).norm(dim=-1).mean()))
-            a = f[:, t + 1] - 2 * f[:, t] + f[:, max(t - 1, 0)]
-            acc.append(float(a.norm(dim=-1).mean()))
+    f = torch.as_tensor(d.frames[:n], dtype=sim.dtype)  # [R, F + 1, N, 2]
+    err = torch.zeros(d.task.sim.frames)
+    for s, pred, true in one_step_predictions(sim, d.task, d.designs[:n], d.frames[:n],
+                                              batch=n):
+        err[s] = (pred - true).norm(dim=-1).mean()
+    t = torch.arange(d.task.sim.frames)  # true acceleration x[t+1] - 2 x[t] + x[t-1]
+    acc = (f[:, t + 1] - 2 * f[:, t] + f[:, (t - 1).clamp(min=0)]).norm(dim=-1).mean((0, 2))
     rows = []
     for name, lo, hi in PHASES:
-        e, a = sum(err[lo:hi]) / (hi - lo), sum(acc[lo:hi]) / (hi - lo)
+        e, a = float(err[lo:hi].mean()), float(acc[lo:hi].mean())
         rows.append({'phase': name, 'frames': [lo, hi - 1], 'one_step_err': e,
                      'true_acc': a, 'relative': e / a})
     return rows

@@ -63,7 +63,6 @@ def test_pushforward_target_takes_the_rolled_state_to_the_true_next_frame(data_d
     import torch
 
     from diffdesign_ros.learned.model import GNS, GNSConfig
-    from diffdesign_ros.learned.simulator import walls
     from diffdesign_ros.learned.train import TrainConfig, _prepare, pushforward_batch
 
     cfg = TrainConfig(model=GNSConfig(latent=8, mp_steps=1, history=2, frame_stride=30),
@@ -71,10 +70,8 @@ def test_pushforward_target_takes_the_rolled_state_to_the_true_next_frame(data_d
     t = _prepare(cfg)[0]
     model = GNS(cfg.model)
     gen = torch.Generator().manual_seed(0)
-    task = t.data.task
     for _ in range(6):
-        hist, kin, segs, n_valid, acc = pushforward_batch(t, model, 3, 3, gen, walls(task),
-                                                          task.sim.tool_radius)
+        hist, kin, segs, n_valid, acc = pushforward_batch(t, model, 3, 3, gen)
         assert hist.shape == (3, 256, 3, 2) and acc.shape == (3, 256, 2)
         assert ((n_valid >= 1) & (n_valid <= 2)).all()
         nxt = hist[:, :, -1] + (hist[:, :, -1] - hist[:, :, -2]) + acc

@@ -68,11 +68,13 @@ def perturbed(task: Task, designs: np.ndarray, eps: float, seed: int = 0) -> np.
 
 
 def ground_truth_floor(task: Task, designs: np.ndarray, final: np.ndarray, energies: np.ndarray,
-                       eps: float = 1e-3) -> dict:
+                       eps: float = 1e-3, ground_truth=None) -> dict:
     """Ground truth vs itself under a tiny design perturbation (see the module docstring)."""
-    from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
+    if ground_truth is None:
+        from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
 
-    roll = GroundTruthSimulator().rollout(task, perturbed(task, designs, eps))
+        ground_truth = GroundTruthSimulator()
+    roll = ground_truth.rollout(task, perturbed(task, designs, eps))
     e = task_energy(task, roll.final_positions)
     return {'gt_floor_eps': eps,
             'gt_floor_final_pos_err': float(
@@ -81,12 +83,16 @@ def ground_truth_floor(task: Task, designs: np.ndarray, final: np.ndarray, energ
             'gt_floor_spearman': spearman(e, energies)}
 
 
-def one_step_mse(sim: LearnedSimulator, task: Task, designs: np.ndarray, frames: np.ndarray,
-                 every: int = 5, batch: int = 16) -> float:
-    """One-step position MSE from ground-truth history; ``frames`` ``[R, F + 1, N, 2]``."""
+def one_step_predictions(sim: LearnedSimulator, task: Task, designs: np.ndarray,
+                         frames: np.ndarray, every: int = 1, batch: int = 16):
+    """Yield ``(s, predicted, true)`` for learned steps ``s = 0, every, ..`` from true history.
+
+    ``frames`` ``[R, F + 1, N, 2]`` are the ground-truth rollouts of ``designs`` ``[R, D]``;
+    ``predicted`` and ``true`` are the fluid positions one learned step after step ``s``,
+    ``[b, N, 2]`` tensors per chunk of ``batch`` designs.
+    """
     cfg, model = sim.config, sim.model
     k, c = cfg.frame_stride, cfg.history
-    errs = []
     with torch.no_grad():
         for i in range(0, len(designs), batch):
             d = torch.as_tensor(designs[i:i + batch], dtype=sim.dtype)
@@ -98,14 +104,23 @@ def one_step_mse(sim: LearnedSimulator, task: Task, designs: np.ndarray, frames:
                 hist = f[:, idx].permute(0, 2, 1, 3)
                 nv = torch.full((len(d),), min(s, c), dtype=torch.long)
                 out = model.step(hist, kin, kt, segs, walls(task), task.sim.tool_radius, nv)
-                errs.append(float(((out[:, :, -1] - f[:, t + k]) ** 2).mean()))
-    return float(np.mean(errs))
+                yield s, out[:, :, -1], f[:, t + k]
+
+
+def one_step_mse(sim: LearnedSimulator, task: Task, designs: np.ndarray, frames: np.ndarray,
+                 every: int = 5, batch: int = 16) -> float:
+    """One-step position MSE from ground-truth history; ``frames`` ``[R, F + 1, N, 2]``."""
+    return float(np.mean([float(((pred - true) ** 2).mean()) for _s, pred, true in
+                          one_step_predictions(sim, task, designs, frames, every, batch)]))
 
 
 def evaluate_task(sim: LearnedSimulator, data_dir: str | Path, task_name: str,
                   n: int = 64, gif: str | Path | None = None, one_step_every: int = 5,
-                  floor_eps: float | None = 1e-3) -> dict:
-    """Figures of one task (see the module docstring); writes ``gif`` if given."""
+                  floor_eps: float | None = 1e-3, ground_truth=None) -> dict:
+    """Figures of one task (see the module docstring); writes ``gif`` if given.
+
+    ``ground_truth`` (a GroundTruthSimulator, default a new one) rolls out the floor designs.
+    """
     data = load_split(data_dir, task_name, 'heldout')
     task, k = data.task, sim.config.frame_stride
     x, gt = data.designs[:n], data.frames[:n]
@@ -126,7 +141,7 @@ def evaluate_task(sim: LearnedSimulator, data_dir: str | Path, task_name: str,
            'energy_true_mean': float(e_true.mean()), 'energy_true_std': float(e_true.std()),
            'rollout_seconds': round(wall, 2)}
     if floor_eps:
-        out.update(ground_truth_floor(task, x, true[:, -1], e_true, floor_eps))
+        out.update(ground_truth_floor(task, x, true[:, -1], e_true, floor_eps, ground_truth))
     if gif:
         out['gif'] = str(save_comparison_gif(gif, task, true[0], learned[0], roll.segments[0],
                                              roll.n_tool_segments, k))
@@ -167,9 +182,15 @@ def evaluate(weights: str | Path | None, data_dir: str | Path, tasks: tuple[str,
     """Evaluate every task; returns ``{'tasks': [per-task dicts], 'weights': ..., ...}``."""
     torch.set_num_threads(max(1, threads))
     sim = LearnedSimulator(weights)
+    ground_truth = None
+    if floor_eps:
+        from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
+
+        ground_truth = GroundTruthSimulator()
     rows = []
     for name in tasks:
         gif = Path(gif_dir) / f'gns_{name}.gif' if gif_dir else None
-        rows.append(evaluate_task(sim, data_dir, name, n=n, gif=gif, floor_eps=floor_eps))
+        rows.append(evaluate_task(sim, data_dir, name, n=n, gif=gif, floor_eps=floor_eps,
+                                  ground_truth=ground_truth))
     return {'weights': str(sim.weights_path), 'config': sim.config.to_dict(),
             'meta': sim.meta, 'tasks': rows}

@@ -126,8 +126,7 @@ def sample_batch(t: _TaskTensors, cfg: GNSConfig, batch: int, gen: torch.Generat
 
 @torch.no_grad()
 def pushforward_batch(t: _TaskTensors, model: GNS, batch: int, unroll: int,
-                      gen: torch.Generator, walls_: tuple[float, float, float, float],
-                      tool_radius: float) -> tuple[torch.Tensor, ...]:
+                      gen: torch.Generator) -> tuple[torch.Tensor, ...]:
     """Return a batch whose last ``u`` (1..``unroll``) inputs are the model's own rollout.
 
     Same outputs as :func:`sample_batch`; the target acceleration takes the rolled-out state
@@ -143,11 +142,12 @@ def pushforward_batch(t: _TaskTensors, model: GNS, batch: int, unroll: int,
     idx = (start[:, None] - k * torch.arange(c, -1, -1)[None]).clamp(min=0)
     hist = t.frames[r[:, None], idx].permute(0, 2, 1, 3)
     kin, segs = t.kin[r], t.segments[r]
+    box, tool_radius = walls(t.data.task), t.data.task.sim.tool_radius
     was_training = model.training
     model.eval()
     for i in range(u):
         n_valid = torch.clamp(start // k + i, max=c)
-        hist = model.step(hist, kin, t.kin_type, segs, walls_, tool_radius, n_valid)
+        hist = model.step(hist, kin, t.kin_type, segs, box, tool_radius, n_valid)
     model.train(was_training)
     nxt = t.frames[r, start + (u + 1) * k]
     acc = nxt - 2 * hist[:, :, -1] + hist[:, :, -2]
@@ -210,9 +210,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     for step in bar:
         t = tasks[step % len(tasks)]
         if cfg.pushforward > 0 and float(torch.rand(1, generator=gen)) < cfg.pushforward:
-            hist, kin, segs, n_valid, acc = pushforward_batch(
-                t, model, cfg.batch, cfg.unroll, gen, walls(t.data.task),
-                t.data.task.sim.tool_radius)
+            hist, kin, segs, n_valid, acc = pushforward_batch(t, model, cfg.batch, cfg.unroll,
+                                                              gen)
         else:
             hist, kin, segs, n_valid, acc = sample_batch(t, cfg.model, cfg.batch, gen,
                                                          early_fraction=cfg.early_fraction)

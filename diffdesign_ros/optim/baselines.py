@@ -76,8 +76,9 @@ class BaselineConfig:
                              ('options', self.options)):
             if not isinstance(table_, dict):
                 raise ValueError(f'{what} must map method names to values')
-            unknown = set(table_) - set(self.methods)
-            if what != 'options' and unknown:
+        for what, table_ in (('backends', self.backends), ('budgets', self.budgets)):
+            unknown = set(table_) - set(self.methods)  # options may cover methods not run
+            if unknown:
                 raise ValueError(f'{what} name methods not run: {sorted(unknown)}')
         for m, opts in self.options.items():
             if not isinstance(opts, dict):
