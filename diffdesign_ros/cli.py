@@ -22,6 +22,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 from pathlib import Path
@@ -247,8 +248,20 @@ def cmd_baselines(args: argparse.Namespace) -> int:
                          checkpoints=tuple(checkpoints), seed=args.seed,
                          backends=backends, budgets=budgets, options=options)
     cfg.validate()
-    model = make_simulator('learned', weights=args.weights or '')
-    summary = run_baselines(cfg, model, bag_dir=args.bags, progress=not args.quiet)
+    from diffdesign_ros.learned.simulator import DEFAULT_WEIGHTS  # noqa: PLC0415
+
+    weights = Path(args.weights or DEFAULT_WEIGHTS)
+    if not weights.is_file():
+        raise SystemExit(f'--weights: no such file: {weights}')
+    tag = f'{weights.name} sha256:{hashlib.sha256(weights.read_bytes()).hexdigest()[:16]}'
+    model = make_simulator('learned', weights=str(weights))
+    try:
+        summary = run_baselines(cfg, model, bag_dir=args.bags, runs_dir=Path(args.out) / 'runs',
+                                model_tag=tag, progress=not args.quiet)
+    except ValueError as exc:
+        raise SystemExit(f'baselines: {exc}') from None
+    if summary['reused_runs']:
+        print(f'reused {summary["reused_runs"]} finished run(s) from {Path(args.out) / "runs"}')
     paths = save(summary, args.out)
     print((Path(paths['md'])).read_text(), end='')
     for kind, path in paths.items():
@@ -394,7 +407,10 @@ def _add_ros_parsers(sub) -> None:
                        description='Run Adam and CEM from random designs through the learned '
                        'simulator on held-out Contain tasks (without and with shift), track '
                        'the best energy against simulator calls, re-score the best designs on '
-                       'the ground truth, and write baselines.{json,md,png} to --out.')
+                       'the ground truth, and write baselines.{json,md,png} to --out. Every '
+                       'finished run is kept in --out/runs/ and reused when the command is run '
+                       'again with the same settings, so a long campaign can be stopped and '
+                       'continued.')
     p.add_argument('--tasks', type=int, default=8, help='held-out goals c per variant')
     p.add_argument('--budget', type=int, default=1000, help='simulator calls per run')
     p.add_argument('--variants', nargs='+', default=['contain', 'contain_shift'])

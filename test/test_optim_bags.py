@@ -390,6 +390,58 @@ def test_baselines_per_method_backend_and_budget():
         run_baselines(BaselineConfig(options={'adam': 3}), StubModel(), gt)
 
 
+class CountingModel(StubModel):
+    """StubModel that counts the designs it scores (energies and gradients)."""
+
+    def __init__(self):
+        """Start counting at zero."""
+        self.calls = 0
+
+    def energy(self, task, designs):
+        """Count, then return StubModel's energy."""
+        self.calls += len(designs)
+        return super().energy(task, designs)
+
+
+def test_baselines_resume_reuses_finished_runs_and_refuses_other_settings(tmp_path):
+    from diffdesign_ros.optim.baselines import BaselineConfig, run_baselines
+
+    cfg = BaselineConfig(variants=('contain',), methods=('cem',), n_tasks=2, budget=32,
+                         checkpoints=(16, 32), options={'cem': {'population': 8}})
+    runs, bags = tmp_path / 'runs', tmp_path / 'bags'
+    model = CountingModel()
+    first = run_baselines(cfg, model, ground_truth=model, bag_dir=bags, runs_dir=runs,
+                          model_tag='w1', progress=False)
+    assert first['reused_runs'] == 0 and model.calls > 0
+    assert sorted(p.name for p in runs.iterdir()) == ['baseline-contain-cem-c00.json',
+                                                      'baseline-contain-cem-c01.json']
+    # a job killed during run c01: its record is missing and its bag is incomplete
+    (runs / 'baseline-contain-cem-c01.json').unlink()
+    (bags / 'baseline-contain-cem-c01' / 'junk').write_text('x')
+    model.calls = 0
+    again = run_baselines(cfg, model, ground_truth=model, bag_dir=bags, runs_dir=runs,
+                          model_tag='w1', progress=False)
+    assert again['reused_runs'] == 1
+    assert 32 <= model.calls <= 32 + 3  # one run of 32 calls (+ its re-scoring), not two
+    assert again['runs'] == first['runs']  # same seeds, same numbers
+    assert again['curves'] == first['curves']
+    moved = list((bags / '.partial').iterdir())
+    assert len(moved) == 1 and (moved[0] / 'junk').is_file()
+    assert not (bags / 'baseline-contain-cem-c01' / 'junk').exists()
+    with pytest.raises(ValueError, match='other settings.*model'):
+        run_baselines(cfg, model, ground_truth=model, runs_dir=runs, model_tag='w2',
+                      progress=False)
+    other = BaselineConfig(variants=('contain',), methods=('cem',), n_tasks=2, budget=16,
+                           checkpoints=(16,), options={'cem': {'population': 8}})
+    with pytest.raises(ValueError, match='differ: budget, checkpoints'):
+        run_baselines(other, model, ground_truth=model, runs_dir=runs, model_tag='w1',
+                      progress=False)
+    (runs / 'baseline-contain-cem-c00.json').write_text('{not json')
+    with pytest.raises(ValueError, match='not a baseline run record'):
+        run_baselines(cfg, model, ground_truth=model, runs_dir=runs, model_tag='w1',
+                      progress=False)
+
+
 def test_pytest_process_refuses_to_reexecute():
     """The conftest guard: a re-exec here would run the suite into pytest's captured output."""
     from diffdesign_ros.nodes.rosenv import ensure_ros_environment

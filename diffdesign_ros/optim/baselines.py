@@ -12,11 +12,19 @@ different from the dataset campaign's.
 
 Everything is measured: the curves, the table and the "Adam fails with shift" count (runs
 whose ground-truth best never beats their initial design by ``fail_margin``) come from the runs.
+
+Resumable (``runs_dir``): every finished run is written to ``<runs_dir>/<run id>.json`` with
+the settings it was measured under; a later call with the same settings reuses it instead of
+running it again, so a campaign that takes longer than one sitting (Adam's 1000 gradient calls
+cost hours on a CPU) is built up run by run and a killed job loses only the run in progress.
+A record measured under other settings is an error, never silently mixed in.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -139,13 +147,53 @@ class _Tracker:
         return int(np.searchsorted(np.asarray(self.calls), checkpoint, side='right')) - 1
 
 
+def run_id_of(variant: str, method: str, gi: int) -> str:
+    """Deterministic id of one baseline run (its bag and record names)."""
+    return f'baseline-{variant}-{method}-c{gi:02d}'
+
+
+def run_settings(cfg: BaselineConfig, variant: str, method: str, goal, model_tag: str) -> dict:
+    """Everything a run's figures depend on, as stored with its record (JSON types only)."""
+    return json.loads(json.dumps({
+        'variant': variant, 'method': method, 'goal': list(goal),
+        'budget': cfg.budget_of(method), 'backend': cfg.backend_of(method),
+        'options': {**cfg.options.get(method, {}), 'init': 'random'},
+        'checkpoints': list(cfg.checkpoints), 'model': model_tag}))
+
+
+def _load_record(path: Path, settings: dict) -> dict | None:
+    """Return the run stored at ``path`` if measured under ``settings``; None if absent."""
+    if not path.is_file():
+        return None
+    try:
+        blob = json.loads(path.read_text())
+        stored, run = blob['settings'], blob['run']
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f'{path}: not a baseline run record ({exc}); remove it') from None
+    if stored != settings:
+        diff = sorted(k for k in set(stored) | set(settings) if stored.get(k) != settings.get(k))
+        raise ValueError(f'{path} was measured with other settings (differ: {", ".join(diff)});'
+                         ' use another output directory or remove the old records')
+    return run
+
+
+def _save_record(path: Path, settings: dict, run: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix('.tmp')
+    tmp.write_text(json.dumps({'settings': settings, 'run': run}, indent=1))
+    tmp.replace(path)
+
+
 def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=None,
-                  progress: bool = True) -> dict:
+                  runs_dir=None, model_tag: str = '', progress: bool = True) -> dict:
     """Run every (variant, method, goal) and return curves, per-run records and the table.
 
     ``simulator`` is the learned backend (``energy`` and ``energy_and_grad``); ``ground_truth``
     (``energy``) is the MLS-MPM (default: a new one). Each run optimises on its method's backend
-    (``cfg.backend_of``) and its best designs are re-scored on the other one.
+    (``cfg.backend_of``) and its best designs are re-scored on the other one. With ``runs_dir``
+    finished runs are stored there and reused by a later call with the same settings
+    (``model_tag`` names the learned model, e.g. a hash of its weights file); the bag of a run
+    that was interrupted is moved aside to ``<bag_dir>/.partial/`` and the run repeated.
     """
     cfg.validate()
     if ground_truth is None:
@@ -160,17 +208,34 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
         from tqdm import tqdm  # noqa: PLC0415
 
         it = tqdm(jobs, desc='baselines', unit='run')
-    runs = []
+    runs, reused = [], 0
     for variant, method, gi, goal in it:
-        runs.append(_run_one(cfg, models, variant, method, gi, goal, bag_dir))
+        run_id = run_id_of(variant, method, gi)
+        settings = run_settings(cfg, variant, method, goal, model_tag)
+        record = Path(runs_dir) / f'{run_id}.json' if runs_dir is not None else None
+        run = _load_record(record, settings) if record is not None else None
+        if run is not None:
+            reused += 1
+        else:
+            bag = Path(bag_dir) / run_id if bag_dir is not None else None
+            if bag is not None and bag.exists():  # an earlier job died during this run
+                aside = Path(bag_dir) / '.partial' / f'{run_id}-{time.strftime("%Y%m%dT%H%M%S")}'
+                aside.parent.mkdir(parents=True, exist_ok=True)
+                shutil.move(str(bag), str(aside))
+            run = _run_one(cfg, models, variant, method, gi, goal, bag)
+            if record is not None:
+                _save_record(record, settings, run)
+        runs.append(run)
         if progress:
-            last = [x for x in runs[-1]['ground_truth'] if x is not None]
-            it.set_postfix(run=f'{variant}/{method}/c{gi}', gt=f'{last[-1]:.3f}')
-    return summarise(cfg, runs)
+            last = [x for x in run['ground_truth'] if x is not None]
+            it.set_postfix(run=f'{variant}/{method}/c{gi}', gt=f'{last[-1]:.3f}', reused=reused)
+    summary = summarise(cfg, runs)
+    summary['reused_runs'] = reused
+    return summary
 
 
 def _run_one(cfg: BaselineConfig, models: dict, variant: str, method: str, gi: int,
-             goal: tuple[float, float], bag_dir) -> dict:
+             goal: tuple[float, float], bag: Path | None) -> dict:
     """One run on its backend; its best designs at the checkpoints scored on both backends."""
     task = load_task(variant, goal=goal)
     backend = cfg.backend_of(method)
@@ -180,11 +245,10 @@ def _run_one(cfg: BaselineConfig, models: dict, variant: str, method: str, gi: i
                    budget=cfg.budget_of(method), seed=gi, options=opts)
     tracker = _Tracker()
     observers = [tracker]
-    if bag_dir is not None:
+    if bag is not None:
         from diffdesign_ros.bags import RunRecorder  # noqa: PLC0415
 
-        run_id = f'baseline-{variant}-{method}-c{gi:02d}'
-        observers.append(RunRecorder(Path(bag_dir) / run_id, spec, run_id))
+        observers.append(RunRecorder(bag, spec, run_id_of(variant, method, gi)))
 
     def evaluate(x, _i):
         return model.energy(task, x), len(x)
