@@ -59,6 +59,44 @@ def test_train_resume_eval(data_dir, tmp_path, capsys):
     assert (tmp_path / 'gns_contain.gif').stat().st_size > 0
 
 
+def test_train_keeps_the_state_with_the_best_validation_rollout(data_dir, tmp_path, capsys):
+    from diffdesign_ros.learned.simulator import load_weights
+    from diffdesign_ros.learned.train import TrainConfig, _prepare_val, rollout_score, train
+
+    val_dir = tmp_path / 'val'
+    generate(DatasetConfig(out_dir=str(val_dir), tasks=('contain',), n_random_train=1,
+                           n_structured=1, n_heldout=2, seed=99, batch=4), progress=False)
+    weights = tmp_path / 'w.pt'
+    common = ['train', 'gns', '--data-dir', str(data_dir), '--run-dir', str(tmp_path / 'run'),
+              '--weights', str(weights), '--tasks', 'contain', '--latent', '8',
+              '--mp-steps', '1', '--history', '2', '--frame-stride', '30', '--batch', '2',
+              '--threads', '1', '--quiet', '--val-dir', str(val_dir), '--val-every', '2',
+              '--val-designs', '2']
+    assert main(common + ['--steps', '6', '--lr', '0.05']) == 0
+    meta = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    hist = meta['val_history']
+    assert [h[0] for h in hist] == [2, 4, 6] and all(np.isfinite(h[1]) for h in hist)
+    best = min(hist, key=lambda h: h[1])
+    assert (meta['val_best_step'], meta['val_best_chamfer']) == (best[0], best[1])
+    # the weights file holds exactly that state: re-scoring it gives the recorded figure
+    model, stored = load_weights(weights)
+    val = _prepare_val(TrainConfig(data_dir=str(data_dir), val_dir=str(val_dir),
+                                   val_designs=2), ['contain'])
+    assert rollout_score(model, val) == pytest.approx(best[1], rel=1e-5)
+    assert stored['val_best_step'] == best[0]
+    # a resumed run continues the history, and the last state competes again
+    assert main(common + ['--steps', '8', '--resume']) == 0
+    meta2 = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert [h[0] for h in meta2['val_history']] == [2, 4, 6, 8]
+    assert meta2['val_history'][:3] == hist
+    assert meta2['val_best_chamfer'] == min(h[1] for h in meta2['val_history'])
+    # selecting on the evaluation split would bias eval gns: refused
+    with pytest.raises(ValueError, match='evaluation set'):
+        train(TrainConfig(data_dir=str(data_dir), val_dir=str(data_dir), tasks=('contain',),
+                          run_dir=str(tmp_path / 'r2'), weights=str(tmp_path / 'w2.pt'),
+                          steps=1), progress=False)
+
+
 def test_pushforward_target_takes_the_rolled_state_to_the_true_next_frame(data_dir):
     import torch
 

@@ -32,7 +32,8 @@ def cmd_train(args: argparse.Namespace) -> int:
               tasks=tuple(args.tasks or ()), steps=args.steps, minutes=args.minutes,
               batch=args.batch, lr=args.lr, lr_final=args.lr_final, seed=args.seed,
               threads=args.threads, resume=args.resume, pushforward=args.pushforward,
-              unroll=args.unroll)
+              unroll=args.unroll, val_dir=args.val_dir or '', val_every=args.val_every,
+              val_designs=args.val_designs)
     if args.weights:
         kw['weights'] = args.weights
     meta = train(config_from_args(**kw), progress=not args.quiet)
@@ -116,6 +117,12 @@ def add_parsers(sub) -> None:
                    help='share of steps trained on the model\'s own 1..--unroll step rollout '
                    '(pushforward trick; 0: noise injection only)')
     p.add_argument('--unroll', type=int, default=3, help='longest pushforward rollout')
+    p.add_argument('--val-dir', help='data of other designs (`data gns --seed S --out DIR`): '
+                   'every --val-every steps its first --val-designs held-out designs per task '
+                   'are rolled out, and the weights file gets the state with the lowest mean '
+                   'final Chamfer distance instead of the last state')
+    p.add_argument('--val-every', type=int, default=5000, help='steps between validations')
+    p.add_argument('--val-designs', type=int, default=8, help='validation designs per task')
     p.add_argument('--quiet', action='store_true')
     p.set_defaults(func=cmd_train)
 

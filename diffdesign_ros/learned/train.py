@@ -10,6 +10,12 @@ frames apart, adds GNS random-walk noise to the fluid history and regresses the 
 acceleration that takes the noisy state to the true next state (Sanchez-Gonzalez et al. 2020,
 section "Training noise"). Checkpoints (model, optimiser, step) are written atomically every
 ``checkpoint_every`` steps and at the end; ``resume`` continues from the checkpoint.
+
+Model selection by rollouts (``val_dir``): a lower one-step loss does not mean better
+150-step rollouts here (BENCHMARKS.md, sessions 3-4), so with a validation data set the
+model rolls out its first ``val_designs`` held-out designs per task every ``val_every`` steps
+and the weights file receives the state with the lowest mean final Chamfer distance to the
+ground truth, not the last one.
 """
 
 from __future__ import annotations
@@ -20,19 +26,22 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from diffdesign_ros.learned.dataset import TaskData, load_split
+from diffdesign_ros.learned.evaluate import chamfer
 from diffdesign_ros.learned.model import GNS, GNSConfig
 from diffdesign_ros.learned.simulator import (
     DEFAULT_WEIGHTS,
     WEIGHTS_FORMAT,
     WEIGHTS_VERSION,
+    rollout_tensor,
     save_weights,
     scene_geometry,
     walls,
 )
-from diffdesign_ros.physics.tasks import available_tasks
+from diffdesign_ros.physics.tasks import Task, available_tasks
 
 
 @dataclass(frozen=True)
@@ -59,6 +68,12 @@ class TrainConfig:
     # without gradient, so the model learns to correct its own errors, not only random noise.
     pushforward: float = 0.0
     unroll: int = 3
+    # Model selection by held-out rollouts: ``val_dir`` holds data of other designs than
+    # ``data_dir``'s (``diffdesign data gns --seed S --out DIR``); its held-out split is rolled
+    # out every ``val_every`` steps. Empty: no validation, the last state is written.
+    val_dir: str = ''
+    val_every: int = 5000
+    val_designs: int = 8
 
 
 @dataclass
@@ -154,20 +169,61 @@ def pushforward_batch(t: _TaskTensors, model: GNS, batch: int, unroll: int,
     return hist, kin, segs, torch.clamp(start // k + u, max=c), acc
 
 
+def _prepare_val(cfg: TrainConfig, names: list[str]) -> list[tuple[Task, torch.Tensor,
+                                                                     np.ndarray]]:
+    """Return validation designs ``[V, D]`` and true final positions ``[V, N, 2]`` per task."""
+    if Path(cfg.val_dir).resolve() == Path(cfg.data_dir).resolve():
+        raise ValueError(f'val_dir {cfg.val_dir} is the data dir: its held-out split is the '
+                         'evaluation set, and selecting on it would bias eval gns; generate '
+                         'other designs with `diffdesign data gns --seed S --out DIR`')
+    if cfg.val_every < 1 or cfg.val_designs < 1:
+        raise ValueError('val_every and val_designs must be >= 1')
+    out = []
+    for name in names:
+        d = load_split(cfg.val_dir, name, 'heldout')
+        x = torch.as_tensor(d.designs[:cfg.val_designs], dtype=torch.float32)
+        out.append((d.task, x, d.frames[:cfg.val_designs, -1]))
+    return out
+
+
+@torch.no_grad()
+def rollout_score(model: GNS, val: list[tuple[Task, torch.Tensor, np.ndarray]]) -> float:
+    """Mean over tasks of the mean final Chamfer distance of full learned rollouts."""
+    was_training = model.training
+    model.eval()
+    scores = []
+    for task, x, true_final in val:
+        final, _ = rollout_tensor(model, task, x)
+        scores.append(float(chamfer(final.numpy(), true_final).mean()))
+    model.train(was_training)
+    return float(np.mean(scores))
+
+
 def _lr(cfg: TrainConfig, step: int) -> float:
     frac = min(step / max(cfg.steps, 1), 1.0)
     return cfg.lr * (cfg.lr_final / cfg.lr) ** frac
 
 
 def _save_checkpoint(path: Path, model: GNS, opt, step: int, cfg: TrainConfig,
-                     elapsed: float) -> None:
+                     elapsed: float, val: dict | None = None) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix('.tmp')
     torch.save({'format': WEIGHTS_FORMAT, 'version': WEIGHTS_VERSION,
                 'config': model.cfg.to_dict(), 'state_dict': model.state_dict(),
                 'optimizer': opt.state_dict(), 'step': step, 'elapsed_s': elapsed,
-                'train_config': {k: v for k, v in asdict(cfg).items() if k != 'model'}}, tmp)
+                'train_config': {k: v for k, v in asdict(cfg).items() if k != 'model'},
+                'val': val}, tmp)
     os.replace(tmp, path)
+
+
+def _validate(model: GNS, val_data: list, val: dict, step: int) -> None:
+    """Score the current state; keep it in ``val['best_state_dict']`` if it is the best."""
+    score = rollout_score(model, val_data)
+    val['history'].append([step, score])
+    if val['best_step'] is None or score < val['best_chamfer']:
+        val.update(best_step=step, best_chamfer=score,
+                   best_state_dict={k: v.detach().clone() for k, v in
+                                    model.state_dict().items()})
 
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
@@ -184,6 +240,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         shortest = min((t.frames.shape[1] - 1) // cfg.model.frame_stride for t in tasks)
         if not 1 <= cfg.unroll < shortest:
             raise ValueError(f'unroll must be in [1, {shortest - 1}], got {cfg.unroll}')
+    names = [t.data.task.name for t in tasks]
+    val_data = _prepare_val(cfg, names) if cfg.val_dir else None
+    val = {'history': [], 'best_step': None, 'best_chamfer': None, 'best_state_dict': None}
     ckpt_path = Path(cfg.run_dir) / 'checkpoint.pt'
     model = GNS(cfg.model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -196,6 +255,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         model.load_state_dict(blob['state_dict'])
         opt.load_state_dict(blob['optimizer'])
         start, elapsed0 = int(blob['step']), float(blob.get('elapsed_s', 0.0))
+        if val_data is not None and blob.get('val'):
+            val = blob['val']
         gen.manual_seed(cfg.seed + start)
         if progress:
             print(f'resumed from {ckpt_path} at step {start}')
@@ -225,22 +286,36 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         opt.step()
         value = float(loss.detach())
         ema = value if ema is None else 0.98 * ema + 0.02 * value
-        bar.set_postfix(loss=f'{ema:.4f}', lr=f'{_lr(cfg, step):.1e}', refresh=False)
+        shown = {'loss': f'{ema:.4f}', 'lr': f'{_lr(cfg, step):.1e}'}
+        if val['history']:
+            shown['val'] = f'{val["history"][-1][1]:.4f}'
+            shown['best'] = f'{val["best_chamfer"]:.4f}@{val["best_step"]}'
+        bar.set_postfix(shown, refresh=False)
         done = step + 1
         out_of_time = cfg.minutes > 0 and (time.perf_counter() - t0) / 60 >= cfg.minutes
+        if val_data is not None and done % cfg.val_every == 0:
+            _validate(model, val_data, val, done)
         if done % cfg.checkpoint_every == 0 or out_of_time:
-            _save_checkpoint(ckpt_path, model, opt, done, cfg, elapsed0 + time.perf_counter() - t0)
+            _save_checkpoint(ckpt_path, model, opt, done, cfg,
+                             elapsed0 + time.perf_counter() - t0, val)
         if out_of_time:
             break
     bar.close()
     done = step + 1 if cfg.steps > start else start
+    if val_data is not None and (not val['history'] or val['history'][-1][0] != done):
+        _validate(model, val_data, val, done)  # the last state competes too
     elapsed = elapsed0 + time.perf_counter() - t0
-    _save_checkpoint(ckpt_path, model, opt, done, cfg, elapsed)
+    _save_checkpoint(ckpt_path, model, opt, done, cfg, elapsed, val)
     meta = {'steps': done, 'train_seconds': round(elapsed, 1), 'loss_ema': ema or float('nan'),
             'tasks': ','.join(t.data.task.name for t in tasks),
             'train_rollouts': int(sum(len(t.frames) for t in tasks)), 'batch': cfg.batch,
             'lr': cfg.lr, 'lr_final': cfg.lr_final, 'seed': cfg.seed,
             'target_steps': cfg.steps, 'pushforward': cfg.pushforward, 'unroll': cfg.unroll}
+    if val_data is not None:
+        model.load_state_dict(val['best_state_dict'])  # the checkpoint keeps the last state
+        meta.update(val_dir=cfg.val_dir, val_designs=cfg.val_designs,
+                    val_best_step=val['best_step'], val_best_chamfer=val['best_chamfer'],
+                    val_history=val['history'])
     model.eval()
     save_weights(cfg.weights, model, meta)
     if progress:
