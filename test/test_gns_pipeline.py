@@ -64,8 +64,12 @@ def test_train_keeps_the_state_with_the_best_validation_rollout(data_dir, tmp_pa
     from diffdesign_ros.learned.train import TrainConfig, _prepare_val, rollout_score, train
 
     val_dir = tmp_path / 'val'
-    generate(DatasetConfig(out_dir=str(val_dir), tasks=('contain',), n_random_train=1,
-                           n_structured=1, n_heldout=2, seed=99, batch=4), progress=False)
+    generate(DatasetConfig(out_dir=str(val_dir), tasks=('contain',), n_random_train=0,
+                           n_structured=0, n_heldout=2, seed=99, batch=4), progress=False)
+    assert sorted(p.name for p in val_dir.iterdir()) == ['contain_heldout.npz']
+    with pytest.raises(ValueError, match='nothing to generate'):
+        generate(DatasetConfig(out_dir=str(tmp_path / 'none'), tasks=('contain',),
+                               n_random_train=0, n_structured=0, n_heldout=0), progress=False)
     weights = tmp_path / 'w.pt'
     common = ['train', 'gns', '--data-dir', str(data_dir), '--run-dir', str(tmp_path / 'run'),
               '--weights', str(weights), '--tasks', 'contain', '--latent', '8',

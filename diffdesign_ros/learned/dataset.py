@@ -104,6 +104,8 @@ def task_designs(task: Task, cfg: DatasetConfig, split: str) -> tuple[np.ndarray
         x = task.random_design(cfg.n_heldout, seed=cfg.seed + 1_000_003)
         return x, ['random'] * len(x)
     rnd = task.random_design(cfg.n_random_train, seed=cfg.seed)
+    if cfg.n_structured == 0:
+        return rnd, ['random'] * len(rnd)
     st, kinds = structured_designs(task, cfg.n_structured, cfg.seed + 7)
     return np.concatenate([st, rnd]), kinds + ['random'] * len(rnd)
 
@@ -120,11 +122,16 @@ def generate(cfg: DatasetConfig, progress: bool = True) -> list[Path]:
     sim = GroundTruthSimulator()
     names = cfg.tasks or available_tasks()
     jobs = []
+    if min(cfg.n_random_train, cfg.n_structured, cfg.n_heldout) < 0:
+        raise ValueError('design counts must be >= 0')
     for name in names:
         task = load_task(name)
         for split in ('train', 'heldout'):
             x, kinds = task_designs(task, cfg, split)
-            jobs.append((task, split, x, kinds))
+            if len(x):  # e.g. a validation set: held-out designs only, no training split
+                jobs.append((task, split, x, kinds))
+    if not jobs:
+        raise ValueError('nothing to generate: every design count is 0')
     total = sum(len(j[2]) for j in jobs)
     bar = tqdm(total=total, desc='ground-truth rollouts', unit='rollout', disable=not progress)
     written = []
