@@ -65,7 +65,7 @@ def test_train_keeps_the_state_with_the_best_validation_rollout(data_dir, tmp_pa
 
     val_dir = tmp_path / 'val'
     generate(DatasetConfig(out_dir=str(val_dir), tasks=('contain',), n_random_train=0,
-                           n_structured=0, n_heldout=2, seed=99, batch=4), progress=False)
+                           n_structured=0, n_heldout=3, seed=99, batch=4), progress=False)
     assert sorted(p.name for p in val_dir.iterdir()) == ['contain_heldout.npz']
     with pytest.raises(ValueError, match='nothing to generate'):
         generate(DatasetConfig(out_dir=str(tmp_path / 'none'), tasks=('contain',),
@@ -81,7 +81,8 @@ def test_train_keeps_the_state_with_the_best_validation_rollout(data_dir, tmp_pa
     hist = meta['val_history']
     assert [h[0] for h in hist] == [2, 4, 6] and all(np.isfinite(h[1]) for h in hist)
     best = min(hist, key=lambda h: h[1])
-    assert (meta['val_best_step'], meta['val_best_chamfer']) == (best[0], best[1])
+    assert (meta['val_best_step'], meta['val_best_score']) == (best[0], best[1])
+    assert meta['val_metric'] == 'chamfer'
     # the weights file holds exactly that state: re-scoring it gives the recorded figure
     model, stored = load_weights(weights)
     val = _prepare_val(TrainConfig(data_dir=str(data_dir), val_dir=str(val_dir),
@@ -93,7 +94,18 @@ def test_train_keeps_the_state_with_the_best_validation_rollout(data_dir, tmp_pa
     meta2 = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert [h[0] for h in meta2['val_history']] == [2, 4, 6, 8]
     assert meta2['val_history'][:3] == hist
-    assert meta2['val_best_chamfer'] == min(h[1] for h in meta2['val_history'])
+    assert meta2['val_best_score'] == min(h[1] for h in meta2['val_history'])
+    # selection by the energy ranking: 1 - Spearman, in [0, 2]; another validation (metric,
+    # designs or set) starts a fresh history
+    assert main(common + ['--steps', '10', '--resume', '--val-metric', 'spearman',
+                          '--val-every', '5', '--val-designs', '3']) == 0
+    meta3 = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert meta3['val_metric'] == 'spearman' and [h[0] for h in meta3['val_history']] == [10]
+    assert 0 <= meta3['val_best_score'] <= 2
+    with pytest.raises(ValueError, match='val_designs >= 3'):
+        train(TrainConfig(data_dir=str(data_dir), val_dir=str(val_dir), tasks=('contain',),
+                          val_metric='spearman', val_designs=2, run_dir=str(tmp_path / 'r3'),
+                          weights=str(tmp_path / 'w3.pt'), steps=1), progress=False)
     # selecting on the evaluation split would bias eval gns: refused
     with pytest.raises(ValueError, match='evaluation set'):
         train(TrainConfig(data_dir=str(data_dir), val_dir=str(data_dir), tasks=('contain',),

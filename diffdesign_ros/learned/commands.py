@@ -33,7 +33,7 @@ def cmd_train(args: argparse.Namespace) -> int:
               batch=args.batch, lr=args.lr, lr_final=args.lr_final, seed=args.seed,
               threads=args.threads, resume=args.resume, pushforward=args.pushforward,
               unroll=args.unroll, val_dir=args.val_dir or '', val_every=args.val_every,
-              val_designs=args.val_designs)
+              val_designs=args.val_designs, val_metric=args.val_metric)
     if args.weights:
         kw['weights'] = args.weights
     meta = train(config_from_args(**kw), progress=not args.quiet)
@@ -119,10 +119,13 @@ def add_parsers(sub) -> None:
     p.add_argument('--unroll', type=int, default=3, help='longest pushforward rollout')
     p.add_argument('--val-dir', help='data of other designs (`data gns --seed S --out DIR`): '
                    'every --val-every steps its first --val-designs held-out designs per task '
-                   'are rolled out, and the weights file gets the state with the lowest mean '
-                   'final Chamfer distance instead of the last state')
+                   'are rolled out, and the weights file gets the best state by --val-metric '
+                   'instead of the last state')
     p.add_argument('--val-every', type=int, default=5000, help='steps between validations')
     p.add_argument('--val-designs', type=int, default=8, help='validation designs per task')
+    p.add_argument('--val-metric', choices=['chamfer', 'spearman'], default='chamfer',
+                   help='select by the mean final Chamfer distance (default) or by 1 - the '
+                   'Spearman correlation of learned and true energies (use >= 16 designs)')
     p.add_argument('--quiet', action='store_true')
     p.set_defaults(func=cmd_train)
 

@@ -14,8 +14,8 @@ section "Training noise"). Checkpoints (model, optimiser, step) are written atom
 Model selection by rollouts (``val_dir``): a lower one-step loss does not mean better
 150-step rollouts here (BENCHMARKS.md, sessions 3-4), so with a validation data set the
 model rolls out its first ``val_designs`` held-out designs per task every ``val_every`` steps
-and the weights file receives the state with the lowest mean final Chamfer distance to the
-ground truth, not the last one.
+and the weights file receives the best state by ``val_metric`` (final Chamfer distance to the
+ground truth, or the Spearman correlation of learned and true energies), not the last one.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from diffdesign_ros.learned.dataset import TaskData, load_split
-from diffdesign_ros.learned.evaluate import chamfer
+from diffdesign_ros.learned.evaluate import chamfer, spearman
 from diffdesign_ros.learned.model import GNS, GNSConfig
 from diffdesign_ros.learned.simulator import (
     DEFAULT_WEIGHTS,
@@ -41,7 +41,8 @@ from diffdesign_ros.learned.simulator import (
     scene_geometry,
     walls,
 )
-from diffdesign_ros.physics.tasks import Task, available_tasks
+from diffdesign_ros.physics.energy import energy as task_energy
+from diffdesign_ros.physics.tasks import available_tasks
 
 
 @dataclass(frozen=True)
@@ -74,6 +75,10 @@ class TrainConfig:
     val_dir: str = ''
     val_every: int = 5000
     val_designs: int = 8
+    # 'chamfer': mean final Chamfer distance to the ground truth; 'spearman': 1 - mean over
+    # tasks of the Spearman correlation of learned and true energies (what eval gns targets;
+    # noisy with few designs, so use more ``val_designs``). Lower is better for both.
+    val_metric: str = 'chamfer'
 
 
 @dataclass
@@ -169,32 +174,43 @@ def pushforward_batch(t: _TaskTensors, model: GNS, batch: int, unroll: int,
     return hist, kin, segs, torch.clamp(start // k + u, max=c), acc
 
 
-def _prepare_val(cfg: TrainConfig, names: list[str]) -> list[tuple[Task, torch.Tensor,
-                                                                     np.ndarray]]:
-    """Return validation designs ``[V, D]`` and true final positions ``[V, N, 2]`` per task."""
+def _prepare_val(cfg: TrainConfig, names: list[str]) -> list[tuple]:
+    """Per task: the task, designs ``[V, D]``, true final positions ``[V, N, 2]``, energies."""
     if Path(cfg.val_dir).resolve() == Path(cfg.data_dir).resolve():
         raise ValueError(f'val_dir {cfg.val_dir} is the data dir: its held-out split is the '
                          'evaluation set, and selecting on it would bias eval gns; generate '
                          'other designs with `diffdesign data gns --seed S --out DIR`')
     if cfg.val_every < 1 or cfg.val_designs < 1:
         raise ValueError('val_every and val_designs must be >= 1')
+    if cfg.val_metric not in ('chamfer', 'spearman'):
+        raise ValueError(f"val_metric must be 'chamfer' or 'spearman', got {cfg.val_metric!r}")
+    if cfg.val_metric == 'spearman' and cfg.val_designs < 3:
+        raise ValueError('a Spearman correlation needs val_designs >= 3')
     out = []
     for name in names:
         d = load_split(cfg.val_dir, name, 'heldout')
         x = torch.as_tensor(d.designs[:cfg.val_designs], dtype=torch.float32)
-        out.append((d.task, x, d.frames[:cfg.val_designs, -1]))
+        out.append((d.task, x, d.frames[:cfg.val_designs, -1], d.energies[:cfg.val_designs]))
     return out
 
 
 @torch.no_grad()
-def rollout_score(model: GNS, val: list[tuple[Task, torch.Tensor, np.ndarray]]) -> float:
-    """Mean over tasks of the mean final Chamfer distance of full learned rollouts."""
+def rollout_score(model: GNS, val: list[tuple], metric: str = 'chamfer') -> float:
+    """Score full learned rollouts of the validation designs (lower is better).
+
+    ``chamfer``: mean over tasks of the mean final Chamfer distance to the ground truth;
+    ``spearman``: 1 - mean over tasks of the Spearman correlation of the learned and true
+    energies.
+    """
     was_training = model.training
     model.eval()
     scores = []
-    for task, x, true_final in val:
+    for task, x, true_final, true_energy in val:
         final, _ = rollout_tensor(model, task, x)
-        scores.append(float(chamfer(final.numpy(), true_final).mean()))
+        if metric == 'spearman':
+            scores.append(1.0 - spearman(task_energy(task, final.double()).numpy(), true_energy))
+        else:
+            scores.append(float(chamfer(final.numpy(), true_final).mean()))
     model.train(was_training)
     return float(np.mean(scores))
 
@@ -216,12 +232,12 @@ def _save_checkpoint(path: Path, model: GNS, opt, step: int, cfg: TrainConfig,
     os.replace(tmp, path)
 
 
-def _validate(model: GNS, val_data: list, val: dict, step: int) -> None:
+def _validate(model: GNS, val_data: list, val: dict, step: int, metric: str) -> None:
     """Score the current state; keep it in ``val['best_state_dict']`` if it is the best."""
-    score = rollout_score(model, val_data)
+    score = rollout_score(model, val_data, metric)
     val['history'].append([step, score])
-    if val['best_step'] is None or score < val['best_chamfer']:
-        val.update(best_step=step, best_chamfer=score,
+    if val['best_step'] is None or score < val['best_score']:
+        val.update(best_step=step, best_score=score,
                    best_state_dict={k: v.detach().clone() for k, v in
                                     model.state_dict().items()})
 
@@ -242,7 +258,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             raise ValueError(f'unroll must be in [1, {shortest - 1}], got {cfg.unroll}')
     names = [t.data.task.name for t in tasks]
     val_data = _prepare_val(cfg, names) if cfg.val_dir else None
-    val = {'history': [], 'best_step': None, 'best_chamfer': None, 'best_state_dict': None}
+    val_key = {'metric': cfg.val_metric, 'designs': cfg.val_designs,
+               'dir': str(Path(cfg.val_dir).resolve()) if cfg.val_dir else ''}
+    val = {**val_key, 'history': [], 'best_step': None, 'best_score': None,
+           'best_state_dict': None}
     ckpt_path = Path(cfg.run_dir) / 'checkpoint.pt'
     model = GNS(cfg.model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -255,8 +274,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         model.load_state_dict(blob['state_dict'])
         opt.load_state_dict(blob['optimizer'])
         start, elapsed0 = int(blob['step']), float(blob.get('elapsed_s', 0.0))
-        if val_data is not None and blob.get('val'):
-            val = blob['val']
+        stored_val = blob.get('val') or {}
+        if val_data is not None and all(stored_val.get(k) == v for k, v in val_key.items()):
+            val = stored_val  # same validation: the history and the best state carry over
         gen.manual_seed(cfg.seed + start)
         if progress:
             print(f'resumed from {ckpt_path} at step {start}')
@@ -289,12 +309,12 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         shown = {'loss': f'{ema:.4f}', 'lr': f'{_lr(cfg, step):.1e}'}
         if val['history']:
             shown['val'] = f'{val["history"][-1][1]:.4f}'
-            shown['best'] = f'{val["best_chamfer"]:.4f}@{val["best_step"]}'
+            shown['best'] = f'{val["best_score"]:.4f}@{val["best_step"]}'
         bar.set_postfix(shown, refresh=False)
         done = step + 1
         out_of_time = cfg.minutes > 0 and (time.perf_counter() - t0) / 60 >= cfg.minutes
         if val_data is not None and done % cfg.val_every == 0:
-            _validate(model, val_data, val, done)
+            _validate(model, val_data, val, done, cfg.val_metric)
         if done % cfg.checkpoint_every == 0 or out_of_time:
             _save_checkpoint(ckpt_path, model, opt, done, cfg,
                              elapsed0 + time.perf_counter() - t0, val)
@@ -303,7 +323,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     bar.close()
     done = step + 1 if cfg.steps > start else start
     if val_data is not None and (not val['history'] or val['history'][-1][0] != done):
-        _validate(model, val_data, val, done)  # the last state competes too
+        _validate(model, val_data, val, done, cfg.val_metric)  # the last state competes too
     elapsed = elapsed0 + time.perf_counter() - t0
     _save_checkpoint(ckpt_path, model, opt, done, cfg, elapsed, val)
     meta = {'steps': done, 'train_seconds': round(elapsed, 1), 'loss_ema': ema or float('nan'),
@@ -313,8 +333,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             'target_steps': cfg.steps, 'pushforward': cfg.pushforward, 'unroll': cfg.unroll}
     if val_data is not None:
         model.load_state_dict(val['best_state_dict'])  # the checkpoint keeps the last state
-        meta.update(val_dir=cfg.val_dir, val_designs=cfg.val_designs,
-                    val_best_step=val['best_step'], val_best_chamfer=val['best_chamfer'],
+        meta.update(val_dir=cfg.val_dir, val_designs=cfg.val_designs, val_metric=cfg.val_metric,
+                    val_best_step=val['best_step'], val_best_score=val['best_score'],
                     val_history=val['history'])
     model.eval()
     save_weights(cfg.weights, model, meta)
