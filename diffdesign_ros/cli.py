@@ -255,11 +255,8 @@ def cmd_baselines(args: argparse.Namespace) -> int:
         raise SystemExit(f'--weights: no such file: {weights}')
     tag = f'{weights.name} sha256:{hashlib.sha256(weights.read_bytes()).hexdigest()[:16]}'
     model = make_simulator('learned', weights=str(weights))
-    try:
-        summary = run_baselines(cfg, model, bag_dir=args.bags, runs_dir=Path(args.out) / 'runs',
-                                model_tag=tag, progress=not args.quiet)
-    except ValueError as exc:
-        raise SystemExit(f'baselines: {exc}') from None
+    summary = run_baselines(cfg, model, bag_dir=args.bags, runs_dir=Path(args.out) / 'runs',
+                            model_tag=tag, progress=not args.quiet)
     if summary['reused_runs']:
         print(f'reused {summary["reused_runs"]} finished run(s) from {Path(args.out) / "runs"}')
     paths = save(summary, args.out)

@@ -1,7 +1,13 @@
 """rosbag2 MCAP recording and reading of optimisation runs (rosbags + mcap; no ROS needed)."""
 
 from diffdesign_ros.bags.reader import IterationLog, RunLog, read_run
-from diffdesign_ros.bags.recorder import DEFAULT_TOPICS, BagError, BagWriter, RunRecorder
+from diffdesign_ros.bags.recorder import (
+    DEFAULT_TOPICS,
+    BagError,
+    BagWriter,
+    RunRecorder,
+    move_aside,
+)
 from diffdesign_ros.bags.typestore import build_typestore, default_typestore, msg_defs_dir
 
 __all__ = [
@@ -13,6 +19,7 @@ __all__ = [
     'RunRecorder',
     'build_typestore',
     'default_typestore',
+    'move_aside',
     'msg_defs_dir',
     'read_run',
 ]

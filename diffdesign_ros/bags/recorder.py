@@ -71,6 +71,18 @@ def _fsync_write(path: Path, data: bytes) -> None:
         os.close(fd)
 
 
+def move_aside(bag: str | Path) -> Path:
+    """Move the bag of an interrupted run to ``<its folder>/.partial/<name>-<time>``.
+
+    Nothing is deleted: a killed run's messages stay readable there while the run is repeated.
+    """
+    bag = Path(bag)
+    aside = bag.parent / '.partial' / f'{bag.name}-{time.strftime("%Y%m%dT%H%M%S")}'
+    aside.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(bag, aside)
+    return aside
+
+
 class BagWriter:
     """Write a rosbag2 v9 MCAP bag that is complete after every :meth:`flush`.
 

@@ -327,7 +327,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     elapsed = elapsed0 + time.perf_counter() - t0
     _save_checkpoint(ckpt_path, model, opt, done, cfg, elapsed, val)
     meta = {'steps': done, 'train_seconds': round(elapsed, 1), 'loss_ema': ema or float('nan'),
-            'tasks': ','.join(t.data.task.name for t in tasks),
+            'tasks': ','.join(names),
             'train_rollouts': int(sum(len(t.frames) for t in tasks)), 'batch': cfg.batch,
             'lr': cfg.lr, 'lr_final': cfg.lr_final, 'seed': cfg.seed,
             'target_steps': cfg.steps, 'pushforward': cfg.pushforward, 'unroll': cfg.unroll}

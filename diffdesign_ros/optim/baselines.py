@@ -23,8 +23,6 @@ A record measured under other settings is an error, never silently mixed in.
 from __future__ import annotations
 
 import json
-import shutil
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -152,12 +150,17 @@ def run_id_of(variant: str, method: str, gi: int) -> str:
     return f'baseline-{variant}-{method}-c{gi:02d}'
 
 
+def _options(cfg: BaselineConfig, method: str) -> dict:
+    """Options of a baseline run of ``method``: the configured ones, from random designs."""
+    return {**cfg.options.get(method, {}), 'init': 'random'}
+
+
 def run_settings(cfg: BaselineConfig, variant: str, method: str, goal, model_tag: str) -> dict:
     """Everything a run's figures depend on, as stored with its record (JSON types only)."""
     return json.loads(json.dumps({
         'variant': variant, 'method': method, 'goal': list(goal),
         'budget': cfg.budget_of(method), 'backend': cfg.backend_of(method),
-        'options': {**cfg.options.get(method, {}), 'init': 'random'},
+        'options': _options(cfg, method),
         'checkpoints': list(cfg.checkpoints), 'model': model_tag}))
 
 
@@ -219,9 +222,9 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
         else:
             bag = Path(bag_dir) / run_id if bag_dir is not None else None
             if bag is not None and bag.exists():  # an earlier job died during this run
-                aside = Path(bag_dir) / '.partial' / f'{run_id}-{time.strftime("%Y%m%dT%H%M%S")}'
-                aside.parent.mkdir(parents=True, exist_ok=True)
-                shutil.move(str(bag), str(aside))
+                from diffdesign_ros.bags import move_aside  # noqa: PLC0415
+
+                move_aside(bag)
             run = _run_one(cfg, models, variant, method, gi, goal, bag)
             if record is not None:
                 _save_record(record, settings, run)
@@ -240,7 +243,7 @@ def _run_one(cfg: BaselineConfig, models: dict, variant: str, method: str, gi: i
     task = load_task(variant, goal=goal)
     backend = cfg.backend_of(method)
     model = models[backend]
-    opts = {**cfg.options.get(method, {}), 'init': 'random'}
+    opts = _options(cfg, method)
     spec = RunSpec(task=variant, goal=goal, backend=backend, method=method,
                    budget=cfg.budget_of(method), seed=gi, options=opts)
     tracker = _Tracker()

@@ -11,14 +11,12 @@ incomplete (the campaign was killed) is moved aside to ``<out>/.partial/`` and r
 from __future__ import annotations
 
 import dataclasses
-import shutil
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from diffdesign_ros.bags import BagError, RunRecorder, read_run
+from diffdesign_ros.bags import BagError, RunRecorder, move_aside, read_run
 from diffdesign_ros.optim.methods import get_method
 from diffdesign_ros.optim.run import RunResult, RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
@@ -135,9 +133,7 @@ def run_campaign(cfg: CampaignConfig, out_dir: str | Path, *, progress: bool = T
             summary['bags'].append(str(bag))
             continue
         if status == 'partial':
-            aside = out / '.partial' / f'{item.run_id}-{time.strftime("%Y%m%dT%H%M%S")}'
-            aside.parent.mkdir(parents=True, exist_ok=True)
-            shutil.move(str(bag), str(aside))
+            move_aside(bag)
             summary['moved_partial'] += 1
         task = load_task(item.spec.task, goal=item.spec.goal)
 
