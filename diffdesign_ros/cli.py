@@ -256,9 +256,12 @@ def cmd_baselines(args: argparse.Namespace) -> int:
     tag = f'{weights.name} sha256:{hashlib.sha256(weights.read_bytes()).hexdigest()[:16]}'
     model = make_simulator('learned', weights=str(weights))
     summary = run_baselines(cfg, model, bag_dir=args.bags, runs_dir=Path(args.out) / 'runs',
-                            model_tag=tag, progress=not args.quiet)
+                            model_tag=tag, progress=not args.quiet, report_only=args.report)
     if summary['reused_runs']:
         print(f'reused {summary["reused_runs"]} finished run(s) from {Path(args.out) / "runs"}')
+    if summary['missing_runs']:
+        print(f'--report: {len(summary["missing_runs"])} run(s) not finished yet, left out: '
+              + ', '.join(summary['missing_runs']))
     paths = save(summary, args.out)
     print((Path(paths['md'])).read_text(), end='')
     for kind, path in paths.items():
@@ -426,6 +429,9 @@ def _add_ros_parsers(sub) -> None:
     p.add_argument('--weights', help='learned simulator weights (default: shipped)')
     p.add_argument('--bags', help='also record every run to a bag in this directory')
     p.add_argument('--out', default='out/baselines', help='output directory')
+    p.add_argument('--report', action='store_true',
+                   help='run nothing: build the table and plot from the finished runs in '
+                   '<out>/runs alone and name the missing ones (a campaign in progress)')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     p.set_defaults(func=cmd_baselines)
 

@@ -442,6 +442,38 @@ def test_baselines_resume_reuses_finished_runs_and_refuses_other_settings(tmp_pa
                       progress=False)
 
 
+def test_baselines_report_only_summarises_finished_runs_and_names_the_missing(tmp_path):
+    from diffdesign_ros.optim.baselines import BaselineConfig, run_baselines, save, table
+
+    cfg = BaselineConfig(variants=('contain',), methods=('adam', 'cem'), n_tasks=2, budget=32,
+                         checkpoints=(16, 32), options={'adam': {'batch': 4, 'lr': 0.05},
+                                                        'cem': {'population': 8}})
+    runs = tmp_path / 'runs'
+    with pytest.raises(ValueError, match='report_only needs runs_dir'):
+        run_baselines(cfg, StubModel(), ground_truth=StubModel(), report_only=True,
+                      progress=False)
+    empty = run_baselines(cfg, CountingModel(), report_only=True, runs_dir=runs,
+                          model_tag='w1', progress=False)
+    assert empty['runs'] == [] and len(empty['missing_runs']) == 4
+    assert '| contain | adam (learned) | - | 0/0 |' in table(empty)
+    model = CountingModel()
+    full = run_baselines(cfg, model, ground_truth=model, runs_dir=runs, model_tag='w1',
+                         progress=False)
+    (runs / 'baseline-contain-adam-c01.json').unlink()
+    (runs / 'baseline-contain-cem-c00.json').unlink()
+    model.calls = 0
+    part = run_baselines(cfg, model, ground_truth=model, runs_dir=runs, model_tag='w1',
+                         report_only=True, progress=False)
+    assert model.calls == 0  # nothing was run
+    assert part['missing_runs'] == ['baseline-contain-cem-c00', 'baseline-contain-adam-c01']
+    assert part['runs'] == [full['runs'][0], full['runs'][3]]
+    assert part['failures']['contain/adam']['runs'] == 1
+    assert part['curves']['contain/adam']['ground_truth']['mean'] == full['runs'][0][
+        'ground_truth']
+    paths = save(part, tmp_path / 'out')
+    assert '| 0/1 |' in paths['md'].read_text() and paths['png'].stat().st_size > 10_000
+
+
 def test_pytest_process_refuses_to_reexecute():
     """The conftest guard: a re-exec here would run the suite into pytest's captured output."""
     from diffdesign_ros.nodes.rosenv import ensure_ros_environment

@@ -17,7 +17,10 @@ Resumable (``runs_dir``): every finished run is written to ``<runs_dir>/<run id>
 the settings it was measured under; a later call with the same settings reuses it instead of
 running it again, so a campaign that takes longer than one sitting (Adam's 1000 gradient calls
 cost hours on a CPU) is built up run by run and a killed job loses only the run in progress.
-A record measured under other settings is an error, never silently mixed in.
+A record measured under other settings is an error, never silently mixed in. With
+``report_only`` nothing is run: the summary is built from the finished records alone and names
+the runs still missing, so a campaign in progress can be looked at honestly (every cell of the
+table says over how many runs it is).
 """
 
 from __future__ import annotations
@@ -145,6 +148,35 @@ class _Tracker:
         return int(np.searchsorted(np.asarray(self.calls), checkpoint, side='right')) - 1
 
 
+class _RunBar:
+    """Run observer: a progress bar over one run's simulator calls (a run can take half an hour).
+
+    The bar is created at the first iteration and closed at the result.
+    """
+
+    def __init__(self, label: str, budget: int) -> None:
+        self.label, self.budget, self._bar = label, budget, None
+
+    def on_candidates(self, b) -> None:
+        pass
+
+    def on_energies(self, b) -> None:
+        pass
+
+    def on_iteration(self, p) -> None:
+        if self._bar is None:
+            from tqdm import tqdm  # noqa: PLC0415
+
+            self._bar = tqdm(total=self.budget, desc=self.label, unit='call', leave=False,
+                             position=1)
+        self._bar.update(p.calls_used - self._bar.n)
+        self._bar.set_postfix(best=f'{p.best_energy:.3f}')
+
+    def on_result(self, r) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
 def run_id_of(variant: str, method: str, gi: int) -> str:
     """Deterministic id of one baseline run (its bag and record names)."""
     return f'baseline-{variant}-{method}-c{gi:02d}'
@@ -188,7 +220,8 @@ def _save_record(path: Path, settings: dict, run: dict) -> None:
 
 
 def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=None,
-                  runs_dir=None, model_tag: str = '', progress: bool = True) -> dict:
+                  runs_dir=None, model_tag: str = '', progress: bool = True,
+                  report_only: bool = False) -> dict:
     """Run every (variant, method, goal) and return curves, per-run records and the table.
 
     ``simulator`` is the learned backend (``energy`` and ``energy_and_grad``); ``ground_truth``
@@ -197,9 +230,13 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
     finished runs are stored there and reused by a later call with the same settings
     (``model_tag`` names the learned model, e.g. a hash of its weights file); the bag of a run
     that was interrupted is moved aside to ``<bag_dir>/.partial/`` and the run repeated.
+    ``report_only`` (needs ``runs_dir``) runs nothing: the summary covers the stored runs and
+    lists the others under ``missing_runs``.
     """
     cfg.validate()
-    if ground_truth is None:
+    if report_only and runs_dir is None:
+        raise ValueError('report_only needs runs_dir, the directory of the finished runs')
+    if ground_truth is None and not report_only:
         from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
 
         ground_truth = GroundTruthSimulator()
@@ -211,7 +248,7 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
         from tqdm import tqdm  # noqa: PLC0415
 
         it = tqdm(jobs, desc='baselines', unit='run')
-    runs, reused = [], 0
+    runs, reused, missing = [], 0, []
     for variant, method, gi, goal in it:
         run_id = run_id_of(variant, method, gi)
         settings = run_settings(cfg, variant, method, goal, model_tag)
@@ -219,13 +256,16 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
         run = _load_record(record, settings) if record is not None else None
         if run is not None:
             reused += 1
+        elif report_only:
+            missing.append(run_id)
+            continue
         else:
             bag = Path(bag_dir) / run_id if bag_dir is not None else None
             if bag is not None and bag.exists():  # an earlier job died during this run
                 from diffdesign_ros.bags import move_aside  # noqa: PLC0415
 
                 move_aside(bag)
-            run = _run_one(cfg, models, variant, method, gi, goal, bag)
+            run = _run_one(cfg, models, variant, method, gi, goal, bag, progress)
             if record is not None:
                 _save_record(record, settings, run)
         runs.append(run)
@@ -234,11 +274,12 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
             it.set_postfix(run=f'{variant}/{method}/c{gi}', gt=f'{last[-1]:.3f}', reused=reused)
     summary = summarise(cfg, runs)
     summary['reused_runs'] = reused
+    summary['missing_runs'] = missing
     return summary
 
 
 def _run_one(cfg: BaselineConfig, models: dict, variant: str, method: str, gi: int,
-             goal: tuple[float, float], bag: Path | None) -> dict:
+             goal: tuple[float, float], bag: Path | None, progress: bool = False) -> dict:
     """One run on its backend; its best designs at the checkpoints scored on both backends."""
     task = load_task(variant, goal=goal)
     backend = cfg.backend_of(method)
@@ -248,6 +289,8 @@ def _run_one(cfg: BaselineConfig, models: dict, variant: str, method: str, gi: i
                    budget=cfg.budget_of(method), seed=gi, options=opts)
     tracker = _Tracker()
     observers = [tracker]
+    if progress:
+        observers.append(_RunBar(f'{variant}/{method}/c{gi}', spec.budget))
     if bag is not None:
         from diffdesign_ros.bags import RunRecorder  # noqa: PLC0415
 
@@ -282,6 +325,8 @@ def _run_one(cfg: BaselineConfig, models: dict, variant: str, method: str, gi: i
 
 def _mean_std(rows: list[list]) -> dict:
     """Mean and std over runs per checkpoint; None where no run reached the checkpoint."""
+    if not rows:
+        return {'mean': [], 'std': []}
     vals = np.array([[np.nan if x is None else x for x in r] for r in rows], dtype=float)
     seen = ~np.isnan(vals).all(0)
     mean, std = np.full(vals.shape[1], np.nan), np.full(vals.shape[1], np.nan)
@@ -332,9 +377,14 @@ def plot(summary: dict, path: str | Path) -> Path:
                              squeeze=False)
     colours = {'adam': '#d62728', 'cem': '#1f77b4', 'random': '#7f7f7f'}
     for ax, v in zip(axes[0], cfg['variants'], strict=True):
+        counts = []
         for m in cfg['methods']:
+            n_runs = summary['failures'][f'{v}/{m}']['runs']
+            counts.append(f'{m} {n_runs}')
             for kind, style in (('ground_truth', '-'), ('learned', '--')):
                 c = summary['curves'][f'{v}/{m}'][kind]
+                if not c['mean']:  # no finished run of this method yet (report_only)
+                    continue
                 mean = np.array([np.nan if y is None else y for y in c['mean']])
                 std = np.array([np.nan if y is None else y for y in c['std']])
                 on = cfg.get('backends', {}).get(m, 'learned')
@@ -342,11 +392,15 @@ def plot(summary: dict, path: str | Path) -> Path:
                         label=f'{m} on {on}: {kind} energy')
                 if kind == 'ground_truth':
                     ax.fill_between(x, mean - std, mean + std, color=colours.get(m), alpha=0.15)
-        ax.set_title(f'{v}: {cfg["n_tasks"]} held-out goals, from random designs')
+        ax.set_title(f'{v}: held-out goals (runs: {", ".join(counts)}), from random designs',
+                     fontsize=10)
         ax.set_xlabel('simulator calls')
         ax.set_ylabel('best energy so far (lower is better)')
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+        else:
+            ax.text(0.5, 0.5, 'no finished run yet', ha='center', transform=ax.transAxes)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -362,14 +416,14 @@ def table(summary: dict, at: tuple[int, ...] = (100, 250, 500, 1000)) -> str:
     ends = {b for b in cfg.get('budgets', {}).values() if b in cps}
     cols = sorted({c for c in at if c in cps} | ends) or cps[-1:]
     lines = ['| task | method (backend) | ' + ' | '.join(f'{c} calls' for c in cols)
-             + ' | failed |', '| --- | --- |' + ' ---: |' * (len(cols) + 1)]
+             + ' | failed / runs |', '| --- | --- |' + ' ---: |' * (len(cols) + 1)]
     for key, entry in summary['curves'].items():
         v, m = key.split('/')
         cells = []
         for c in cols:
             k = cps.index(c)
             g, lrn = entry['ground_truth'], entry['learned']
-            cells.append('-' if g['mean'][k] is None else
+            cells.append('-' if not g['mean'] or g['mean'][k] is None else
                          f'{g["mean"][k]:.3f} +- {g["std"][k]:.3f} ({lrn["mean"][k]:.3f})')
         f = summary['failures'][key]
         on = cfg.get('backends', {}).get(m, 'learned')
