@@ -113,6 +113,57 @@ def test_train_keeps_the_state_with_the_best_validation_rollout(data_dir, tmp_pa
                           steps=1), progress=False)
 
 
+def test_weight_average_is_kept_resumed_validated_and_written(data_dir, tmp_path, capsys):
+    import torch
+
+    from diffdesign_ros.learned.simulator import load_weights
+    from diffdesign_ros.learned.train import TrainConfig, _prepare_val, rollout_score, train
+
+    common = ['train', 'gns', '--data-dir', str(data_dir), '--tasks', 'contain', '--latent',
+              '8', '--mp-steps', '1', '--history', '2', '--frame-stride', '30', '--batch', '2',
+              '--threads', '1', '--quiet', '--lr', '0.05']
+
+    def run(name, *extra):
+        assert main(common + ['--run-dir', str(tmp_path / name), '--weights',
+                              str(tmp_path / f'{name}.pt'), *extra]) == 0
+        meta = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        ckpt = torch.load(tmp_path / name / 'checkpoint.pt', weights_only=True)
+        return meta, ckpt, load_weights(tmp_path / f'{name}.pt')[0].state_dict()
+
+    def close(a, b):
+        return all(torch.allclose(a[k], b[k], atol=1e-7) for k in a)
+
+    # without validation the weights file is the average, and the checkpoint keeps both
+    meta, ckpt, written = run('avg', '--steps', '5', '--weight-ema', '0.5')
+    assert meta['weight_ema'] == 0.5 and ckpt['ema']['n'] == 5
+    assert close(written, ckpt['ema']['state_dict'])
+    assert not close(written, ckpt['state_dict'])  # the average lags the trained state
+    # a decay near 0 averages nothing: the average is the last state (plumbing check)
+    _, ckpt0, written0 = run('last', '--steps', '3', '--weight-ema', '1e-12')
+    assert close(written0, ckpt0['state_dict'])
+    # resume continues the average (its count too)
+    _, ckpt, _ = run('avg', '--steps', '7', '--weight-ema', '0.5', '--resume')
+    assert ckpt['ema']['n'] == 7
+    with pytest.raises(ValueError, match='weight_ema'):
+        train(TrainConfig(data_dir=str(data_dir), tasks=('contain',), weight_ema=1.0,
+                          run_dir=str(tmp_path / 'bad'), weights=str(tmp_path / 'bad.pt'),
+                          steps=1), progress=False)
+    # with validation both states are scored at every validation; the best of either is written
+    val_dir = tmp_path / 'val'
+    generate(DatasetConfig(out_dir=str(val_dir), tasks=('contain',), n_random_train=0,
+                           n_structured=0, n_heldout=2, seed=98, batch=4), progress=False)
+    meta, _, _ = run('val', '--steps', '6', '--weight-ema', '0.5', '--val-dir', str(val_dir),
+                     '--val-every', '2', '--val-designs', '2')
+    hist, hist_ema = meta['val_history'], meta['val_history_ema']
+    assert [h[0] for h in hist] == [h[0] for h in hist_ema] == [2, 4, 6]
+    best = min([(h[1], 'trained', h[0]) for h in hist] + [(h[1], 'ema', h[0]) for h in hist_ema])
+    assert (meta['val_best_score'], meta['val_best_source'], meta['val_best_step']) == best
+    model, _ = load_weights(tmp_path / 'val.pt')
+    val = _prepare_val(TrainConfig(data_dir=str(data_dir), val_dir=str(val_dir),
+                                   val_designs=2), ['contain'])
+    assert rollout_score(model, val) == pytest.approx(best[0], rel=1e-5)
+
+
 def test_pushforward_target_takes_the_rolled_state_to_the_true_next_frame(data_dir):
     import torch
 

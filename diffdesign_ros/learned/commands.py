@@ -33,7 +33,8 @@ def cmd_train(args: argparse.Namespace) -> int:
               batch=args.batch, lr=args.lr, lr_final=args.lr_final, seed=args.seed,
               threads=args.threads, resume=args.resume, pushforward=args.pushforward,
               unroll=args.unroll, val_dir=args.val_dir or '', val_every=args.val_every,
-              val_designs=args.val_designs, val_metric=args.val_metric)
+              val_designs=args.val_designs, val_metric=args.val_metric,
+              weight_ema=args.weight_ema)
     if args.weights:
         kw['weights'] = args.weights
     meta = train(config_from_args(**kw), progress=not args.quiet)
@@ -126,6 +127,11 @@ def add_parsers(sub) -> None:
     p.add_argument('--val-metric', choices=['chamfer', 'spearman'], default='chamfer',
                    help='select by the mean final Chamfer distance (default) or by 1 - the '
                    'Spearman correlation of learned and true energies (use >= 16 designs)')
+    p.add_argument('--weight-ema', type=float, default=0.0, metavar='DECAY',
+                   help='keep an exponential moving average of the weights with this decay '
+                   'per step (e.g. 0.9995, about the last 2,000 steps; 0: off); with --val-dir '
+                   'both it and the trained state are scored and the weights file gets the '
+                   'best, else the average')
     p.add_argument('--quiet', action='store_true')
     p.set_defaults(func=cmd_train)
 

@@ -16,6 +16,12 @@ Model selection by rollouts (``val_dir``): a lower one-step loss does not mean b
 model rolls out its first ``val_designs`` held-out designs per task every ``val_every`` steps
 and the weights file receives the best state by ``val_metric`` (final Chamfer distance to the
 ground truth, or the Spearman correlation of learned and true energies), not the last one.
+
+Weight averaging (``weight_ema``): the rollout quality of single states jumps by up to 4x
+between checkpoints 2,500 steps apart (BENCHMARKS.md, session 4), so an exponential moving
+average of the weights (Polyak averaging, ``torch.optim.swa_utils.AveragedModel``) is kept
+next to the trained state. With validation both are scored and the weights file gets the best
+of either; without it, the average.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from diffdesign_ros.learned.dataset import TaskData, load_split
 from diffdesign_ros.learned.evaluate import chamfer, spearman
@@ -79,6 +86,9 @@ class TrainConfig:
     # tasks of the Spearman correlation of learned and true energies (what eval gns targets;
     # noisy with few designs, so use more ``val_designs``). Lower is better for both.
     val_metric: str = 'chamfer'
+    # Exponential moving average of the weights with this decay per step (0: off); 0.9995
+    # averages over roughly the last 2,000 steps.
+    weight_ema: float = 0.0
 
 
 @dataclass
@@ -221,25 +231,42 @@ def _lr(cfg: TrainConfig, step: int) -> float:
 
 
 def _save_checkpoint(path: Path, model: GNS, opt, step: int, cfg: TrainConfig,
-                     elapsed: float, val: dict | None = None) -> None:
+                     elapsed: float, val: dict | None = None,
+                     averaged: AveragedModel | None = None) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix('.tmp')
     torch.save({'format': WEIGHTS_FORMAT, 'version': WEIGHTS_VERSION,
                 'config': model.cfg.to_dict(), 'state_dict': model.state_dict(),
                 'optimizer': opt.state_dict(), 'step': step, 'elapsed_s': elapsed,
                 'train_config': {k: v for k, v in asdict(cfg).items() if k != 'model'},
-                'val': val}, tmp)
+                'val': val,
+                'ema': None if averaged is None else {
+                    'decay': cfg.weight_ema, 'n': int(averaged.n_averaged),
+                    'state_dict': averaged.module.state_dict()}}, tmp)
     os.replace(tmp, path)
 
 
-def _validate(model: GNS, val_data: list, val: dict, step: int, metric: str) -> None:
-    """Score the current state; keep it in ``val['best_state_dict']`` if it is the best."""
+def _validate(model: GNS, val_data: list, val: dict, step: int, metric: str,
+              source: str = 'trained') -> None:
+    """Score a state; keep it in ``val['best_state_dict']`` if it is the best so far.
+
+    ``source`` is ``'trained'`` (history in ``val['history']``) or ``'ema'`` (the weight
+    average, ``val['history_ema']``); the best is taken over both.
+    """
     score = rollout_score(model, val_data, metric)
-    val['history'].append([step, score])
+    val['history' if source == 'trained' else 'history_ema'].append([step, score])
     if val['best_step'] is None or score < val['best_score']:
-        val.update(best_step=step, best_score=score,
+        val.update(best_step=step, best_score=score, best_source=source,
                    best_state_dict={k: v.detach().clone() for k, v in
                                     model.state_dict().items()})
+
+
+def _validate_all(model: GNS, averaged: AveragedModel | None, val_data: list, val: dict,
+                  step: int, metric: str) -> None:
+    """Score the trained state and, if kept, the weight average (see :func:`_validate`)."""
+    _validate(model, val_data, val, step, metric)
+    if averaged is not None:
+        _validate(averaged.module, val_data, val, step, metric, source='ema')
 
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
@@ -248,6 +275,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
 
     if not 0 <= cfg.pushforward <= 1:
         raise ValueError(f'pushforward must be in [0, 1], got {cfg.pushforward}')
+    if not 0 <= cfg.weight_ema < 1:
+        raise ValueError(f'weight_ema must be in [0, 1) (0: off), got {cfg.weight_ema}')
     torch.set_num_threads(max(1, cfg.threads))
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -260,8 +289,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     val_data = _prepare_val(cfg, names) if cfg.val_dir else None
     val_key = {'metric': cfg.val_metric, 'designs': cfg.val_designs,
                'dir': str(Path(cfg.val_dir).resolve()) if cfg.val_dir else ''}
-    val = {**val_key, 'history': [], 'best_step': None, 'best_score': None,
-           'best_state_dict': None}
+    if cfg.weight_ema:
+        val_key['ema'] = cfg.weight_ema
+    val = {**val_key, 'history': [], 'history_ema': [], 'best_step': None, 'best_score': None,
+           'best_source': None, 'best_state_dict': None}
     ckpt_path = Path(cfg.run_dir) / 'checkpoint.pt'
     model = GNS(cfg.model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -275,14 +306,24 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         opt.load_state_dict(blob['optimizer'])
         start, elapsed0 = int(blob['step']), float(blob.get('elapsed_s', 0.0))
         stored_val = blob.get('val') or {}
-        if val_data is not None and all(stored_val.get(k) == v for k, v in val_key.items()):
-            val = stored_val  # same validation: the history and the best state carry over
+        if (val_data is not None and all(stored_val.get(k) == v for k, v in val_key.items())
+                and stored_val.get('ema') == val_key.get('ema')):
+            # same validation: the history and the best state carry over
+            val = {'history_ema': [], 'best_source': 'trained', **stored_val}
         gen.manual_seed(cfg.seed + start)
         if progress:
             print(f'resumed from {ckpt_path} at step {start}')
     else:
         for name, value in statistics(tasks, cfg.model).items():
             getattr(model, name).copy_(value)
+    averaged = None
+    if cfg.weight_ema:
+        averaged = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(cfg.weight_ema),
+                                 use_buffers=True)
+        stored_ema = blob.get('ema') if cfg.resume and ckpt_path.is_file() else None
+        if stored_ema and stored_ema.get('decay') == cfg.weight_ema:
+            averaged.module.load_state_dict(stored_ema['state_dict'])
+            averaged.n_averaged.fill_(int(stored_ema['n']))
     model.train()
     t0 = time.perf_counter()
     bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc='train gns',
@@ -304,6 +345,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if averaged is not None:
+            averaged.update_parameters(model)
         value = float(loss.detach())
         ema = value if ema is None else 0.98 * ema + 0.02 * value
         shown = {'loss': f'{ema:.4f}', 'lr': f'{_lr(cfg, step):.1e}'}
@@ -314,28 +357,33 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         done = step + 1
         out_of_time = cfg.minutes > 0 and (time.perf_counter() - t0) / 60 >= cfg.minutes
         if val_data is not None and done % cfg.val_every == 0:
-            _validate(model, val_data, val, done, cfg.val_metric)
+            _validate_all(model, averaged, val_data, val, done, cfg.val_metric)
         if done % cfg.checkpoint_every == 0 or out_of_time:
             _save_checkpoint(ckpt_path, model, opt, done, cfg,
-                             elapsed0 + time.perf_counter() - t0, val)
+                             elapsed0 + time.perf_counter() - t0, val, averaged)
         if out_of_time:
             break
     bar.close()
     done = step + 1 if cfg.steps > start else start
     if val_data is not None and (not val['history'] or val['history'][-1][0] != done):
-        _validate(model, val_data, val, done, cfg.val_metric)  # the last state competes too
+        _validate_all(model, averaged, val_data, val, done, cfg.val_metric)  # the last too
     elapsed = elapsed0 + time.perf_counter() - t0
-    _save_checkpoint(ckpt_path, model, opt, done, cfg, elapsed, val)
+    _save_checkpoint(ckpt_path, model, opt, done, cfg, elapsed, val, averaged)
     meta = {'steps': done, 'train_seconds': round(elapsed, 1), 'loss_ema': ema or float('nan'),
             'tasks': ','.join(names),
             'train_rollouts': int(sum(len(t.frames) for t in tasks)), 'batch': cfg.batch,
             'lr': cfg.lr, 'lr_final': cfg.lr_final, 'seed': cfg.seed,
-            'target_steps': cfg.steps, 'pushforward': cfg.pushforward, 'unroll': cfg.unroll}
+            'target_steps': cfg.steps, 'pushforward': cfg.pushforward, 'unroll': cfg.unroll,
+            'weight_ema': cfg.weight_ema}
     if val_data is not None:
         model.load_state_dict(val['best_state_dict'])  # the checkpoint keeps the last state
         meta.update(val_dir=cfg.val_dir, val_designs=cfg.val_designs, val_metric=cfg.val_metric,
                     val_best_step=val['best_step'], val_best_score=val['best_score'],
-                    val_history=val['history'])
+                    val_best_source=val['best_source'], val_history=val['history'])
+        if averaged is not None:
+            meta['val_history_ema'] = val['history_ema']
+    elif averaged is not None:
+        model.load_state_dict(averaged.module.state_dict())
     model.eval()
     save_weights(cfg.weights, model, meta)
     if progress:
