@@ -190,6 +190,61 @@ def test_pushforward_target_takes_the_rolled_state_to_the_true_next_frame(data_d
                        for s in range(frames.shape[1]))
 
 
+def test_rollout_loss_reduces_to_the_one_step_loss_and_trains(data_dir, tmp_path, capsys):
+    import torch
+
+    from diffdesign_ros.learned.model import GNS, GNSConfig
+    from diffdesign_ros.learned.simulator import walls
+    from diffdesign_ros.learned.train import (
+        TrainConfig,
+        _prepare,
+        rollout_batch,
+        rollout_loss,
+        train,
+    )
+
+    mcfg = GNSConfig(latent=8, mp_steps=1, history=2, frame_stride=30, project=False)
+    cfg = TrainConfig(model=mcfg, data_dir=str(data_dir), tasks=('contain',))
+    t = _prepare(cfg)[0]
+    torch.manual_seed(0)
+    model = GNS(mcfg)
+    gen = torch.Generator().manual_seed(1)
+    # one step without constraints: exactly the one-step acceleration loss of the same state
+    hist, kin, segs, n_valid, future = rollout_batch(t, mcfg, 3, 1, gen)
+    acc = future[:, 0] - 2 * hist[:, :, -1] + hist[:, :, -2]
+    pred = model(hist, kin, t.kin_type, segs, walls(t.data.task), n_valid)
+    one_step = (((acc - model.acc_mean) / model.acc_std - pred) ** 2).mean()
+    assert float(rollout_loss(model, t, hist, kin, segs, n_valid, future)) == pytest.approx(
+        float(one_step), rel=1e-5)
+    # without noise the start and the S targets are consecutive frames of one true rollout
+    hist, kin, segs, n_valid, future = rollout_batch(t, mcfg, 4, 3, gen, noise=False)
+    frames = t.frames[:, ::30]  # [R, S + 1, N, 2]
+    for b in range(4):
+        seq = torch.cat([hist[b, None, :, -1], future[b]])  # [4, N, 2]
+        assert any(torch.equal(seq, frames[r, s:s + 4]) for r in range(len(frames))
+                   for s in range(frames.shape[1] - 3))
+    # the gradient of a 3-step loss reaches the parameters through every step
+    loss = rollout_loss(model, t, hist, kin, segs, n_valid, future)
+    loss.backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+    assert model.decoder[0].weight.grad.abs().sum() > 0
+    # end to end, and clear errors for impossible settings
+    assert main(['train', 'gns', '--data-dir', str(data_dir), '--tasks', 'contain', '--latent',
+                 '8', '--mp-steps', '1', '--history', '2', '--frame-stride', '30', '--batch',
+                 '2', '--threads', '1', '--quiet', '--run-dir', str(tmp_path / 'r'),
+                 '--weights', str(tmp_path / 'w.pt'), '--steps', '4', '--rollout-loss', '0.5',
+                 '--rollout-steps', '3']) == 0
+    meta = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert (meta['rollout_share'], meta['rollout_steps']) == (0.5, 3)
+    assert np.isfinite(meta['loss_ema'])
+    bad = dict(data_dir=str(data_dir), tasks=('contain',), model=mcfg, steps=1,
+               run_dir=str(tmp_path / 'b'), weights=str(tmp_path / 'b.pt'))
+    with pytest.raises(ValueError, match='pushforward \\+ rollout_share'):
+        train(TrainConfig(**bad, rollout_share=0.6, pushforward=0.6), progress=False)
+    with pytest.raises(ValueError, match='rollout_steps must be in'):
+        train(TrainConfig(**bad, rollout_share=0.5, rollout_steps=6), progress=False)
+
+
 def test_eval_reports_missing_weights(data_dir, tmp_path, capsys):
     assert main(['eval', 'gns', '--weights', str(tmp_path / 'nope.pt'),
                  '--data-dir', str(data_dir), '--tasks', 'contain']) == 2

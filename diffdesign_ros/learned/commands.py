@@ -34,7 +34,8 @@ def cmd_train(args: argparse.Namespace) -> int:
               threads=args.threads, resume=args.resume, pushforward=args.pushforward,
               unroll=args.unroll, val_dir=args.val_dir or '', val_every=args.val_every,
               val_designs=args.val_designs, val_metric=args.val_metric,
-              weight_ema=args.weight_ema)
+              weight_ema=args.weight_ema, rollout_share=args.rollout_loss,
+              rollout_steps=args.rollout_steps)
     if args.weights:
         kw['weights'] = args.weights
     meta = train(config_from_args(**kw), progress=not args.quiet)
@@ -118,6 +119,10 @@ def add_parsers(sub) -> None:
                    help='share of steps trained on the model\'s own 1..--unroll step rollout '
                    '(pushforward trick; 0: noise injection only)')
     p.add_argument('--unroll', type=int, default=3, help='longest pushforward rollout')
+    p.add_argument('--rollout-loss', type=float, default=0.0, metavar='SHARE',
+                   help='share of steps trained through a --rollout-steps learned rollout, '
+                   'with gradients through every step, on the positions of each step (0: off)')
+    p.add_argument('--rollout-steps', type=int, default=4, help='length of those rollouts')
     p.add_argument('--val-dir', help='data of other designs (`data gns --seed S --out DIR`): '
                    'every --val-every steps its first --val-designs held-out designs per task '
                    'are rolled out, and the weights file gets the best state by --val-metric '

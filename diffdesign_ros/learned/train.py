@@ -17,6 +17,13 @@ model rolls out its first ``val_designs`` held-out designs per task every ``val_
 and the weights file receives the best state by ``val_metric`` (final Chamfer distance to the
 ground truth, or the Spearman correlation of learned and true energies), not the last one.
 
+Training through short rollouts (``rollout_share``): that share of the steps rolls the model
+``rollout_steps`` learned steps forward from a (noised) true state, with gradients through
+every step and its hard constraints, and regresses each step's positions on the true ones, in
+the units of the one-step loss (position error / ``acc_std``; with one step and no constraint
+active the two losses are equal). Unlike pushforward, the gradient reaches the earlier steps,
+so the model is trained on how its errors grow.
+
 Weight averaging (``weight_ema``): the rollout quality of single states jumps by up to 4x
 between checkpoints 2,500 steps apart (BENCHMARKS.md, session 4), so an exponential moving
 average of the weights (Polyak averaging, ``torch.optim.swa_utils.AveragedModel``) is kept
@@ -76,6 +83,10 @@ class TrainConfig:
     # without gradient, so the model learns to correct its own errors, not only random noise.
     pushforward: float = 0.0
     unroll: int = 3
+    # Training through short rollouts: this share of the steps is a ``rollout_steps``-step
+    # rollout with gradients through all of it (see the module docstring).
+    rollout_share: float = 0.0
+    rollout_steps: int = 4
     # Model selection by held-out rollouts: ``val_dir`` holds data of other designs than
     # ``data_dir``'s (``diffdesign data gns --seed S --out DIR``); its held-out split is rolled
     # out every ``val_every`` steps. Empty: no validation, the last state is written.
@@ -146,12 +157,60 @@ def sample_batch(t: _TaskTensors, cfg: GNSConfig, batch: int, gen: torch.Generat
     hist = t.frames[r[:, None], idx].permute(0, 2, 1, 3)  # [B, N, C + 1, 2]
     nxt = t.frames[r, time_ + k]  # [B, N, 2]
     if noise and cfg.noise_std > 0:
-        step = torch.randn(hist[:, :, 1:].shape, generator=gen) * (cfg.noise_std / math.sqrt(c))
-        walk = torch.cat([torch.zeros_like(hist[:, :, :1]), torch.cumsum(step, 2)], 2)
+        walk = _noise_walk(hist, cfg, gen)
         hist = hist + walk
         nxt = nxt + walk[:, :, -1]
     acc = nxt - 2 * hist[:, :, -1] + hist[:, :, -2]
     return hist, t.kin[r], t.segments[r], n_valid, acc
+
+
+def _noise_walk(hist: torch.Tensor, cfg: GNSConfig, gen: torch.Generator) -> torch.Tensor:
+    """GNS random-walk noise for a history ``[B, N, C + 1, 2]`` (zero at the oldest position).
+
+    The walk's last position has standard deviation ``noise_std``.
+    """
+    c = cfg.history
+    step = torch.randn(hist[:, :, 1:].shape, generator=gen) * (cfg.noise_std / math.sqrt(c))
+    return torch.cat([torch.zeros_like(hist[:, :, :1]), torch.cumsum(step, 2)], 2)
+
+
+def rollout_batch(t: _TaskTensors, cfg: GNSConfig, batch: int, steps: int,
+                  gen: torch.Generator, noise: bool = True) -> tuple[torch.Tensor, ...]:
+    """Start states and the true positions of the ``steps`` learned steps that follow.
+
+    Returns ``hist`` ``[B, N, C + 1, 2]`` (noised like :func:`sample_batch`), kinematic
+    positions, segments, ``n_valid`` ``[B]`` of the start and ``future`` ``[B, S, N, 2]``
+    (shifted by the noise of the last input position, as the one-step target is).
+    """
+    k, c = cfg.frame_stride, cfg.history
+    n_roll, n_frames = t.frames.shape[:2]
+    r = torch.randint(n_roll, (batch,), generator=gen)
+    start = torch.randint((n_frames - 1) // k - steps + 1, (batch,), generator=gen) * k
+    idx = (start[:, None] - k * torch.arange(c, -1, -1)[None]).clamp(min=0)
+    hist = t.frames[r[:, None], idx].permute(0, 2, 1, 3)
+    future = t.frames[r[:, None], start[:, None] + k * torch.arange(1, steps + 1)[None]]
+    if noise and cfg.noise_std > 0:
+        walk = _noise_walk(hist, cfg, gen)
+        hist = hist + walk
+        future = future + walk[:, None, :, -1]
+    return hist, t.kin[r], t.segments[r], torch.clamp(start // k, max=c), future
+
+
+def rollout_loss(model: GNS, t: _TaskTensors, hist: torch.Tensor, kin: torch.Tensor,
+                 segs: torch.Tensor, n_valid: torch.Tensor, future: torch.Tensor
+                 ) -> torch.Tensor:
+    """Mean over the ``S`` steps of ``|x_pred - x_true|^2 / acc_std^2`` (differentiable).
+
+    ``future`` ``[B, S, N, 2]``; the model steps with its hard constraints, as in a rollout.
+    """
+    box, tool_radius = walls(t.data.task), t.data.task.sim.tool_radius
+    c = model.cfg.history
+    losses = []
+    for i in range(future.shape[1]):
+        hist = model.step(hist, kin, t.kin_type, segs, box, tool_radius,
+                          torch.clamp(n_valid + i, max=c))
+        losses.append((((hist[:, :, -1] - future[:, i]) / model.acc_std) ** 2).mean())
+    return torch.stack(losses).mean()
 
 
 @torch.no_grad()
@@ -275,6 +334,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
 
     if not 0 <= cfg.pushforward <= 1:
         raise ValueError(f'pushforward must be in [0, 1], got {cfg.pushforward}')
+    if not 0 <= cfg.rollout_share <= 1 or cfg.pushforward + cfg.rollout_share > 1:
+        raise ValueError('rollout_share must be in [0, 1] and pushforward + rollout_share <= 1, '
+                         f'got {cfg.rollout_share} and {cfg.pushforward}')
     if not 0 <= cfg.weight_ema < 1:
         raise ValueError(f'weight_ema must be in [0, 1) (0: off), got {cfg.weight_ema}')
     torch.set_num_threads(max(1, cfg.threads))
@@ -285,6 +347,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         shortest = min((t.frames.shape[1] - 1) // cfg.model.frame_stride for t in tasks)
         if not 1 <= cfg.unroll < shortest:
             raise ValueError(f'unroll must be in [1, {shortest - 1}], got {cfg.unroll}')
+    if cfg.rollout_share > 0:
+        shortest = min((t.frames.shape[1] - 1) // cfg.model.frame_stride for t in tasks)
+        if not 1 <= cfg.rollout_steps <= shortest:
+            raise ValueError(f'rollout_steps must be in [1, {shortest}], got {cfg.rollout_steps}')
     names = [t.data.task.name for t in tasks]
     val_data = _prepare_val(cfg, names) if cfg.val_dir else None
     val_key = {'metric': cfg.val_metric, 'designs': cfg.val_designs,
@@ -331,15 +397,22 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     ema, step = None, start
     for step in bar:
         t = tasks[step % len(tasks)]
-        if cfg.pushforward > 0 and float(torch.rand(1, generator=gen)) < cfg.pushforward:
-            hist, kin, segs, n_valid, acc = pushforward_batch(t, model, cfg.batch, cfg.unroll,
-                                                              gen)
+        mixed = cfg.pushforward > 0 or cfg.rollout_share > 0
+        draw = float(torch.rand(1, generator=gen)) if mixed else 1.0
+        if draw < cfg.rollout_share:
+            hist, kin, segs, n_valid, future = rollout_batch(t, cfg.model, cfg.batch,
+                                                             cfg.rollout_steps, gen)
+            loss = rollout_loss(model, t, hist, kin, segs, n_valid, future)
         else:
-            hist, kin, segs, n_valid, acc = sample_batch(t, cfg.model, cfg.batch, gen,
-                                                         early_fraction=cfg.early_fraction)
-        target = (acc - model.acc_mean) / model.acc_std
-        pred = model(hist, kin, t.kin_type, segs, walls(t.data.task), n_valid)
-        loss = ((pred - target) ** 2).mean()
+            if draw < cfg.rollout_share + cfg.pushforward:
+                hist, kin, segs, n_valid, acc = pushforward_batch(t, model, cfg.batch,
+                                                                  cfg.unroll, gen)
+            else:
+                hist, kin, segs, n_valid, acc = sample_batch(t, cfg.model, cfg.batch, gen,
+                                                             early_fraction=cfg.early_fraction)
+            target = (acc - model.acc_mean) / model.acc_std
+            pred = model(hist, kin, t.kin_type, segs, walls(t.data.task), n_valid)
+            loss = ((pred - target) ** 2).mean()
         for group in opt.param_groups:
             group['lr'] = _lr(cfg, step)
         opt.zero_grad(set_to_none=True)
@@ -374,7 +447,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             'train_rollouts': int(sum(len(t.frames) for t in tasks)), 'batch': cfg.batch,
             'lr': cfg.lr, 'lr_final': cfg.lr_final, 'seed': cfg.seed,
             'target_steps': cfg.steps, 'pushforward': cfg.pushforward, 'unroll': cfg.unroll,
-            'weight_ema': cfg.weight_ema}
+            'weight_ema': cfg.weight_ema, 'rollout_share': cfg.rollout_share,
+            'rollout_steps': cfg.rollout_steps}
     if val_data is not None:
         model.load_state_dict(val['best_state_dict'])  # the checkpoint keeps the last state
         meta.update(val_dir=cfg.val_dir, val_designs=cfg.val_designs, val_metric=cfg.val_metric,
