@@ -20,9 +20,11 @@ ground truth, or the Spearman correlation of learned and true energies), not the
 Training through short rollouts (``rollout_share``): that share of the steps rolls the model
 ``rollout_steps`` learned steps forward from a (noised) true state, with gradients through
 every step and its hard constraints, and regresses each step's positions on the true ones, in
-the units of the one-step loss (position error / ``acc_std``; with one step and no constraint
-active the two losses are equal). Unlike pushforward, the gradient reaches the earlier steps,
-so the model is trained on how its errors grow.
+the units of the one-step loss: the position error after ``i`` steps is divided by ``acc_std``
+and by ``i (i + 1) / 2``, the growth of the error of a constant acceleration error, so every
+step weighs alike (with one step and no constraint active the two losses are equal). Unlike
+pushforward, the gradient reaches the earlier steps, so the model is trained on how its errors
+grow.
 
 Weight averaging (``weight_ema``): the rollout quality of single states jumps by up to 4x
 between checkpoints 2,500 steps apart (BENCHMARKS.md, session 4), so an exponential moving
@@ -199,9 +201,12 @@ def rollout_batch(t: _TaskTensors, cfg: GNSConfig, batch: int, steps: int,
 def rollout_loss(model: GNS, t: _TaskTensors, hist: torch.Tensor, kin: torch.Tensor,
                  segs: torch.Tensor, n_valid: torch.Tensor, future: torch.Tensor
                  ) -> torch.Tensor:
-    """Mean over the ``S`` steps of ``|x_pred - x_true|^2 / acc_std^2`` (differentiable).
+    """Mean over steps ``i = 1..S`` of ``|x_pred - x_true|^2 / (acc_std i (i + 1) / 2)^2``.
 
-    ``future`` ``[B, S, N, 2]``; the model steps with its hard constraints, as in a rollout.
+    Differentiable through every step. ``future`` ``[B, S, N, 2]``; the model steps with its
+    hard constraints, as in a rollout. A constant acceleration error ``e`` moves the position
+    by ``e i (i + 1) / 2`` after ``i`` steps, so each term is the acceleration error it
+    implies, in the units of the one-step loss.
     """
     box, tool_radius = walls(t.data.task), t.data.task.sim.tool_radius
     c = model.cfg.history
@@ -209,7 +214,9 @@ def rollout_loss(model: GNS, t: _TaskTensors, hist: torch.Tensor, kin: torch.Ten
     for i in range(future.shape[1]):
         hist = model.step(hist, kin, t.kin_type, segs, box, tool_radius,
                           torch.clamp(n_valid + i, max=c))
-        losses.append((((hist[:, :, -1] - future[:, i]) / model.acc_std) ** 2).mean())
+        growth = (i + 1) * (i + 2) / 2
+        err = (hist[:, :, -1] - future[:, i]) / (model.acc_std * growth)
+        losses.append((err ** 2).mean())
     return torch.stack(losses).mean()
 
 
