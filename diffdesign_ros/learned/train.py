@@ -327,6 +327,28 @@ def _validate(model: GNS, val_data: list, val: dict, step: int, metric: str,
                                     model.state_dict().items()})
 
 
+def _step_loss(cfg: TrainConfig, model: GNS, t: _TaskTensors, gen: torch.Generator
+               ) -> torch.Tensor:
+    """Loss of one training step on task ``t``: rollout, pushforward or noise (one-step).
+
+    One draw picks the kind (none if neither ``rollout_share`` nor ``pushforward`` is set).
+    """
+    mixed = cfg.pushforward > 0 or cfg.rollout_share > 0
+    draw = float(torch.rand(1, generator=gen)) if mixed else 1.0
+    if draw < cfg.rollout_share:
+        hist, kin, segs, n_valid, future = rollout_batch(t, cfg.model, cfg.batch,
+                                                         cfg.rollout_steps, gen)
+        return rollout_loss(model, t, hist, kin, segs, n_valid, future)
+    if draw < cfg.rollout_share + cfg.pushforward:
+        hist, kin, segs, n_valid, acc = pushforward_batch(t, model, cfg.batch, cfg.unroll, gen)
+    else:
+        hist, kin, segs, n_valid, acc = sample_batch(t, cfg.model, cfg.batch, gen,
+                                                     early_fraction=cfg.early_fraction)
+    target = (acc - model.acc_mean) / model.acc_std
+    pred = model(hist, kin, t.kin_type, segs, walls(t.data.task), n_valid)
+    return ((pred - target) ** 2).mean()
+
+
 def _validate_all(model: GNS, averaged: AveragedModel | None, val_data: list, val: dict,
                   step: int, metric: str) -> None:
     """Score the trained state and, if kept, the weight average (see :func:`_validate`)."""
@@ -403,23 +425,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                unit='step', disable=not progress, mininterval=2.0)
     ema, step = None, start
     for step in bar:
-        t = tasks[step % len(tasks)]
-        mixed = cfg.pushforward > 0 or cfg.rollout_share > 0
-        draw = float(torch.rand(1, generator=gen)) if mixed else 1.0
-        if draw < cfg.rollout_share:
-            hist, kin, segs, n_valid, future = rollout_batch(t, cfg.model, cfg.batch,
-                                                             cfg.rollout_steps, gen)
-            loss = rollout_loss(model, t, hist, kin, segs, n_valid, future)
-        else:
-            if draw < cfg.rollout_share + cfg.pushforward:
-                hist, kin, segs, n_valid, acc = pushforward_batch(t, model, cfg.batch,
-                                                                  cfg.unroll, gen)
-            else:
-                hist, kin, segs, n_valid, acc = sample_batch(t, cfg.model, cfg.batch, gen,
-                                                             early_fraction=cfg.early_fraction)
-            target = (acc - model.acc_mean) / model.acc_std
-            pred = model(hist, kin, t.kin_type, segs, walls(t.data.task), n_valid)
-            loss = ((pred - target) ** 2).mean()
+        loss = _step_loss(cfg, model, tasks[step % len(tasks)], gen)
         for group in opt.param_groups:
             group['lr'] = _lr(cfg, step)
         opt.zero_grad(set_to_none=True)
