@@ -17,7 +17,8 @@ held-out goals of seed 4242):
   central difference of the learned energy with step ``--fd-h`` per coordinate, which says
   whether the autograd gradient describes the energy at the scale Adam moves on.
 
-Usage: ``.venv/bin/python bench/adam_gradients.py [--goals 8] [--fd-goals 2] [--json]``
+Usage: ``.venv/bin/python bench/adam_gradients.py [--goals 8] [--fd-goals 2] [--weights W]
+[--json]``
 (about 10 min per variant on one thread, most of it the finite differences).
 """
 
@@ -113,11 +114,12 @@ def main() -> None:
     ap.add_argument('--fd-goals', type=int, default=2,
                     help='goals whose 8 starts get a finite-difference gradient')
     ap.add_argument('--fd-h', type=float, default=0.01, help='finite-difference step')
+    ap.add_argument('--weights', help='learned simulator weights (default: the shipped file)')
     ap.add_argument('--threads', type=int, default=1)
     ap.add_argument('--json', action='store_true')
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    learned, gt = LearnedSimulator(), GroundTruthSimulator()
+    learned, gt = LearnedSimulator(args.weights), GroundTruthSimulator()
     etas = tuple(args.etas)
     out = [measure(v, args.goals, args.contact, etas, args.fd_goals, args.fd_h, learned, gt)
            for v in ('contain', 'contain_shift')]
