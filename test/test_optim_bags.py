@@ -431,6 +431,17 @@ def test_baselines_resume_reuses_finished_runs_and_refuses_other_settings(tmp_pa
     with pytest.raises(ValueError, match='other settings.*model'):
         run_baselines(cfg, model, ground_truth=model, runs_dir=runs, model_tag='w2',
                       progress=False)
+    # the model is compared by its hash: the same weights under another file name are reused
+    hashed = tmp_path / 'hashed'
+    run_baselines(cfg, model, ground_truth=model, runs_dir=hashed, progress=False,
+                  model_tag='a.pt sha256:0123')
+    model.calls = 0
+    same = run_baselines(cfg, model, ground_truth=model, runs_dir=hashed, progress=False,
+                         model_tag='copy/b.pt sha256:0123')
+    assert same['reused_runs'] == 2 and model.calls == 0
+    with pytest.raises(ValueError, match='differ: model'):
+        run_baselines(cfg, model, ground_truth=model, runs_dir=hashed, progress=False,
+                      model_tag='a.pt sha256:0124')
     other = BaselineConfig(variants=('contain',), methods=('cem',), n_tasks=2, budget=16,
                            checkpoints=(16,), options={'cem': {'population': 8}})
     with pytest.raises(ValueError, match='differ: budget, checkpoints'):

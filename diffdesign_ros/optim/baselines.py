@@ -196,8 +196,19 @@ def run_settings(cfg: BaselineConfig, variant: str, method: str, goal, model_tag
         'checkpoints': list(cfg.checkpoints), 'model': model_tag}))
 
 
+def _same_model(a, b) -> bool:
+    """Compare two model tags by their ``sha256:`` part if both have one (names may differ)."""
+    def key(tag):
+        return tag[tag.index('sha256:'):] if isinstance(tag, str) and 'sha256:' in tag else tag
+    return key(a) == key(b)
+
+
 def _load_record(path: Path, settings: dict) -> dict | None:
-    """Return the run stored at ``path`` if measured under ``settings``; None if absent."""
+    """Return the run stored at ``path`` if measured under ``settings``; None if absent.
+
+    The learned model is compared by its weights' hash, so a copy of the same file under
+    another name or path is the same model.
+    """
     if not path.is_file():
         return None
     try:
@@ -205,8 +216,9 @@ def _load_record(path: Path, settings: dict) -> dict | None:
         stored, run = blob['settings'], blob['run']
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
         raise ValueError(f'{path}: not a baseline run record ({exc}); remove it') from None
-    if stored != settings:
-        diff = sorted(k for k in set(stored) | set(settings) if stored.get(k) != settings.get(k))
+    diff = sorted(k for k in set(stored) | set(settings) if stored.get(k) != settings.get(k)
+                  and not (k == 'model' and _same_model(stored.get(k), settings.get(k))))
+    if diff:
         raise ValueError(f'{path} was measured with other settings (differ: {", ".join(diff)});'
                          ' use another output directory or remove the old records')
     return run
