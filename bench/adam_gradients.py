@@ -30,6 +30,7 @@ import json
 import numpy as np
 import torch
 
+from diffdesign_ros.learned.model import closest_points
 from diffdesign_ros.learned.simulator import LearnedSimulator
 from diffdesign_ros.optim.baselines import BaselineConfig, heldout_goals
 from diffdesign_ros.optim.methods import AdamOptions, adam_init
@@ -37,14 +38,14 @@ from diffdesign_ros.physics.simulator import GroundTruthSimulator
 from diffdesign_ros.physics.tasks import load_task
 
 
-def segment_distance(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
-    """Distance of every point ``[..., N, 2]`` to the nearest of ``segments`` ``[K, 2, 2]``."""
-    a, b = segments[:, 0], segments[:, 1]
-    ab = b - a
-    ap = points[..., None, :] - a  # [..., N, K, 2]
-    t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0, 1)
-    d = np.linalg.norm(ap - t[..., None] * ab, axis=-1)
-    return d.min(-1)
+def tool_distance(frames: np.ndarray, tool: np.ndarray) -> np.ndarray:
+    """Distance of every fluid particle ``[F, N, 2]`` to the nearest tool segment ``[K, 2, 2]``.
+
+    The model's own closest-point query (:func:`diffdesign_ros.learned.model.closest_points`),
+    with the frames as its batch.
+    """
+    seg = torch.as_tensor(tool, dtype=torch.float64).expand(len(frames), -1, -1, -1)
+    return closest_points(torch.as_tensor(frames, dtype=torch.float64), seg)[1].numpy()
 
 
 def fd_gradient(learned, task, x: np.ndarray, h: float) -> np.ndarray:
@@ -73,16 +74,13 @@ def measure(variant: str, goals: int, contact: float, etas: tuple[float, ...], f
         task = load_task(variant, goal=goal)
         x = adam_init(task, AdamOptions(batch=batch, init='random'), gi).x.detach().numpy()
         roll = gt.rollout(task, x, return_frames=True)
-        k = roll.n_tool_segments
-        for j in range(len(x)):
-            d = segment_distance(roll.frames[:, j], roll.segments[j, :k])  # [F, N]
-            rows.append({'goal': gi, 'touch': bool((d < contact).any()),
-                         'closest': float(d.min())})
         e_l, g = learned.energy_and_grad(task, x)
         e_gt = gt.energy(task, x)
         norm = np.linalg.norm(g, axis=1)
         for j in range(len(x)):
-            rows[len(rows) - len(x) + j]['grad_norm'] = float(norm[j])
+            d = tool_distance(roll.frames[:, j], roll.segments[j, :roll.n_tool_segments])
+            rows.append({'goal': gi, 'touch': bool((d < contact).any()),
+                         'closest': float(d.min()), 'grad_norm': float(norm[j])})
         unit = g / np.where(norm > 0, norm, 1.0)[:, None]
         rand = rng.normal(size=g.shape)
         rand /= np.linalg.norm(rand, axis=1, keepdims=True)

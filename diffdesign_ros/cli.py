@@ -254,7 +254,8 @@ def cmd_baselines(args: argparse.Namespace) -> int:
     if not weights.is_file():
         raise SystemExit(f'--weights: no such file: {weights}')
     tag = f'{weights.name} sha256:{hashlib.sha256(weights.read_bytes()).hexdigest()[:16]}'
-    model = make_simulator('learned', weights=str(weights))
+    # --report runs nothing: the weights' hash is enough to match the stored runs
+    model = None if args.report else make_simulator('learned', weights=str(weights))
     summary = run_baselines(cfg, model, bag_dir=args.bags, runs_dir=Path(args.out) / 'runs',
                             model_tag=tag, progress=not args.quiet, report_only=args.report)
     if summary['reused_runs']:

@@ -142,6 +142,16 @@ def statistics(tasks: list[_TaskTensors], cfg: GNSConfig) -> dict[str, torch.Ten
             'acc_mean': a.mean(0).float(), 'acc_std': a.std(0).clamp(min=1e-8).float()}
 
 
+def _history(t: _TaskTensors, r: torch.Tensor, time_: torch.Tensor, k: int, c: int
+             ) -> torch.Tensor:
+    """Return the true positions ``[B, N, C + 1, 2]`` of rollouts ``r``, ``time_ - k C .. time_``.
+
+    Frames before the start are the initial frame (the padding the model sees at rest).
+    """
+    idx = (time_[:, None] - k * torch.arange(c, -1, -1)[None]).clamp(min=0)  # [B, C + 1]
+    return t.frames[r[:, None], idx].permute(0, 2, 1, 3)
+
+
 def sample_batch(t: _TaskTensors, cfg: GNSConfig, batch: int, gen: torch.Generator,
                  noise: bool = True, early_fraction: float = 0.1) -> tuple[torch.Tensor, ...]:
     """One training batch of a task: history, kinematics, segments, n_valid, target acc."""
@@ -155,8 +165,7 @@ def sample_batch(t: _TaskTensors, cfg: GNSConfig, batch: int, gen: torch.Generat
     time_ = torch.where(early, torch.randint(c + 1, (batch,), generator=gen) * k, time_)
     time_ = torch.where(time_ < k * c, time_ - time_ % k, time_)  # early: on the rollout grid
     n_valid = torch.clamp(time_ // k, max=c)
-    idx = (time_[:, None] - k * torch.arange(c, -1, -1)[None]).clamp(min=0)  # [B, C + 1]
-    hist = t.frames[r[:, None], idx].permute(0, 2, 1, 3)  # [B, N, C + 1, 2]
+    hist = _history(t, r, time_, k, c)
     nxt = t.frames[r, time_ + k]  # [B, N, 2]
     if noise and cfg.noise_std > 0:
         walk = _noise_walk(hist, cfg, gen)
@@ -188,8 +197,7 @@ def rollout_batch(t: _TaskTensors, cfg: GNSConfig, batch: int, steps: int,
     n_roll, n_frames = t.frames.shape[:2]
     r = torch.randint(n_roll, (batch,), generator=gen)
     start = torch.randint((n_frames - 1) // k - steps + 1, (batch,), generator=gen) * k
-    idx = (start[:, None] - k * torch.arange(c, -1, -1)[None]).clamp(min=0)
-    hist = t.frames[r[:, None], idx].permute(0, 2, 1, 3)
+    hist = _history(t, r, start, k, c)
     future = t.frames[r[:, None], start[:, None] + k * torch.arange(1, steps + 1)[None]]
     if noise and cfg.noise_std > 0:
         walk = _noise_walk(hist, cfg, gen)
@@ -235,8 +243,7 @@ def pushforward_batch(t: _TaskTensors, model: GNS, batch: int, unroll: int,
     r = torch.randint(n_roll, (batch,), generator=gen)
     # start (the last true frame) on the rollout grid, so the history is always defined
     start = torch.randint((n_frames - 1) // k - u, (batch,), generator=gen) * k
-    idx = (start[:, None] - k * torch.arange(c, -1, -1)[None]).clamp(min=0)
-    hist = t.frames[r[:, None], idx].permute(0, 2, 1, 3)
+    hist = _history(t, r, start, k, c)
     kin, segs = t.kin[r], t.segments[r]
     box, tool_radius = walls(t.data.task), t.data.task.sim.tool_radius
     was_training = model.training
@@ -391,7 +398,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     ckpt_path = Path(cfg.run_dir) / 'checkpoint.pt'
     model = GNS(cfg.model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    start, elapsed0 = 0, 0.0
+    start, elapsed0, stored_ema = 0, 0.0, None
     if cfg.resume and ckpt_path.is_file():
         blob = torch.load(ckpt_path, map_location='cpu', weights_only=True)
         if GNSConfig.from_dict(blob['config']) != cfg.model:
@@ -400,7 +407,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         model.load_state_dict(blob['state_dict'])
         opt.load_state_dict(blob['optimizer'])
         start, elapsed0 = int(blob['step']), float(blob.get('elapsed_s', 0.0))
-        stored_val = blob.get('val') or {}
+        stored_val, stored_ema = blob.get('val') or {}, blob.get('ema')
         if (val_data is not None and all(stored_val.get(k) == v for k, v in val_key.items())
                 and stored_val.get('ema') == val_key.get('ema')):
             # same validation: the history and the best state carry over
@@ -415,7 +422,6 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     if cfg.weight_ema:
         averaged = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(cfg.weight_ema),
                                  use_buffers=True)
-        stored_ema = blob.get('ema') if cfg.resume and ckpt_path.is_file() else None
         if stored_ema and stored_ema.get('decay') == cfg.weight_ema:
             averaged.module.load_state_dict(stored_ema['state_dict'])
             averaged.n_averaged.fill_(int(stored_ema['n']))

@@ -196,11 +196,9 @@ def run_settings(cfg: BaselineConfig, variant: str, method: str, goal, model_tag
         'checkpoints': list(cfg.checkpoints), 'model': model_tag}))
 
 
-def _same_model(a, b) -> bool:
-    """Compare two model tags by their ``sha256:`` part if both have one (names may differ)."""
-    def key(tag):
-        return tag[tag.index('sha256:'):] if isinstance(tag, str) and 'sha256:' in tag else tag
-    return key(a) == key(b)
+def _model_key(tag):
+    """Return the part of a model tag naming the weights: from ``sha256:`` on, if present."""
+    return tag[tag.index('sha256:'):] if isinstance(tag, str) and 'sha256:' in tag else tag
 
 
 def _load_record(path: Path, settings: dict) -> dict | None:
@@ -214,11 +212,12 @@ def _load_record(path: Path, settings: dict) -> dict | None:
     try:
         blob = json.loads(path.read_text())
         stored, run = blob['settings'], blob['run']
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        stored = {**stored, 'model': _model_key(stored.get('model'))}
+    except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
         raise ValueError(f'{path}: not a baseline run record ({exc}); remove it') from None
-    diff = sorted(k for k in set(stored) | set(settings) if stored.get(k) != settings.get(k)
-                  and not (k == 'model' and _same_model(stored.get(k), settings.get(k))))
-    if diff:
+    settings = {**settings, 'model': _model_key(settings.get('model'))}
+    if stored != settings:
+        diff = sorted(k for k in set(stored) | set(settings) if stored.get(k) != settings.get(k))
         raise ValueError(f'{path} was measured with other settings (differ: {", ".join(diff)});'
                          ' use another output directory or remove the old records')
     return run
