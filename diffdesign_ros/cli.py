@@ -257,7 +257,8 @@ def cmd_baselines(args: argparse.Namespace) -> int:
     # --report runs nothing: the weights' hash is enough to match the stored runs
     model = None if args.report else make_simulator('learned', weights=str(weights))
     summary = run_baselines(cfg, model, bag_dir=args.bags, runs_dir=Path(args.out) / 'runs',
-                            model_tag=tag, progress=not args.quiet, report_only=args.report)
+                            model_tag=tag, progress=not args.quiet, report_only=args.report,
+                            goals=args.goals)
     if summary['reused_runs']:
         print(f'reused {summary["reused_runs"]} finished run(s) from {Path(args.out) / "runs"}')
     if summary['missing_runs']:
@@ -427,6 +428,11 @@ def _add_ros_parsers(sub) -> None:
                    'defaults per method, e.g. \'{"adam": {"batch": 4, "lr": 0.03}}\' '
                    '(default adam batch 8 lr 0.03, cem population 16; init is random)')
     p.add_argument('--seed', type=int, default=4242, help='seed of the held-out goals')
+    p.add_argument('--goals', type=int, nargs='+', metavar='I',
+                   help='only the held-out goals with these indices (0 .. --tasks - 1) of each '
+                   'variant, to split a campaign over processes or machines sharing --out; '
+                   'the table and plot then cover those runs only (run --report without '
+                   '--goals for the whole campaign)')
     p.add_argument('--weights', help='learned simulator weights (default: shipped)')
     p.add_argument('--bags', help='also record every run to a bag in this directory')
     p.add_argument('--out', default='out/baselines', help='output directory')

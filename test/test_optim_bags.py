@@ -485,6 +485,34 @@ def test_baselines_report_only_summarises_finished_runs_and_names_the_missing(tm
     assert '| 0/1 |' in paths['md'].read_text() and paths['png'].stat().st_size > 10_000
 
 
+def test_baselines_goal_selection_splits_a_campaign(tmp_path):
+    """Two calls on disjoint goals fill one runs dir; together they equal the whole campaign."""
+    from diffdesign_ros.optim.baselines import BaselineConfig, run_baselines
+
+    cfg = BaselineConfig(variants=('contain', 'contain_shift'), methods=('cem',), n_tasks=3,
+                         budget=16, checkpoints=(16,), options={'cem': {'population': 8}})
+    runs = tmp_path / 'runs'
+    model = CountingModel()
+    one = run_baselines(cfg, model, ground_truth=model, runs_dir=runs, model_tag='w1',
+                        progress=False, goals=[1])
+    assert sorted(p.stem for p in runs.iterdir()) == ['baseline-contain-cem-c01',
+                                                      'baseline-contain_shift-cem-c01']
+    assert [r['variant'] for r in one['runs']] == ['contain', 'contain_shift']
+    run_baselines(cfg, model, ground_truth=model, runs_dir=runs, model_tag='w1',
+                  progress=False, goals=(0, 2))
+    model.calls = 0
+    whole = run_baselines(cfg, model, ground_truth=model, runs_dir=runs, model_tag='w1',
+                          report_only=True, progress=False)
+    assert whole['missing_runs'] == [] and len(whole['runs']) == 6 and model.calls == 0
+    alone = run_baselines(cfg, model, ground_truth=model, runs_dir=tmp_path / 'alone',
+                          model_tag='w1', progress=False)
+    assert whole['runs'] == alone['runs']  # a split campaign is the same campaign
+    for bad in ([3], [-1], []):
+        with pytest.raises(ValueError, match='goals must be a non-empty selection of 0..2'):
+            run_baselines(cfg, model, ground_truth=model, runs_dir=runs, progress=False,
+                          goals=bad)
+
+
 def test_pytest_process_refuses_to_reexecute():
     """The conftest guard: a re-exec here would run the suite into pytest's captured output."""
     from diffdesign_ros.nodes.rosenv import ensure_ros_environment

@@ -232,7 +232,7 @@ def _save_record(path: Path, settings: dict, run: dict) -> None:
 
 def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=None,
                   runs_dir=None, model_tag: str = '', progress: bool = True,
-                  report_only: bool = False) -> dict:
+                  report_only: bool = False, goals=None) -> dict:
     """Run every (variant, method, goal) and return curves, per-run records and the table.
 
     ``simulator`` is the learned backend (``energy`` and ``energy_and_grad``); ``ground_truth``
@@ -242,9 +242,12 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
     (``model_tag`` names the learned model, e.g. a hash of its weights file); the bag of a run
     that was interrupted is moved aside to ``<bag_dir>/.partial/`` and the run repeated.
     ``report_only`` (needs ``runs_dir``) runs nothing: the summary covers the stored runs and
-    lists the others under ``missing_runs``.
+    lists the others under ``missing_runs``. ``goals`` (indices into the ``n_tasks`` held-out
+    goals of each variant; default all) restricts the call to those runs, so a campaign can be
+    split over processes or machines that share ``runs_dir``; the summary then covers them only.
     """
     cfg.validate()
+    goals = _goal_selection(goals, cfg.n_tasks)
     if report_only and runs_dir is None:
         raise ValueError('report_only needs runs_dir, the directory of the finished runs')
     if ground_truth is None and not report_only:
@@ -253,7 +256,8 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
         ground_truth = GroundTruthSimulator()
     models = {'learned': simulator, 'ground_truth': ground_truth}
     jobs = [(v, m, gi, g) for v in cfg.variants
-            for gi, g in enumerate(heldout_goals(v, cfg.n_tasks, cfg.seed)) for m in cfg.methods]
+            for gi, g in enumerate(heldout_goals(v, cfg.n_tasks, cfg.seed)) if gi in goals
+            for m in cfg.methods]
     it = jobs
     if progress:
         from tqdm import tqdm  # noqa: PLC0415
@@ -287,6 +291,18 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
     summary['reused_runs'] = reused
     summary['missing_runs'] = missing
     return summary
+
+
+def _goal_selection(goals, n_tasks: int) -> set[int]:
+    """Return the goal indices to run: all of ``range(n_tasks)`` or the given ones, checked."""
+    if goals is None:
+        return set(range(n_tasks))
+    chosen = {int(g) for g in goals}
+    bad = sorted(g for g in chosen if not 0 <= g < n_tasks)
+    if not chosen or bad:
+        raise ValueError(f'goals must be a non-empty selection of 0..{n_tasks - 1} '
+                         f'(n_tasks={n_tasks}), got {sorted(chosen) or "none"}')
+    return chosen
 
 
 def _run_one(cfg: BaselineConfig, models: dict, variant: str, method: str, gi: int,
