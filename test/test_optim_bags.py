@@ -466,7 +466,7 @@ def test_baselines_report_only_summarises_finished_runs_and_names_the_missing(tm
     empty = run_baselines(cfg, CountingModel(), report_only=True, runs_dir=runs,
                           model_tag='w1', progress=False)
     assert empty['runs'] == [] and len(empty['missing_runs']) == 4
-    assert '| contain | adam (learned) | - | 0/0 |' in table(empty)
+    assert '| contain | adam (learned) | - | - | 0/0 |' in table(empty)
     model = CountingModel()
     full = run_baselines(cfg, model, ground_truth=model, runs_dir=runs, model_tag='w1',
                          progress=False)
@@ -483,6 +483,31 @@ def test_baselines_report_only_summarises_finished_runs_and_names_the_missing(tm
         'ground_truth']
     paths = save(part, tmp_path / 'out')
     assert '| 0/1 |' in paths['md'].read_text() and paths['png'].stat().st_size > 10_000
+    gain = full['runs'][0]['initial_ground_truth'] - full['runs'][0]['ground_truth'][-1]
+    assert part['gains']['contain/adam']['mean'] == pytest.approx(gain)
+    assert f'| {gain:.3f} +- 0.000 | ' in table(part)
+
+
+def test_fisher_exact_one_sided_matches_hand_counts():
+    from math import comb
+
+    from diffdesign_ros.optim.baselines import BaselineConfig, fisher_greater, summarise, table
+
+    # 3 of 8 fail against 1 of 8: P(X >= 3), X ~ Hypergeom(16 runs, 4 failed, 8 drawn)
+    assert fisher_greater(3, 8, 1, 8) == pytest.approx(
+        (comb(4, 3) * comb(12, 5) + comb(4, 4) * comb(12, 4)) / comb(16, 8))
+    assert fisher_greater(0, 8, 5, 8) == 1.0  # no failure is never evidence of more failures
+    assert fisher_greater(8, 8, 0, 8) == pytest.approx(1 / comb(16, 8))
+    assert fisher_greater(1, 0, 0, 3) is None
+    cfg = BaselineConfig(methods=('adam',), n_tasks=2, budget=16, checkpoints=(16,))
+    runs = [{'variant': v, 'method': 'adam', 'initial_ground_truth': -0.2,
+             'ground_truth': [e], 'learned': [e]}
+            for v, e in (('contain', -0.3), ('contain', -0.3), ('contain_shift', -0.2),
+                         ('contain_shift', -0.3))]
+    summary = summarise(cfg, runs)
+    assert summary['shift_failures']['adam']['with_shift'] == {'failed': 1, 'runs': 2}
+    assert summary['shift_failures']['adam']['p_one_sided'] == pytest.approx(0.5)
+    assert 'adam failed in 1/2 runs with shift and 0/2 without' in table(summary)
 
 
 def test_baselines_goal_selection_splits_a_campaign(tmp_path):

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from math import comb
 from pathlib import Path
 
 import numpy as np
@@ -372,23 +373,46 @@ def summarise(cfg: BaselineConfig, runs: list[dict]) -> dict:
     A run fails if its final ground-truth best improves on its initial (first batch) ground
     truth best by less than ``cfg.fail_margin``.
     """
-    curves = {}
-    failures = {}
+    curves, failures, gains = {}, {}, {}
     for v in cfg.variants:
         for m in cfg.methods:
             sel = [r for r in runs if r['variant'] == v and r['method'] == m]
             curves[f'{v}/{m}'] = {kind: _mean_std([r[kind] for r in sel])
                                   for kind in ('learned', 'ground_truth')}
-            fails = [r['initial_ground_truth'] - _last(r['ground_truth']) < cfg.fail_margin
-                     for r in sel]
-            failures[f'{v}/{m}'] = {'failed': int(sum(fails)), 'runs': len(sel)}
+            gain = [r['initial_ground_truth'] - _last(r['ground_truth']) for r in sel]
+            failures[f'{v}/{m}'] = {'failed': int(sum(g < cfg.fail_margin for g in gain)),
+                                    'runs': len(sel)}
+            gains[f'{v}/{m}'] = ({'mean': float(np.mean(gain)), 'std': float(np.std(gain))}
+                                 if gain else {'mean': None, 'std': None})
+    shift = {}
+    if {'contain', 'contain_shift'} <= set(cfg.variants):
+        for m in cfg.methods:
+            a, b = failures[f'contain_shift/{m}'], failures[f'contain/{m}']
+            shift[m] = {'with_shift': a, 'without_shift': b,
+                        'p_one_sided': fisher_greater(a['failed'], a['runs'], b['failed'],
+                                                      b['runs'])}
     return {'config': {'variants': list(cfg.variants), 'methods': list(cfg.methods),
                        'n_tasks': cfg.n_tasks, 'budget': cfg.budget,
                        'budgets': {m: cfg.budget_of(m) for m in cfg.methods},
                        'backends': {m: cfg.backend_of(m) for m in cfg.methods},
                        'checkpoints': list(cfg.checkpoints), 'seed': cfg.seed,
                        'options': cfg.options, 'fail_margin': cfg.fail_margin},
-            'curves': curves, 'failures': failures, 'runs': runs}
+            'curves': curves, 'failures': failures, 'gains': gains, 'shift_failures': shift,
+            'runs': runs}
+
+
+def fisher_greater(fail_a: int, n_a: int, fail_b: int, n_b: int) -> float | None:
+    """One-sided Fisher exact p-value that group a fails more often than group b.
+
+    P(X >= fail_a) for X hypergeometric: ``n_a`` runs drawn from ``n_a + n_b`` of which
+    ``fail_a + fail_b`` failed. None if a group has no runs.
+    """
+    if n_a < 1 or n_b < 1:
+        return None
+    k, n = fail_a + fail_b, n_a + n_b
+    total = comb(n, n_a)
+    return float(sum(comb(k, x) * comb(n - k, n_a - x)
+                     for x in range(fail_a, min(k, n_a) + 1)) / total)
 
 
 def plot(summary: dict, path: str | Path) -> Path:
@@ -443,7 +467,8 @@ def table(summary: dict, at: tuple[int, ...] = (100, 250, 500, 1000)) -> str:
     ends = {b for b in cfg.get('budgets', {}).values() if b in cps}
     cols = sorted({c for c in at if c in cps} | ends) or cps[-1:]
     lines = ['| task | method (backend) | ' + ' | '.join(f'{c} calls' for c in cols)
-             + ' | failed / runs |', '| --- | --- |' + ' ---: |' * (len(cols) + 1)]
+             + ' | GT gain on initial | failed / runs |',
+             '| --- | --- |' + ' ---: |' * (len(cols) + 2)]
     for key, entry in summary['curves'].items():
         v, m = key.split('/')
         cells = []
@@ -453,9 +478,17 @@ def table(summary: dict, at: tuple[int, ...] = (100, 250, 500, 1000)) -> str:
             cells.append('-' if not g['mean'] or g['mean'][k] is None else
                          f'{g["mean"][k]:.3f} +- {g["std"][k]:.3f} ({lrn["mean"][k]:.3f})')
         f = summary['failures'][key]
+        g = summary.get('gains', {}).get(key, {})
+        gain = '-' if g.get('mean') is None else f'{g["mean"]:.3f} +- {g["std"]:.3f}'
         on = cfg.get('backends', {}).get(m, 'learned')
         lines.append(f'| {v} | {m} ({on}) | ' + ' | '.join(cells)
-                     + f' | {f["failed"]}/{f["runs"]} |')
+                     + f' | {gain} | {f["failed"]}/{f["runs"]} |')
+    for m, t in summary.get('shift_failures', {}).items():
+        a, b, p = t['with_shift'], t['without_shift'], t['p_one_sided']
+        lines.append(f'\n{m} failed in {a["failed"]}/{a["runs"]} runs with shift and '
+                     f'{b["failed"]}/{b["runs"]} without'
+                     + ('' if p is None else f' (one-sided Fisher exact p = {p:.2f} for '
+                        '"fails more often with shift")') + '.')
     return '\n'.join(lines)
 
 
