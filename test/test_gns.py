@@ -7,7 +7,14 @@ import pytest
 import torch
 
 from diffdesign_ros.learned.graph import brute_force_graph, radius_graph
-from diffdesign_ros.learned.model import GNS, TOOL, GNSConfig
+from diffdesign_ros.learned.model import (
+    GNS,
+    TOOL,
+    GNSConfig,
+    fluid_density,
+    fluid_pairs,
+    limit_density,
+)
 from diffdesign_ros.learned.simulator import (
     LearnedSimulator,
     load_weights,
@@ -202,3 +209,67 @@ def test_bad_weights_files_give_clear_errors(tmp_path):
     torch.save(blob, tmp_path / 'v99.pt')
     with pytest.raises(ValueError, match='version'):
         load_weights(tmp_path / 'v99.pt')
+
+
+def _clump(b=2, n=80, seed=0):
+    """``b`` scenes of ``n`` fluid particles: a dense clump plus a loose, uncompressed row."""
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.empty(b, n, 2, dtype=torch.float64)
+    x[:, :60] = 0.5 + 0.004 * torch.rand(b, 60, 2, generator=gen, dtype=torch.float64)
+    x[:, 60:, 0] = 0.1 + 0.02 * torch.arange(n - 60, dtype=torch.float64)  # 0.02 > R apart
+    x[:, 60:, 1] = 0.8
+    return x
+
+
+def test_fluid_pairs_drops_kinematic_senders_and_reindexes():
+    pos = torch.cat([_clump(2, 70), torch.full((2, 5, 2), 0.501, dtype=torch.float64)], 1)
+    s, r = radius_graph(pos, 0.015, n_receivers=70)  # 70 fluid + 5 kinematic nodes per scene
+    j, i = fluid_pairs(s, r, 70, 75)
+    sb, rb = brute_force_graph(pos[:, :70], 0.015)
+    assert edge_set(j, i) == edge_set(sb, rb)  # the fluid-only graph, in fluid indices
+    assert len(s) > len(j)  # the kinematic nodes did send edges
+
+
+def test_density_limit_bounds_clumps_and_leaves_the_rest_alone():
+    radius, limit = 0.015, 20.0
+    x = _clump()
+    pairs = fluid_pairs(*radius_graph(x, radius), 80, 80)
+    rho0, _ = fluid_density(x, pairs, radius)
+    assert rho0.max() > 40  # 60 particles within 0.006: far above what the water reaches
+    y = limit_density(x, pairs, radius, limit, iters=20)
+    rho1, _ = fluid_density(y, pairs, radius)
+    assert rho1.max() < 0.5 * rho0.max() and rho1.max() < 1.2 * limit
+    # corrections are equal and opposite per pair: the centre of mass does not move
+    assert torch.allclose(y.mean(1), x.mean(1), atol=1e-12)
+    # uncompressed particles (the loose row) are not touched, nor is a state below the bound
+    assert torch.equal(y[:, 60:], x[:, 60:])
+    assert torch.equal(limit_density(x, pairs, radius, 10 * float(rho0.max()), 3), x)
+    # batch equals loop
+    one = limit_density(x[1:], fluid_pairs(*radius_graph(x[1:], radius), 80, 80), radius,
+                        limit, iters=20)
+    assert torch.allclose(y[1:], one, atol=1e-12)
+    # differentiable: finite gradients through the projection
+    xg = x.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(limit_density(xg, pairs, radius, limit, 3).square().sum(), xg)
+    assert torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+def test_density_limit_in_the_learned_step_and_its_override(tmp_path):
+    task = load_task('contain')
+    x = _clump(1, 80)[:, :, None].repeat(1, 1, TINY.history + 1, 1)  # at rest, clumped
+    d = torch.as_tensor(task.random_design(1, seed=0))
+    kin, kt, segs = scene_geometry(task, d, TINY.kinematic_spacing)
+    args = (kin, kt, segs, walls(task), task.sim.tool_radius)
+    off = tiny_model().step(x, *args)
+    on = tiny_model(cfg=replace(TINY, density_limit=20.0)).step(x, *args)
+    def peak(h):
+        p = h[:, :, -1]
+        return fluid_density(p, fluid_pairs(*radius_graph(p, TINY.radius), 80, 80),
+                             TINY.radius)[0].max()
+
+    assert peak(on) < 0.7 * peak(off)
+    path = save_weights(tmp_path / 'w.pt', tiny_model(torch.float32))
+    assert LearnedSimulator(path, density_limit=12.5).config.density_limit == 12.5
+    assert LearnedSimulator(path).config.density_limit == 0.0
+    with pytest.raises(ValueError, match='density_limit must be >= 0'):
+        LearnedSimulator(path, density_limit=-1.0)

@@ -50,7 +50,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     res = evaluate(args.weights, args.data_dir, tuple(args.tasks or available_tasks()),
                    n=args.n, gif_dir=args.gif_dir, threads=args.threads,
-                   floor_eps=args.floor_eps or None)
+                   floor_eps=args.floor_eps or None, density_limit=args.density_limit)
     if args.json:
         print(json.dumps(res))
         return 0
@@ -151,5 +151,8 @@ def add_parsers(sub) -> None:
                    help='also report the ground truth vs itself with every design parameter '
                    'moved by N(0, eps^2) (its chaos floor); 0: skip')
     p.add_argument('--threads', type=int, default=2)
+    p.add_argument('--density-limit', type=float,
+                   help='override the weights\' fluid density bound (GNSConfig.density_limit; '
+                   '0: off), to measure what the density projection does to a trained model')
     p.add_argument('--json', action='store_true')
     p.set_defaults(func=cmd_eval)

@@ -178,10 +178,13 @@ def save_comparison_gif(path: str | Path, task: Task, true: np.ndarray, learned:
 
 def evaluate(weights: str | Path | None, data_dir: str | Path, tasks: tuple[str, ...],
              n: int = 64, gif_dir: str | Path | None = None, threads: int = 2,
-             floor_eps: float | None = 1e-3) -> dict:
-    """Evaluate every task; returns ``{'tasks': [per-task dicts], 'weights': ..., ...}``."""
+             floor_eps: float | None = 1e-3, density_limit: float | None = None) -> dict:
+    """Evaluate every task; returns ``{'tasks': [per-task dicts], 'weights': ..., ...}``.
+
+    ``density_limit`` overrides the weights' own (see :class:`LearnedSimulator`).
+    """
     torch.set_num_threads(max(1, threads))
-    sim = LearnedSimulator(weights)
+    sim = LearnedSimulator(weights, density_limit=density_limit)
     ground_truth = None
     if floor_eps:
         from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415

@@ -48,6 +48,11 @@ class GNSConfig:
     noise_std: float = 3e-4  # training noise on the last input position (GNS random walk)
     layer_norm: bool = True  # LayerNorm after encoder and processor MLPs
     project: bool = True  # hard constraints after each step (capsules, walls)
+    # upper bound on the fluid's kernel density (sum over fluid neighbours of the cutoff
+    # kernel (1 - (d / R)^2)^2, see fluid_density); 0 = off. Enforced after each step by
+    # limit_density, a compression-only position-based-fluids projection.
+    density_limit: float = 0.0
+    density_iters: int = 3  # projection iterations of limit_density per step
 
     @classmethod
     def from_dict(cls, d: dict) -> GNSConfig:
@@ -217,13 +222,81 @@ class GNS(nn.Module):
              tool_radius: float, n_valid: torch.Tensor | None = None,
              edges: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """Advance the fluid one learned step; returns the new history ``[B, Nf, C + 1, 2]``."""
+        if edges is None:
+            edges = self.graph(hist, kin)
         acc = self(hist, kin, kin_type, segments, walls, n_valid, edges)
         acc = acc * self.acc_std + self.acc_mean
         x = hist[:, :, -1]
         x_new = x + (x - hist[:, :, -2]) + acc
+        if self.cfg.density_limit > 0:
+            pairs = fluid_pairs(*edges, hist.shape[1], hist.shape[1] + kin.shape[1])
+            x_new = limit_density(x_new, pairs, self.cfg.radius, self.cfg.density_limit,
+                                  self.cfg.density_iters)
         if self.cfg.project:
             x_new = project(x_new, segments, walls, tool_radius, x_old=x)
         return torch.cat([hist[:, :, 1:], x_new[:, :, None]], 2)
+
+
+def fluid_pairs(senders: torch.Tensor, receivers: torch.Tensor, n_fluid: int,
+                n_nodes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fluid-fluid edges of a graph, as flat indices into ``B * n_fluid`` (fluid nodes only).
+
+    ``senders``, ``receivers``: flat indices into ``B * n_nodes`` (fluid nodes first in each
+    scene, see :meth:`GNS.graph`). Kinematic senders are dropped.
+    """
+    keep = (senders % n_nodes) < n_fluid
+    s, r = senders[keep], receivers[keep]
+    return ((s // n_nodes) * n_fluid + s % n_nodes, (r // n_nodes) * n_fluid + r % n_nodes)
+
+
+def fluid_density(x: torch.Tensor, pairs: tuple[torch.Tensor, torch.Tensor],
+                  radius: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Kernel density of each fluid particle and the kernel gradients of its pairs.
+
+    ``rho_i = sum_j W(|x_i - x_j| / R)`` with ``W(q) = (1 - q^2)^2`` for ``q < 1`` (the
+    message cutoff; a particle alone has density 0; the tasks' initial lattice has 4.5 on
+    average, the ground-truth water at most 15-20 during impacts). ``x``: ``[B, N, 2]``;
+    ``pairs``: ``(j, i)`` flat indices into ``B * N`` (see :func:`fluid_pairs`). Returns
+    ``rho`` ``[B * N]`` and ``grad_i W(x_i - x_j)`` ``[E, 2]`` per pair,
+    ``-4 (1 - q^2) (x_i - x_j) / R^2``.
+    """
+    flat = x.reshape(-1, 2)
+    j, i = pairs
+    d = flat.index_select(0, i) - flat.index_select(0, j)
+    q2 = (d * d).sum(-1) / (radius * radius)
+    near = (q2 < 1.0).to(x.dtype)
+    one_minus = (1.0 - q2.clamp(max=1.0))
+    rho = flat.new_zeros(flat.shape[0]).index_add_(0, i, one_minus * one_minus * near)
+    grad = (-4.0 / (radius * radius)) * (one_minus * near)[:, None] * d
+    return rho, grad
+
+
+def limit_density(x: torch.Tensor, pairs: tuple[torch.Tensor, torch.Tensor], radius: float,
+                  rho_max: float, iters: int) -> torch.Tensor:
+    """Project fluid positions ``[B, N, 2]`` so that no kernel density exceeds ``rho_max``.
+
+    Position-based fluids (Macklin and Mueller 2013, eqs. 8-12) with the unilateral
+    constraint ``C_i = max(rho_i / rho_max - 1, 0)``: a compressed particle and its
+    neighbours move apart along the kernel gradients, a free surface is left alone. The
+    learned model has no pressure of its own at the scale of a whole clump (its receptive
+    field is a few particle spacings), and without this bound a rollout can collapse the
+    water into a clump of every particle within one radius. Differentiable; the pairs (from
+    the step's graph) are kept fixed over the ``iters`` Jacobi iterations.
+    """
+    j, i = pairs
+    b, n, _ = x.shape
+    flat = x.reshape(-1, 2)
+    for _ in range(iters):
+        rho, g = fluid_density(flat.reshape(b, n, 2), pairs, radius)
+        c = torch.relu(rho / rho_max - 1.0)
+        g = g / rho_max
+        sum_g = flat.new_zeros(flat.shape).index_add_(0, i, g)
+        denom = (sum_g * sum_g).sum(-1) + flat.new_zeros(flat.shape[0]).index_add_(
+            0, i, (g * g).sum(-1))
+        lam = -c / (denom + 1e-6 / (rho_max * rho_max * radius * radius))
+        coef = (lam.index_select(0, i) + lam.index_select(0, j))[:, None]
+        flat = flat + flat.new_zeros(flat.shape).index_add_(0, i, coef * g)
+    return flat.reshape(b, n, 2)
 
 
 def stop_crossings(x_old: torch.Tensor, x: torch.Tensor, segments: torch.Tensor,

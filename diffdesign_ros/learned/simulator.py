@@ -11,6 +11,7 @@ through the tool geometry into every step. Weights files are loaded with
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -167,10 +168,19 @@ class LearnedSimulator:
     name = 'learned'
 
     def __init__(self, weights: str | Path | None = None, *, dtype: torch.dtype = torch.float32,
-                 checkpoint: bool = True, max_batch: int = 64) -> None:
-        """Load ``weights`` (default: the shipped file); ValueError if it is bad."""
+                 checkpoint: bool = True, max_batch: int = 64,
+                 density_limit: float | None = None) -> None:
+        """Load ``weights`` (default: the shipped file); ValueError if it is bad.
+
+        ``density_limit`` replaces the weights' own ``GNSConfig.density_limit`` (0 = off), to
+        measure what the density projection does to a trained model.
+        """
         self.weights_path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
         self.model, self.meta = load_weights(self.weights_path)
+        if density_limit is not None:
+            if not density_limit >= 0:
+                raise ValueError(f'density_limit must be >= 0 (0 = off), got {density_limit}')
+            self.model.cfg = replace(self.model.cfg, density_limit=float(density_limit))
         self.model.to(dtype)
         self.dtype = dtype
         self.checkpoint = checkpoint
