@@ -40,9 +40,14 @@ def test_train_resume_eval(data_dir, tmp_path, capsys):
               '--threads', '1', '--quiet']
     assert main(common + ['--steps', '4']) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])['steps'] == 4
-    assert main(common + ['--steps', '7', '--resume', '--pushforward', '0.5']) == 0
+    assert main(common + ['--steps', '7', '--resume', '--pushforward', '0.5',
+                          '--density-limit', '20']) == 0
     meta = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert meta['steps'] == 7 and meta['pushforward'] == 0.5
+    assert LearnedSimulator(weights).config.density_limit == 20.0  # a constraint may change
+    # the architecture may not
+    assert main(common + ['--steps', '8', '--resume', '--latent', '16']) == 2
+    assert 'another model config' in capsys.readouterr().err
     assert weights.stat().st_size < 1_000_000
     assert main(['eval', 'gns', '--weights', str(weights), '--data-dir', str(data_dir),
                  '--tasks', 'contain', '--n', '2', '--gif-dir', str(tmp_path), '--json',

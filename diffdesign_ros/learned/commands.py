@@ -35,7 +35,8 @@ def cmd_train(args: argparse.Namespace) -> int:
               unroll=args.unroll, val_dir=args.val_dir or '', val_every=args.val_every,
               val_designs=args.val_designs, val_metric=args.val_metric,
               weight_ema=args.weight_ema, rollout_share=args.rollout_loss,
-              rollout_steps=args.rollout_steps)
+              rollout_steps=args.rollout_steps, density_limit=args.density_limit,
+              density_iters=args.density_iters)
     if args.weights:
         kw['weights'] = args.weights
     meta = train(config_from_args(**kw), progress=not args.quiet)
@@ -123,6 +124,12 @@ def add_parsers(sub) -> None:
                    help='share of steps trained through a --rollout-steps learned rollout, '
                    'with gradients through every step, on the positions of each step (0: off)')
     p.add_argument('--rollout-steps', type=int, default=4, help='length of those rollouts')
+    p.add_argument('--density-limit', type=float, default=0.0,
+                   help='bound on the fluid kernel density, enforced after every learned step '
+                   '(the ground truth stays below 20; 0: off); stored in the weights, and may '
+                   'change on --resume')
+    p.add_argument('--density-iters', type=int, default=3,
+                   help='projection iterations per step of --density-limit')
     p.add_argument('--val-dir', help='data of other designs (`data gns --seed S --out DIR`): '
                    'every --val-every steps its first --val-designs held-out designs per task '
                    'are rolled out, and the weights file gets the best state by --val-metric '

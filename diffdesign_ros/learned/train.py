@@ -401,7 +401,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     start, elapsed0, stored_ema = 0, 0.0, None
     if cfg.resume and ckpt_path.is_file():
         blob = torch.load(ckpt_path, map_location='cpu', weights_only=True)
-        if GNSConfig.from_dict(blob['config']) != cfg.model:
+        if not same_architecture(GNSConfig.from_dict(blob['config']), cfg.model):
             raise ValueError(f'{ckpt_path} was trained with another model config '
                              f'{blob["config"]}; use the same --latent/--mp-steps/...')
         model.load_state_dict(blob['state_dict'])
@@ -483,6 +483,16 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         print(f'step {done}/{cfg.steps}, loss(ema) {ema}, {elapsed / 60:.1f} min; '
               f'wrote {cfg.weights}')
     return meta
+
+
+# constraints applied after the network, not learned: a run may resume with other values
+_CONSTRAINT_FIELDS = ('density_limit', 'density_iters')
+
+
+def same_architecture(a: GNSConfig, b: GNSConfig) -> bool:
+    """Whether ``a`` and ``b`` differ at most in the post-step constraints (resumable)."""
+    keep = {k: getattr(a, k) for k in _CONSTRAINT_FIELDS}
+    return replace(b, **keep) == a
 
 
 def config_from_args(**kw) -> TrainConfig:
