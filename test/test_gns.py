@@ -273,3 +273,21 @@ def test_density_limit_in_the_learned_step_and_its_override(tmp_path):
     assert LearnedSimulator(path).config.density_limit == 0.0
     with pytest.raises(ValueError, match='density_limit must be >= 0'):
         LearnedSimulator(path, density_limit=-1.0)
+
+
+@pytest.mark.parametrize('name', ['contain_shift', 'bimodal'])
+def test_shipped_density_bound_never_touches_ground_truth_water(name):
+    """The shipped bound acts only on states the real water does not reach."""
+    from diffdesign_ros.physics.simulator import GroundTruthSimulator
+
+    cfg = LearnedSimulator().config
+    limit, r = cfg.density_limit, cfg.radius
+    assert limit > 0
+    task = load_task(name)
+    frames = GroundTruthSimulator().rollout(task, task.random_design(4, seed=11),
+                                            return_frames=True).frames
+    x = torch.as_tensor(frames.reshape(-1, *frames.shape[2:]), dtype=torch.float64)
+    pairs = fluid_pairs(*radius_graph(x, r), x.shape[1], x.shape[1])
+    rho, _ = fluid_density(x, pairs, r)
+    assert rho.max() < limit
+    assert torch.equal(limit_density(x, pairs, r, limit, cfg.density_iters), x)
