@@ -273,6 +273,8 @@ def test_density_limit_in_the_learned_step_and_its_override(tmp_path):
     assert LearnedSimulator(path).config.density_limit == 0.0
     with pytest.raises(ValueError, match='density_limit must be >= 0'):
         LearnedSimulator(path, density_limit=-1.0)
+    with pytest.raises(ValueError, match='density_iters must be >= 1'):
+        GNSConfig(density_limit=20.0, density_iters=0)
 
 
 @pytest.mark.parametrize('name', ['contain_shift', 'bimodal'])

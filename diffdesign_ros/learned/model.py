@@ -54,6 +54,13 @@ class GNSConfig:
     density_limit: float = 0.0
     density_iters: int = 3  # projection iterations of limit_density per step
 
+    def __post_init__(self) -> None:
+        """Refuse a density bound that would silently do nothing."""
+        if not self.density_limit >= 0:
+            raise ValueError(f'density_limit must be >= 0 (0 = off), got {self.density_limit}')
+        if self.density_iters < 1:
+            raise ValueError(f'density_iters must be >= 1, got {self.density_iters}')
+
     @classmethod
     def from_dict(cls, d: dict) -> GNSConfig:
         """Build from a dict (e.g. a weights file); ValueError on unknown keys."""

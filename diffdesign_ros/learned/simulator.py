@@ -177,9 +177,7 @@ class LearnedSimulator:
         """
         self.weights_path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
         self.model, self.meta = load_weights(self.weights_path)
-        if density_limit is not None:
-            if not density_limit >= 0:
-                raise ValueError(f'density_limit must be >= 0 (0 = off), got {density_limit}')
+        if density_limit is not None:  # GNSConfig refuses a negative bound
             self.model.cfg = replace(self.model.cfg, density_limit=float(density_limit))
         self.model.to(dtype)
         self.dtype = dtype
