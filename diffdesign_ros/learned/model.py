@@ -15,9 +15,10 @@ segments (positions from the differentiable forward kinematics; they only send m
   messages are summed at the receiver weighted by a smooth cutoff ``(1 - (d / R)^2)^2``, so the
   learned dynamics are continuous when edges enter or leave the radius.
 * Decoder: fluid latent to normalised acceleration; semi-implicit Euler integration
-  ``v' = v + a``, ``x' = x + v'`` (in units of one learned step), then the same hard constraints
-  as the ground truth (no crossing of a collider segment within a step, capsule projection out
-  of colliders, wall clamp).
+  ``v' = v + a``, ``x' = x + v'`` (in units of one learned step), then, if
+  ``density_limit`` is set, a projection that keeps the fluid's kernel density below it
+  (:func:`limit_density`), and the same hard constraints as the ground truth (no crossing of a
+  collider segment within a step, capsule projection out of colliders, wall clamp).
 """
 
 from __future__ import annotations
