@@ -262,6 +262,7 @@ def test_density_limit_in_the_learned_step_and_its_override(tmp_path):
     args = (kin, kt, segs, walls(task), task.sim.tool_radius)
     off = tiny_model().step(x, *args)
     on = tiny_model(cfg=replace(TINY, density_limit=20.0)).step(x, *args)
+
     def peak(h):
         p = h[:, :, -1]
         return fluid_density(p, fluid_pairs(*radius_graph(p, TINY.radius), 80, 80),

@@ -264,9 +264,11 @@ def fluid_density(x: torch.Tensor, pairs: tuple[torch.Tensor, torch.Tensor],
     ``rho_i = sum_j W(|x_i - x_j| / R)`` with ``W(q) = (1 - q^2)^2`` for ``q < 1`` (the
     message cutoff; a particle alone has density 0; the tasks' initial lattice has 4.5 on
     average, the ground-truth water at most 15-20 during impacts). ``x``: ``[B, N, 2]``;
-    ``pairs``: ``(j, i)`` flat indices into ``B * N`` (see :func:`fluid_pairs`). Returns
-    ``rho`` ``[B * N]`` and ``grad_i W(x_i - x_j)`` ``[E, 2]`` per pair,
-    ``-4 (1 - q^2) (x_i - x_j) / R^2``.
+    ``pairs``: ``(j, i)`` flat indices into ``B * N`` (see :func:`fluid_pairs`; ``x`` may
+    also be given flat, ``[B * N, 2]``). Returns ``rho`` ``[B * N]`` and
+    ``grad_i W(x_i - x_j)`` ``[E, 2]`` per pair, ``-4 (1 - q^2) (x_i - x_j) / R^2``.
+    The kernel is :func:`cutoff`, written here in ``q^2`` so that no square root (whose
+    gradient is undefined for coincident particles, as in a clump) enters.
     """
     flat = x.reshape(-1, 2)
     j, i = pairs
@@ -292,10 +294,9 @@ def limit_density(x: torch.Tensor, pairs: tuple[torch.Tensor, torch.Tensor], rad
     the step's graph) are kept fixed over the ``iters`` Jacobi iterations.
     """
     j, i = pairs
-    b, n, _ = x.shape
     flat = x.reshape(-1, 2)
     for _ in range(iters):
-        rho, g = fluid_density(flat.reshape(b, n, 2), pairs, radius)
+        rho, g = fluid_density(flat, pairs, radius)
         c = torch.relu(rho / rho_max - 1.0)
         g = g / rho_max
         sum_g = flat.new_zeros(flat.shape).index_add_(0, i, g)
@@ -304,7 +305,7 @@ def limit_density(x: torch.Tensor, pairs: tuple[torch.Tensor, torch.Tensor], rad
         lam = -c / (denom + 1e-6 / (rho_max * rho_max * radius * radius))
         coef = (lam.index_select(0, i) + lam.index_select(0, j))[:, None]
         flat = flat + flat.new_zeros(flat.shape).index_add_(0, i, coef * g)
-    return flat.reshape(b, n, 2)
+    return flat.reshape(x.shape)
 
 
 def stop_crossings(x_old: torch.Tensor, x: torch.Tensor, segments: torch.Tensor,

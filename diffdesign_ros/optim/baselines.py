@@ -478,12 +478,12 @@ def table(summary: dict, at: tuple[int, ...] = (100, 250, 500, 1000)) -> str:
             cells.append('-' if not g['mean'] or g['mean'][k] is None else
                          f'{g["mean"][k]:.3f} +- {g["std"][k]:.3f} ({lrn["mean"][k]:.3f})')
         f = summary['failures'][key]
-        g = summary.get('gains', {}).get(key, {})
-        gain = '-' if g.get('mean') is None else f'{g["mean"]:.3f} +- {g["std"]:.3f}'
+        g = summary['gains'][key]
+        gain = '-' if g['mean'] is None else f'{g["mean"]:.3f} +- {g["std"]:.3f}'
         on = cfg.get('backends', {}).get(m, 'learned')
         lines.append(f'| {v} | {m} ({on}) | ' + ' | '.join(cells)
                      + f' | {gain} | {f["failed"]}/{f["runs"]} |')
-    for m, t in summary.get('shift_failures', {}).items():
+    for m, t in summary['shift_failures'].items():
         a, b, p = t['with_shift'], t['without_shift'], t['p_one_sided']
         lines.append(f'\n{m} failed in {a["failed"]}/{a["runs"]} runs with shift and '
                      f'{b["failed"]}/{b["runs"]} without'
