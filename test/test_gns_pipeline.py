@@ -45,6 +45,11 @@ def test_train_resume_eval(data_dir, tmp_path, capsys):
     meta = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert meta['steps'] == 7 and meta['pushforward'] == 0.5
     assert LearnedSimulator(weights).config.density_limit == 20.0  # a constraint may change
+    # a resume that runs no further step keeps the loss EMA of the steps before it
+    assert main(common + ['--steps', '7', '--resume']) == 0
+    again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert again['steps'] == 7 and again['loss_ema'] == meta['loss_ema']
+    assert np.isfinite(meta['loss_ema'])
     # the architecture may not
     assert main(common + ['--steps', '8', '--resume', '--latent', '16']) == 2
     assert 'another model config' in capsys.readouterr().err

@@ -305,14 +305,15 @@ def _lr(cfg: TrainConfig, step: int) -> float:
 
 def _save_checkpoint(path: Path, model: GNS, opt, step: int, cfg: TrainConfig,
                      elapsed: float, val: dict | None = None,
-                     averaged: AveragedModel | None = None) -> None:
+                     averaged: AveragedModel | None = None,
+                     loss_ema: float | None = None) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix('.tmp')
     torch.save({'format': WEIGHTS_FORMAT, 'version': WEIGHTS_VERSION,
                 'config': model.cfg.to_dict(), 'state_dict': model.state_dict(),
                 'optimizer': opt.state_dict(), 'step': step, 'elapsed_s': elapsed,
                 'train_config': {k: v for k, v in asdict(cfg).items() if k != 'model'},
-                'val': val,
+                'val': val, 'loss_ema': loss_ema,
                 'ema': None if averaged is None else {
                     'decay': cfg.weight_ema, 'n': int(averaged.n_averaged),
                     'state_dict': averaged.module.state_dict()}}, tmp)
@@ -398,7 +399,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     ckpt_path = Path(cfg.run_dir) / 'checkpoint.pt'
     model = GNS(cfg.model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    start, elapsed0, stored_ema = 0, 0.0, None
+    start, elapsed0, stored_ema, ema = 0, 0.0, None, None
     if cfg.resume and ckpt_path.is_file():
         blob = torch.load(ckpt_path, map_location='cpu', weights_only=True)
         if not same_architecture(GNSConfig.from_dict(blob['config']), cfg.model):
@@ -408,6 +409,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         opt.load_state_dict(blob['optimizer'])
         start, elapsed0 = int(blob['step']), float(blob.get('elapsed_s', 0.0))
         stored_val, stored_ema = blob.get('val') or {}, blob.get('ema')
+        ema = blob.get('loss_ema')  # None in checkpoints written before it was stored
         if (val_data is not None and all(stored_val.get(k) == v for k, v in val_key.items())
                 and stored_val.get('ema') == val_key.get('ema')):
             # same validation: the history and the best state carry over
@@ -429,7 +431,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc='train gns',
                unit='step', disable=not progress, mininterval=2.0)
-    ema, step = None, start
+    step = start
     for step in bar:
         loss = _step_loss(cfg, model, tasks[step % len(tasks)], gen)
         for group in opt.param_groups:
@@ -452,7 +454,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             _validate_all(model, averaged, val_data, val, done, cfg.val_metric)
         if done % cfg.checkpoint_every == 0 or out_of_time:
             _save_checkpoint(ckpt_path, model, opt, done, cfg,
-                             elapsed0 + time.perf_counter() - t0, val, averaged)
+                             elapsed0 + time.perf_counter() - t0, val, averaged, ema)
         if out_of_time:
             break
     bar.close()
@@ -460,8 +462,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     if val_data is not None and (not val['history'] or val['history'][-1][0] != done):
         _validate_all(model, averaged, val_data, val, done, cfg.val_metric)  # the last too
     elapsed = elapsed0 + time.perf_counter() - t0
-    _save_checkpoint(ckpt_path, model, opt, done, cfg, elapsed, val, averaged)
-    meta = {'steps': done, 'train_seconds': round(elapsed, 1), 'loss_ema': ema or float('nan'),
+    _save_checkpoint(ckpt_path, model, opt, done, cfg, elapsed, val, averaged, ema)
+    # the loss EMA carries over a resume; None only where no step has ever been recorded
+    meta = {'steps': done, 'train_seconds': round(elapsed, 1), 'loss_ema': ema,
             'tasks': ','.join(names),
             'train_rollouts': int(sum(len(t.frames) for t in tasks)), 'batch': cfg.batch,
             'lr': cfg.lr, 'lr_final': cfg.lr_final, 'seed': cfg.seed,
