@@ -264,6 +264,10 @@ def cmd_baselines(args: argparse.Namespace) -> int:
     if summary['missing_runs']:
         print(f'--report: {len(summary["missing_runs"])} run(s) not finished yet, left out: '
               + ', '.join(summary['missing_runs']))
+    if summary['busy_runs']:
+        print(f'{len(summary["busy_runs"])} run(s) in progress in another process'
+              + (' (left out): ' if args.report else ' (skipped here): ')
+              + ', '.join(summary['busy_runs']))
     paths = save(summary, args.out)
     print((Path(paths['md'])).read_text(), end='')
     for kind, path in paths.items():

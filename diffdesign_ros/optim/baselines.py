@@ -26,12 +26,14 @@ table says over how many runs it is).
 from __future__ import annotations
 
 import json
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from math import comb
 from pathlib import Path
 
 import numpy as np
 
+from diffdesign_ros.optim.claims import claim, claim_path, holder
 from diffdesign_ros.optim.run import RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
 
@@ -246,6 +248,9 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
     lists the others under ``missing_runs``. ``goals`` (indices into the ``n_tasks`` held-out
     goals of each variant; default all) restricts the call to those runs, so a campaign can be
     split over processes or machines that share ``runs_dir``; the summary then covers them only.
+    Each run is claimed in ``runs_dir`` (:mod:`diffdesign_ros.optim.claims`) while it runs; a
+    run another live process has claimed is skipped and named in ``busy_runs`` (with
+    ``report_only``: the missing runs that are in progress).
     """
     cfg.validate()
     goals = _goal_selection(goals, cfg.n_tasks)
@@ -264,7 +269,7 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
         from tqdm import tqdm  # noqa: PLC0415
 
         it = tqdm(jobs, desc='baselines', unit='run')
-    runs, reused, missing = [], 0, []
+    runs, reused, missing, busy = [], 0, [], []
     for variant, method, gi, goal in it:
         run_id = run_id_of(variant, method, gi)
         settings = run_settings(cfg, variant, method, goal, model_tag)
@@ -274,16 +279,24 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
             reused += 1
         elif report_only:
             missing.append(run_id)
+            owner = holder(claim_path(runs_dir, run_id))
+            if owner is not None:
+                busy.append(f'{run_id} ({owner["host"]} pid {owner["pid"]})')
             continue
         else:
-            bag = Path(bag_dir) / run_id if bag_dir is not None else None
-            if bag is not None and bag.exists():  # an earlier job died during this run
-                from diffdesign_ros.bags import move_aside  # noqa: PLC0415
-
-                move_aside(bag)
-            run = _run_one(cfg, models, variant, method, gi, goal, bag, progress)
-            if record is not None:
-                _save_record(record, settings, run)
+            held = claim(claim_path(runs_dir, run_id)) if runs_dir is not None else nullcontext()
+            with held as owner:
+                if owner is not None:  # another process of a split campaign is running it
+                    busy.append(f'{run_id} ({owner["host"]} pid {owner["pid"]})')
+                    continue
+                run = _load_record(record, settings) if record is not None else None
+                if run is not None:  # it finished in another process since the first look
+                    reused += 1
+                else:
+                    run = _run_claimed(cfg, models, variant, method, gi, goal, bag_dir,
+                                       progress)
+                    if record is not None:
+                        _save_record(record, settings, run)
         runs.append(run)
         if progress:
             last = [x for x in run['ground_truth'] if x is not None]
@@ -291,7 +304,19 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
     summary = summarise(cfg, runs)
     summary['reused_runs'] = reused
     summary['missing_runs'] = missing
+    summary['busy_runs'] = busy
     return summary
+
+
+def _run_claimed(cfg: BaselineConfig, models: dict, variant: str, method: str, gi: int,
+                 goal: tuple[float, float], bag_dir, progress: bool) -> dict:
+    """Run one (claimed) run; the bag an earlier, killed job left of it is moved aside."""
+    bag = Path(bag_dir) / run_id_of(variant, method, gi) if bag_dir is not None else None
+    if bag is not None and bag.exists():
+        from diffdesign_ros.bags import move_aside  # noqa: PLC0415
+
+        move_aside(bag)
+    return _run_one(cfg, models, variant, method, gi, goal, bag, progress)
 
 
 def _goal_selection(goals, n_tasks: int) -> set[int]:

@@ -6,6 +6,8 @@ tools for many task parameters c, of mixed quality. :func:`run_campaign` plans t
 directory, and runs the missing ones in process with the same run loop and recorder as the
 design server. It is resumable: a run whose bag is complete is skipped; a run whose bag is
 incomplete (the campaign was killed) is moved aside to ``<out>/.partial/`` and run again.
+Processes that share one ``out`` split its runs: each run is claimed while it runs
+(:mod:`diffdesign_ros.optim.claims`), and a run claimed by another live process is skipped.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from diffdesign_ros.bags import BagError, RunRecorder, move_aside, read_run
+from diffdesign_ros.optim.claims import claim, claim_path
 from diffdesign_ros.optim.methods import get_method
 from diffdesign_ros.optim.run import RunResult, RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
@@ -119,38 +122,47 @@ def run_campaign(cfg: CampaignConfig, out_dir: str | Path, *, progress: bool = T
         raise ValueError(f'method(s) {", ".join(grad_methods)} need gradients; backend '
                          f'{cfg.backend!r} has none (use the learned backend)')
     summary = {'planned': len(plan), 'skipped_complete': 0, 'moved_partial': 0, 'ran': 0,
-               'failed': 0, 'bags': []}
+               'failed': 0, 'busy': [], 'bags': []}
     runs = plan
     if progress:
         from tqdm import tqdm  # noqa: PLC0415
 
         runs = tqdm(plan, desc='campaign', unit='run')
     for item in runs:
-        bag = out / item.run_id
-        status = _status(bag)
-        if status == 'complete':
-            summary['skipped_complete'] += 1
-            summary['bags'].append(str(bag))
-            continue
-        if status == 'partial':
-            move_aside(bag)
-            summary['moved_partial'] += 1
-        task = load_task(item.spec.task, goal=item.spec.goal)
-
-        def evaluate(designs, _iteration, task=task):
-            return sim.energy(task, designs), len(designs)
-
-        def evaluate_grad(designs, _iteration, task=task):
-            e, g = sim.energy_and_grad(task, designs)
-            return e, g, len(designs)
-
-        result: RunResult = run_optimization(
-            item.spec, task, evaluate, run_id=item.run_id,
-            evaluate_grad=evaluate_grad if hasattr(sim, 'energy_and_grad') else None,
-            observers=(RunRecorder(bag, item.spec, item.run_id),))
-        summary['ran'] += 1
-        summary['failed'] += result.status != 'succeeded'
-        summary['bags'].append(str(bag))
-        if progress:
+        with claim(claim_path(out, item.run_id)) as owner:
+            if owner is not None:  # another process on this --out is running it
+                summary['busy'].append(f'{item.run_id} ({owner["host"]} pid {owner["pid"]})')
+                continue
+            result = _run_planned(item, out / item.run_id, sim, summary)
+        if progress and result is not None:
             runs.set_postfix(run=item.run_id, best=f'{result.best_energy:.4f}')
     return summary
+
+
+def _run_planned(item: PlannedRun, bag: Path, sim, summary: dict) -> RunResult | None:
+    """Run one claimed run unless its bag is complete (then None); count it in ``summary``."""
+    status = _status(bag)
+    if status == 'complete':
+        summary['skipped_complete'] += 1
+        summary['bags'].append(str(bag))
+        return None
+    if status == 'partial':
+        move_aside(bag)
+        summary['moved_partial'] += 1
+    task = load_task(item.spec.task, goal=item.spec.goal)
+
+    def evaluate(designs, _iteration):
+        return sim.energy(task, designs), len(designs)
+
+    def evaluate_grad(designs, _iteration):
+        e, g = sim.energy_and_grad(task, designs)
+        return e, g, len(designs)
+
+    result: RunResult = run_optimization(
+        item.spec, task, evaluate, run_id=item.run_id,
+        evaluate_grad=evaluate_grad if hasattr(sim, 'energy_and_grad') else None,
+        observers=(RunRecorder(bag, item.spec, item.run_id),))
+    summary['ran'] += 1
+    summary['failed'] += result.status != 'succeeded'
+    summary['bags'].append(str(bag))
+    return result
