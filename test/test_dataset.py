@@ -143,18 +143,15 @@ def test_campaign_skips_runs_another_process_has_claimed(tmp_path):
     import os
     import socket
 
-    from diffdesign_ros.optim.claims import claim_path
+    from diffdesign_ros.optim.claims import claim, claim_path
 
     cfg = CampaignConfig(tasks=('contain',), methods=('cem',), goals_per_task=2, budget=16,
                          options={'cem': {'population': 8}})
-    busy = claim_path(tmp_path, 'contain-c001-cem-s0')
-    busy.parent.mkdir(parents=True)
-    busy.write_text(json.dumps({'host': socket.gethostname(), 'pid': os.getppid()}))
-    summary = run_campaign(cfg, tmp_path, progress=False, simulator=StubSimulator())
+    with claim(claim_path(tmp_path, 'contain-c001-cem-s0')):  # held by "another process"
+        summary = run_campaign(cfg, tmp_path, progress=False, simulator=StubSimulator())
     assert summary['ran'] == 1
-    assert summary['busy'] == [f'contain-c001-cem-s0 ({socket.gethostname()} pid {os.getppid()})']
+    assert summary['busy'] == [f'contain-c001-cem-s0 ({socket.gethostname()} pid {os.getpid()})']
     assert not (tmp_path / 'contain-c001-cem-s0').exists()
-    busy.unlink()
     again = run_campaign(cfg, tmp_path, progress=False, simulator=StubSimulator())
     assert (again['skipped_complete'], again['ran'], again['busy']) == (1, 1, [])
     assert sorted(p.name for p in tmp_path.iterdir()) == ['contain-c000-cem-s0',

@@ -556,30 +556,29 @@ def test_baselines_skip_a_run_another_process_has_claimed(tmp_path):
     import socket
 
     from diffdesign_ros.optim.baselines import BaselineConfig, run_baselines
-    from diffdesign_ros.optim.claims import claim_path
+    from diffdesign_ros.optim.claims import claim, claim_path
 
     cfg = BaselineConfig(variants=('contain',), methods=('cem',), n_tasks=2, budget=16,
                          checkpoints=(16,), options={'cem': {'population': 8}})
     runs, bags = tmp_path / 'runs', tmp_path / 'bags'
-    busy = claim_path(runs, 'baseline-contain-cem-c01')
-    busy.parent.mkdir(parents=True)
-    busy.write_text(json.dumps({'host': socket.gethostname(), 'pid': os.getppid()}))
     (bags / 'baseline-contain-cem-c01').mkdir(parents=True)
     (bags / 'baseline-contain-cem-c01' / 'in_progress').write_text('x')
     model = CountingModel()
-    part = run_baselines(cfg, model, ground_truth=model, bag_dir=bags, runs_dir=runs,
-                         model_tag='w1', progress=False)
-    who = f'({socket.gethostname()} pid {os.getppid()})'
-    assert part['busy_runs'] == [f'baseline-contain-cem-c01 {who}']
-    assert len(part['runs']) == 1  # c00 only
-    assert not (runs / 'baseline-contain-cem-c01.json').exists()
-    assert (bags / 'baseline-contain-cem-c01' / 'in_progress').is_file()
-    assert not (bags / '.partial').exists()
-    report = run_baselines(cfg, None, runs_dir=runs, model_tag='w1', report_only=True,
-                           progress=False)
-    assert report['missing_runs'] == ['baseline-contain-cem-c01']
-    assert report['busy_runs'] == part['busy_runs']
-    busy.unlink()  # its owner finished or gave up: the next call runs it
+    who = f'({socket.gethostname()} pid {os.getpid()})'
+    with claim(claim_path(runs, 'baseline-contain-cem-c01')) as owner:  # "another process"
+        assert owner is None
+        part = run_baselines(cfg, model, ground_truth=model, bag_dir=bags, runs_dir=runs,
+                             model_tag='w1', progress=False)
+        assert part['busy_runs'] == [f'baseline-contain-cem-c01 {who}']
+        assert len(part['runs']) == 1  # c00 only
+        assert not (runs / 'baseline-contain-cem-c01.json').exists()
+        assert (bags / 'baseline-contain-cem-c01' / 'in_progress').is_file()
+        assert not (bags / '.partial').exists()
+        report = run_baselines(cfg, None, runs_dir=runs, model_tag='w1', report_only=True,
+                               progress=False)
+        assert report['missing_runs'] == ['baseline-contain-cem-c01']
+        assert report['busy_runs'] == part['busy_runs']
+    # its owner stopped: the next call runs it
     whole = run_baselines(cfg, model, ground_truth=model, bag_dir=bags, runs_dir=runs,
                           model_tag='w1', progress=False)
     assert whole['busy_runs'] == [] and len(whole['runs']) == 2

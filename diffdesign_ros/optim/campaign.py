@@ -108,6 +108,8 @@ def run_campaign(cfg: CampaignConfig, out_dir: str | Path, *, progress: bool = T
                  simulator=None) -> dict:
     """Run every planned run whose bag is not complete; return a summary.
 
+    A run another live process has claimed is skipped and named under ``busy``.
+
     ``simulator`` overrides the backend (an object with ``energy(task, designs)``); by default
     ``diffdesign_ros.backends.make_simulator(cfg.backend)``.
     """
