@@ -236,16 +236,32 @@ def mode_listen(payload: dict) -> dict:
     return {'received': got}
 
 
+def mode_params(payload: dict) -> dict:
+    """Return the parameters a node named ``payload['node']`` receives from its arguments."""
+    import rclpy
+
+    node = rclpy.create_node(payload['node'], automatically_declare_parameters_from_overrides=True)
+    try:
+        return {name: p.value for name, p in node.get_parameters_by_prefix('').items()
+                if name != 'use_sim_time'}
+    finally:
+        node.destroy_node()
+
+
 if __name__ == '__main__':
     ensure_ros_environment()
     import rclpy
 
-    rclpy.init()
+    from diffdesign_ros.nodes.common import ros_args_with_defaults
+
+    mode, payload = sys.argv[1], json.loads(sys.stdin.read())
+    # params: a node executable's argv, completed as the executables complete theirs
+    rclpy.init(args=ros_args_with_defaults(payload['argv']) if mode == 'params' else None)
     try:
         modes = {'optimize': mode_optimize, 'goals': mode_goals, 'evaluate': mode_evaluate,
                  'simulate': mode_simulate, 'listen': mode_listen,
-                 'topic_evaluate': mode_topic_evaluate}
-        result = modes[sys.argv[1]](json.loads(sys.stdin.read()))
+                 'topic_evaluate': mode_topic_evaluate, 'params': mode_params}
+        result = modes[mode](payload)
     finally:
         rclpy.try_shutdown()
     print(RESULT_MARK + json.dumps(result), flush=True)

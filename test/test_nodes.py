@@ -247,6 +247,27 @@ def test_learned_backend_simulates_and_adam_gets_gradients_over_dds(graph):
     assert not np.array_equal(log.iterations[0].designs, log.iterations[1].designs)
 
 
+def test_command_line_parameters_override_the_shipped_params_file(install_prefix, tmp_path):
+    """`ros2 run diffdesign_ros design_server --ros-args -p bag_dir:=...` is obeyed."""
+    from diffdesign_ros.nodes.common import ros_args_with_defaults
+
+    shipped = ROOT / 'config' / 'nodes.yaml'
+    assert ros_args_with_defaults(['x', '--ros-args', '-p', 'a:=1'], shipped) == [
+        'x', '--ros-args', '--params-file', str(shipped), '-p', 'a:=1']
+    assert ros_args_with_defaults(['x'], shipped) == ['x', '--ros-args', '--params-file',
+                                                     str(shipped)]
+    own = ['x', '--ros-args', '--params-file', 'mine.yaml']
+    assert ros_args_with_defaults(own, shipped) == own  # the caller's file replaces ours
+    env = dds_env(tmp_path, run_domain(5))  # a lone node: it talks to nobody
+    argv = ['design_server', '--ros-args', '-p', 'bag_dir:=/from/the/command/line']
+    got = run_child('params', {'node': 'design_server', 'argv': argv}, env, timeout=120)
+    assert got['bag_dir'] == '/from/the/command/line'
+    assert got['evaluate_service'] == 'evaluate' and got['max_budget'] == 100000  # shipped
+    plain = run_child('params', {'node': 'design_server', 'argv': ['design_server']}, env,
+                      timeout=120)
+    assert plain['bag_dir'] == 'bags'
+
+
 def test_sigkill_of_design_server_leaves_every_completed_iteration(install_prefix, tmp_path):
     g = Graph(tmp_path, run_domain(1), evaluator=['-p', 'mode:=in_process'])
     g.graph.start()

@@ -106,16 +106,22 @@ def default_params_file() -> Path | None:
         return None
 
 
-def ros_args_with_defaults(argv: list[str]) -> list[str]:
-    """Append ``--params-file <shipped nodes.yaml>`` unless the caller passed a params file."""
+def ros_args_with_defaults(argv: list[str], path: Path | None = None) -> list[str]:
+    """Add ``--params-file <shipped nodes.yaml>`` unless the caller passed a params file.
+
+    rcl applies parameter overrides in argument order, the last one winning, so the shipped
+    file goes first, right after the first ``--ros-args``: a ``-p name:=value`` given on the
+    command line then overrides it. ``path`` defaults to :func:`default_params_file`.
+    """
     if '--params-file' in argv:
         return argv
-    path = default_params_file()
+    path = default_params_file() if path is None else path
     if path is None:
         return argv
     if '--ros-args' not in argv:
-        argv = [*argv, '--ros-args']
-    return [*argv, '--params-file', str(path)]
+        return [*argv, '--ros-args', '--params-file', str(path)]
+    at = argv.index('--ros-args') + 1
+    return [*argv[:at], '--params-file', str(path), *argv[at:]]
 
 
 def _die_with_parent() -> None:
