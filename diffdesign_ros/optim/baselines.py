@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diffdesign_ros.optim.claims import claim, claim_path, holder
+from diffdesign_ros.optim.claims import busy_label, claim, claim_path, holder
 from diffdesign_ros.optim.run import RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
 
@@ -281,20 +281,20 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
             missing.append(run_id)
             owner = holder(claim_path(runs_dir, run_id))
             if owner is not None:
-                busy.append(f'{run_id} ({owner["host"]} pid {owner["pid"]})')
+                busy.append(busy_label(run_id, owner))
             continue
         else:
             held = claim(claim_path(runs_dir, run_id)) if runs_dir is not None else nullcontext()
             with held as owner:
                 if owner is not None:  # another process of a split campaign is running it
-                    busy.append(f'{run_id} ({owner["host"]} pid {owner["pid"]})')
+                    busy.append(busy_label(run_id, owner))
                     continue
                 run = _load_record(record, settings) if record is not None else None
                 if run is not None:  # it finished in another process since the first look
                     reused += 1
                 else:
-                    run = _run_claimed(cfg, models, variant, method, gi, goal, bag_dir,
-                                       progress)
+                    bag = Path(bag_dir) / run_id if bag_dir is not None else None
+                    run = _run_one(cfg, models, variant, method, gi, goal, bag, progress)
                     if record is not None:
                         _save_record(record, settings, run)
         runs.append(run)
@@ -306,17 +306,6 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
     summary['missing_runs'] = missing
     summary['busy_runs'] = busy
     return summary
-
-
-def _run_claimed(cfg: BaselineConfig, models: dict, variant: str, method: str, gi: int,
-                 goal: tuple[float, float], bag_dir, progress: bool) -> dict:
-    """Run one (claimed) run; the bag an earlier, killed job left of it is moved aside."""
-    bag = Path(bag_dir) / run_id_of(variant, method, gi) if bag_dir is not None else None
-    if bag is not None and bag.exists():
-        from diffdesign_ros.bags import move_aside  # noqa: PLC0415
-
-        move_aside(bag)
-    return _run_one(cfg, models, variant, method, gi, goal, bag, progress)
 
 
 def _goal_selection(goals, n_tasks: int) -> set[int]:
@@ -333,7 +322,10 @@ def _goal_selection(goals, n_tasks: int) -> set[int]:
 
 def _run_one(cfg: BaselineConfig, models: dict, variant: str, method: str, gi: int,
              goal: tuple[float, float], bag: Path | None, progress: bool = False) -> dict:
-    """One run on its backend; its best designs at the checkpoints scored on both backends."""
+    """One run on its backend; its best designs at the checkpoints scored on both backends.
+
+    A bag an earlier, killed job left at ``bag`` is moved aside first.
+    """
     task = load_task(variant, goal=goal)
     backend = cfg.backend_of(method)
     model = models[backend]
@@ -345,8 +337,10 @@ def _run_one(cfg: BaselineConfig, models: dict, variant: str, method: str, gi: i
     if progress:
         observers.append(_RunBar(f'{variant}/{method}/c{gi}', spec.budget))
     if bag is not None:
-        from diffdesign_ros.bags import RunRecorder  # noqa: PLC0415
+        from diffdesign_ros.bags import RunRecorder, move_aside  # noqa: PLC0415
 
+        if bag.exists():
+            move_aside(bag)
         observers.append(RunRecorder(bag, spec, run_id_of(variant, method, gi)))
 
     def evaluate(x, _i):

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from diffdesign_ros.bags import BagError, RunRecorder, move_aside, read_run
-from diffdesign_ros.optim.claims import claim, claim_path
+from diffdesign_ros.optim.claims import busy_label, claim, claim_path
 from diffdesign_ros.optim.methods import get_method
 from diffdesign_ros.optim.run import RunResult, RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
@@ -133,7 +133,7 @@ def run_campaign(cfg: CampaignConfig, out_dir: str | Path, *, progress: bool = T
     for item in runs:
         with claim(claim_path(out, item.run_id)) as owner:
             if owner is not None:  # another process on this --out is running it
-                summary['busy'].append(f'{item.run_id} ({owner["host"]} pid {owner["pid"]})')
+                summary['busy'].append(busy_label(item.run_id, owner))
                 continue
             result = _run_planned(item, out / item.run_id, sim, summary)
         if progress and result is not None:

@@ -31,6 +31,11 @@ def claim_path(directory: str | Path, run_id: str) -> Path:
     return Path(directory) / CLAIMS_DIR / run_id
 
 
+def busy_label(run_id: str, owner: dict) -> str:
+    """Name a run another process holds, for summaries: ``'<run id> (<host> pid <pid>)'``."""
+    return f'{run_id} ({owner["host"]} pid {owner["pid"]})'
+
+
 def _owner(path: Path) -> dict:
     """Read the ``{'host', 'pid'}`` a claim file names (unknown if it cannot be read yet)."""
     try:
