@@ -13,6 +13,8 @@ import time
 from diffdesign_ros.nodes.common import fill
 from diffdesign_ros.nodes.rosenv import ensure_ros_environment
 
+DISCOVERY_GRACE_S = 1.0  # s spun between seeing the action server and sending a goal
+
 
 class ClientError(RuntimeError):
     """The action server could not be reached or did not answer in time."""
@@ -62,6 +64,11 @@ def optimize(task: str, method: str = 'cem', budget: int = 256, *, seed: int = 0
                                   f'{server_timeout:.0f} s (is `diffdesign up` running, with '
                                   'the same ROS_DOMAIN_ID?)')
             executor.spin_once(timeout_sec=0.1)
+        # Seeing the server does not mean the server has matched this client's reply reader
+        # yet; a goal sent at once can be accepted (and run) while its response is dropped
+        # ('failed to send response (timeout)' in the server's log, seen in CI). Give
+        # discovery the other way a moment before sending.
+        _spin_until(executor, lambda: False, deadline=time.monotonic() + DISCOVERY_GRACE_S)
         msg = Optimize.Goal(method=method, budget=int(budget), seed=int(seed),
                             options_json=json.dumps(options) if options else '')
         fill(msg.task, {'name': task, 'goal': list(goal or ()), 'backend': backend})
