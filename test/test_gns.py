@@ -13,6 +13,7 @@ from diffdesign_ros.learned.model import (
     GNSConfig,
     fluid_density,
     fluid_pairs,
+    grow,
     limit_density,
 )
 from diffdesign_ros.learned.simulator import (
@@ -294,3 +295,47 @@ def test_shipped_density_bound_never_touches_ground_truth_water(name):
     rho, _ = fluid_density(x, pairs, r)
     assert rho.max() < limit
     assert torch.equal(limit_density(x, pairs, r, limit, cfg.density_iters), x)
+
+
+@pytest.mark.parametrize('layer_norm', [True, False])
+def test_grown_model_computes_the_same_and_its_new_steps_learn(layer_norm):
+    cfg = replace(TINY, layer_norm=layer_norm)
+    src = tiny_model(cfg=cfg)
+    big = grow(src, replace(cfg, mp_steps=4, density_limit=20.0)).double().eval()
+    assert big.cfg.mp_steps == 4 and big.cfg.density_limit == 20.0
+    task = load_task('contain')
+    d = torch.as_tensor(task.random_design(2, seed=5))
+    with torch.no_grad():
+        a, _ = rollout_tensor(src, task, d, n_steps=4)
+        b, _ = rollout_tensor(replace_limit(big, 0.0), task, d, n_steps=4)
+    assert torch.equal(a, b)  # the extra steps are exactly the identity
+    # ... and not dead: the zeroed node-update gains get gradients at once; the edge-update
+    # gains (whose output reaches the loss only through a node update) after one step
+    opt = torch.optim.SGD(big.parameters(), lr=1e-2)
+    grads = []
+    for _ in range(2):
+        opt.zero_grad()
+        final, _ = rollout_tensor(big, task, d, n_steps=2)
+        final.square().sum().backward()
+        grads.append([float(b[-1].weight.grad.abs().sum()) for m in (2, 3)
+                      for b in (big.edge_out[m], big.node_mlp[m])])
+        opt.step()
+    assert grads[0][1] > 0 and grads[0][3] > 0  # node updates of steps 2 and 3
+    assert all(g > 0 for g in grads[1])
+    # the source's own parameters were copied, not shared
+    assert big.edge_e[0].weight.data_ptr() != src.edge_e[0].weight.data_ptr()
+
+
+def replace_limit(model, limit):
+    """Return the same parameters under another density bound (a constraint, not learned)."""
+    other = GNS(replace(model.cfg, density_limit=limit)).to(next(model.parameters()).dtype)
+    other.load_state_dict(model.state_dict())
+    return other.eval()
+
+
+def test_grow_refuses_other_architectures():
+    src = tiny_model()
+    for bad in (replace(TINY, mp_steps=1), replace(TINY, mp_steps=3, latent=16),
+                replace(TINY, radius=0.03)):
+        with pytest.raises(ValueError, match='cannot grow'):
+            grow(src, bad)

@@ -69,6 +69,51 @@ def test_train_resume_eval(data_dir, tmp_path, capsys):
     assert (tmp_path / 'gns_contain.gif').stat().st_size > 0
 
 
+def test_init_from_grows_a_trained_model_and_records_where_it_started(data_dir, tmp_path,
+                                                                      capsys):
+    import torch
+
+    from diffdesign_ros.learned.simulator import load_weights, rollout_tensor
+    from diffdesign_ros.physics.tasks import load_task
+
+    def cmd(run, weights, *extra):
+        return ['train', 'gns', '--data-dir', str(data_dir), '--run-dir', str(tmp_path / run),
+                '--weights', str(tmp_path / weights), '--tasks', 'contain', '--latent', '8',
+                '--history', '2', '--frame-stride', '30', '--batch', '2', '--threads', '1',
+                '--quiet', *extra]
+
+    assert main(cmd('a', 'a.pt', '--mp-steps', '1', '--steps', '3')) == 0
+    capsys.readouterr()
+    src = str(tmp_path / 'a.pt')
+    # zero steps from the file: the grown model (M 1 -> 3) rolls out exactly as the source
+    assert main(cmd('b', 'b.pt', '--mp-steps', '3', '--steps', '0', '--init-from', src)) == 0
+    meta = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert meta['init_from'] == src and meta['init_from_steps'] == 3
+    assert meta['init_from_mp_steps'] == 1
+    (a, _), (b, _) = load_weights(src), load_weights(tmp_path / 'b.pt')
+    assert b.cfg.mp_steps == 3
+    task = load_task('contain')
+    x = torch.as_tensor(task.random_design(2, seed=1), dtype=torch.float32)
+    with torch.no_grad():
+        assert torch.equal(rollout_tensor(a, task, x, n_steps=3)[0],
+                           rollout_tensor(b, task, x, n_steps=3)[0])
+    # training from there, then resuming the run, keeps the record of its start
+    assert main(cmd('c', 'c.pt', '--mp-steps', '2', '--steps', '2', '--init-from', src)) == 0
+    capsys.readouterr()
+    assert main(cmd('c', 'c.pt', '--mp-steps', '2', '--steps', '4', '--resume')) == 0
+    meta = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert meta['steps'] == 4 and meta['init_from'] == src
+    # a resume that names --init-from is ambiguous; a model that does not fit is refused
+    assert main(cmd('c', 'c.pt', '--mp-steps', '2', '--steps', '6', '--resume',
+                    '--init-from', src)) == 2
+    assert 'drop --init-from to resume' in capsys.readouterr().err
+    assert main(cmd('d', 'd.pt', '--mp-steps', '2', '--latent', '16', '--steps', '1',
+                    '--init-from', src)) == 2
+    assert 'cannot grow' in capsys.readouterr().err
+    assert main(cmd('e', 'e.pt', '--steps', '1', '--init-from', str(tmp_path / 'nope.pt'))) == 2
+    assert 'not found' in capsys.readouterr().err
+
+
 def test_train_keeps_the_state_with_the_best_validation_rollout(data_dir, tmp_path, capsys):
     from diffdesign_ros.learned.simulator import load_weights
     from diffdesign_ros.learned.train import TrainConfig, _prepare_val, rollout_score, train

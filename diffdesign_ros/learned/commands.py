@@ -36,7 +36,7 @@ def cmd_train(args: argparse.Namespace) -> int:
               val_designs=args.val_designs, val_metric=args.val_metric,
               weight_ema=args.weight_ema, rollout_share=args.rollout_loss,
               rollout_steps=args.rollout_steps, density_limit=args.density_limit,
-              density_iters=args.density_iters)
+              density_iters=args.density_iters, init_from=args.init_from or '')
     if args.weights:
         kw['weights'] = args.weights
     meta = train(config_from_args(**kw), progress=not args.quiet)
@@ -116,6 +116,11 @@ def add_parsers(sub) -> None:
     p.add_argument('--threads', type=int, default=1,
                    help='torch threads (default 1: 2 threads ran 5x slower on a busy 2-core box)')
     p.add_argument('--resume', action='store_true', help='continue from the checkpoint')
+    p.add_argument('--init-from', metavar='WEIGHTS',
+                   help='start a new run (fresh optimiser, this --steps/--lr schedule) from a '
+                   'weights file instead of a random model: fine-tuning; the model options '
+                   'must match the file\'s, except a larger --mp-steps (the extra steps start as '
+                   'the identity) and --density-limit')
     p.add_argument('--pushforward', type=float, default=0.0,
                    help='share of steps trained on the model\'s own 1..--unroll step rollout '
                    '(pushforward trick; 0: noise injection only)')

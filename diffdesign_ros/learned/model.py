@@ -23,7 +23,7 @@ segments (positions from the differentiable forward kinematics; they only send m
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import torch
 from torch import nn
@@ -243,6 +243,35 @@ class GNS(nn.Module):
         if self.cfg.project:
             x_new = project(x_new, segments, walls, tool_radius, x_old=x)
         return torch.cat([hist[:, :, 1:], x_new[:, :, None]], 2)
+
+
+def grow(src: GNS, cfg: GNSConfig) -> GNS:
+    """Return a model of ``cfg`` computing what ``src`` does, with more message-passing steps.
+
+    ``cfg`` may differ from ``src.cfg`` only in ``mp_steps`` (>= the source's) and the
+    post-step constraints. Every parameter and statistic of ``src`` is copied; each extra
+    processor step ``m >= src.cfg.mp_steps`` starts as the identity: the last layer of its two
+    residual branches (edge and node update) outputs zero (LayerNorm gain and bias 0, or the
+    last Linear 0 without LayerNorm), so ``e + 0`` and ``v + 0`` pass the latents through.
+    Those gains still get gradients, so training can use the larger receptive field
+    (``M x R``) from the source's trained state instead of from scratch.
+    """
+    base = replace(cfg, mp_steps=src.cfg.mp_steps, density_limit=src.cfg.density_limit,
+                   density_iters=src.cfg.density_iters)
+    if base != src.cfg or cfg.mp_steps < src.cfg.mp_steps:
+        raise ValueError(f'cannot grow {src.cfg.to_dict()} into {cfg.to_dict()}: only '
+                         'mp_steps (upwards) and the density bound may change')
+    model = GNS(cfg)
+    missing, unexpected = model.load_state_dict(src.state_dict(), strict=False)
+    if unexpected or any(int(k.split('.')[1]) < src.cfg.mp_steps for k in missing):
+        raise ValueError(f'state of the source model does not fit: {missing} {unexpected}')
+    with torch.no_grad():
+        for m in range(src.cfg.mp_steps, cfg.mp_steps):
+            for branch in (model.edge_out[m], model.node_mlp[m]):
+                last = branch[-1]  # LayerNorm, or the last Linear without it
+                last.weight.zero_()
+                last.bias.zero_()
+    return model
 
 
 def fluid_pairs(senders: torch.Tensor, receivers: torch.Tensor, n_fluid: int,

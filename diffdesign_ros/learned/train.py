@@ -47,11 +47,12 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from diffdesign_ros.learned.dataset import TaskData, load_split
 from diffdesign_ros.learned.evaluate import chamfer, spearman
-from diffdesign_ros.learned.model import GNS, GNSConfig
+from diffdesign_ros.learned.model import GNS, GNSConfig, grow
 from diffdesign_ros.learned.simulator import (
     DEFAULT_WEIGHTS,
     WEIGHTS_FORMAT,
     WEIGHTS_VERSION,
+    load_weights,
     rollout_tensor,
     save_weights,
     scene_geometry,
@@ -102,6 +103,11 @@ class TrainConfig:
     # Exponential moving average of the weights with this decay per step (0: off); 0.9995
     # averages over roughly the last 2,000 steps.
     weight_ema: float = 0.0
+    # Start a new run from a weights file instead of the data statistics and a random
+    # initialisation (fine-tuning, with its own --steps/--lr schedule and a fresh optimiser).
+    # The model config must match the file's except for more mp_steps (the extra steps start
+    # as the identity, see model.grow) and the density bound.
+    init_from: str = ''
 
 
 @dataclass
@@ -306,14 +312,14 @@ def _lr(cfg: TrainConfig, step: int) -> float:
 def _save_checkpoint(path: Path, model: GNS, opt, step: int, cfg: TrainConfig,
                      elapsed: float, val: dict | None = None,
                      averaged: AveragedModel | None = None,
-                     loss_ema: float | None = None) -> None:
+                     loss_ema: float | None = None, init: dict | None = None) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix('.tmp')
     torch.save({'format': WEIGHTS_FORMAT, 'version': WEIGHTS_VERSION,
                 'config': model.cfg.to_dict(), 'state_dict': model.state_dict(),
                 'optimizer': opt.state_dict(), 'step': step, 'elapsed_s': elapsed,
                 'train_config': {k: v for k, v in asdict(cfg).items() if k != 'model'},
-                'val': val, 'loss_ema': loss_ema,
+                'val': val, 'loss_ema': loss_ema, 'init': init or {},
                 'ema': None if averaged is None else {
                     'decay': cfg.weight_ema, 'n': int(averaged.n_averaged),
                     'state_dict': averaged.module.state_dict()}}, tmp)
@@ -400,7 +406,22 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     model = GNS(cfg.model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     start, elapsed0, stored_ema, ema = 0, 0.0, None, None
-    if cfg.resume and ckpt_path.is_file():
+    resuming = cfg.resume and ckpt_path.is_file()
+    init_meta: dict = {}
+    if cfg.init_from:
+        if resuming:
+            raise ValueError(f'--init-from starts a new run, but {ckpt_path} exists and '
+                             '--resume continues it: drop --init-from to resume, or use '
+                             'another --run-dir')
+        src, src_meta = load_weights(cfg.init_from)
+        model = grow(src, cfg.model)
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        init_meta = {'init_from': str(cfg.init_from), 'init_from_steps': src_meta.get('steps'),
+                     'init_from_mp_steps': src.cfg.mp_steps}
+        if progress:
+            print(f'new run from {cfg.init_from} (M {src.cfg.mp_steps} -> '
+                  f'{cfg.model.mp_steps})')
+    if resuming:
         blob = torch.load(ckpt_path, map_location='cpu', weights_only=True)
         if not same_architecture(GNSConfig.from_dict(blob['config']), cfg.model):
             raise ValueError(f'{ckpt_path} was trained with another model config '
@@ -410,6 +431,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         start, elapsed0 = int(blob['step']), float(blob.get('elapsed_s', 0.0))
         stored_val, stored_ema = blob.get('val') or {}, blob.get('ema')
         ema = blob.get('loss_ema')  # None in checkpoints written before it was stored
+        init_meta = dict(blob.get('init') or {})  # where a --init-from run started
         if (val_data is not None and all(stored_val.get(k) == v for k, v in val_key.items())
                 and stored_val.get('ema') == val_key.get('ema')):
             # same validation: the history and the best state carry over
@@ -417,7 +439,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         gen.manual_seed(cfg.seed + start)
         if progress:
             print(f'resumed from {ckpt_path} at step {start}')
-    else:
+    elif not cfg.init_from:
         for name, value in statistics(tasks, cfg.model).items():
             getattr(model, name).copy_(value)
     averaged = None
@@ -454,7 +476,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             _validate_all(model, averaged, val_data, val, done, cfg.val_metric)
         if done % cfg.checkpoint_every == 0 or out_of_time:
             _save_checkpoint(ckpt_path, model, opt, done, cfg,
-                             elapsed0 + time.perf_counter() - t0, val, averaged, ema)
+                             elapsed0 + time.perf_counter() - t0, val, averaged, ema,
+                             init_meta)
         if out_of_time:
             break
     bar.close()
@@ -462,7 +485,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     if val_data is not None and (not val['history'] or val['history'][-1][0] != done):
         _validate_all(model, averaged, val_data, val, done, cfg.val_metric)  # the last too
     elapsed = elapsed0 + time.perf_counter() - t0
-    _save_checkpoint(ckpt_path, model, opt, done, cfg, elapsed, val, averaged, ema)
+    _save_checkpoint(ckpt_path, model, opt, done, cfg, elapsed, val, averaged, ema, init_meta)
     # the loss EMA carries over a resume; None only where no step has ever been recorded
     meta = {'steps': done, 'train_seconds': round(elapsed, 1), 'loss_ema': ema,
             'tasks': ','.join(names),
@@ -470,7 +493,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             'lr': cfg.lr, 'lr_final': cfg.lr_final, 'seed': cfg.seed,
             'target_steps': cfg.steps, 'pushforward': cfg.pushforward, 'unroll': cfg.unroll,
             'weight_ema': cfg.weight_ema, 'rollout_share': cfg.rollout_share,
-            'rollout_steps': cfg.rollout_steps}
+            'rollout_steps': cfg.rollout_steps, **init_meta}
     if val_data is not None:
         model.load_state_dict(val['best_state_dict'])  # the checkpoint keeps the last state
         meta.update(val_dir=cfg.val_dir, val_designs=cfg.val_designs, val_metric=cfg.val_metric,
