@@ -333,6 +333,18 @@ def replace_limit(model, limit):
     return other.eval()
 
 
+def test_stacked_growth_copies_the_trained_steps():
+    src = tiny_model()
+    big = grow(src, replace(TINY, mp_steps=5), init='stack')
+    for m in range(2, 5):
+        for name in ('edge_e', 'edge_s', 'edge_r', 'edge_out', 'node_mlp'):
+            new, old = getattr(big, name)[m], getattr(src, name)[m % 2]
+            for a, b in zip(new.state_dict().values(), old.state_dict().values(), strict=True):
+                assert torch.equal(a, b) and a.data_ptr() != b.data_ptr()
+    with pytest.raises(ValueError, match='grow init'):
+        grow(src, replace(TINY, mp_steps=3), init='zeros')
+
+
 def test_grow_refuses_other_architectures():
     src = tiny_model()
     for bad in (replace(TINY, mp_steps=1), replace(TINY, mp_steps=3, latent=16),

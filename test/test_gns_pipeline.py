@@ -97,6 +97,11 @@ def test_init_from_grows_a_trained_model_and_records_where_it_started(data_dir, 
     with torch.no_grad():
         assert torch.equal(rollout_tensor(a, task, x, n_steps=3)[0],
                            rollout_tensor(b, task, x, n_steps=3)[0])
+    assert main(cmd('s', 's.pt', '--mp-steps', '2', '--steps', '0', '--init-from', src,
+                    '--grow-init', 'stack')) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])['grow_init'] == 'stack'
+    stacked, _ = load_weights(tmp_path / 's.pt')
+    assert torch.equal(stacked.node_mlp[1][0].weight, a.node_mlp[0][0].weight)
     # training from there, then resuming the run, keeps the record of its start
     assert main(cmd('c', 'c.pt', '--mp-steps', '2', '--steps', '2', '--init-from', src)) == 0
     capsys.readouterr()

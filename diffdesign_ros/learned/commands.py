@@ -36,7 +36,8 @@ def cmd_train(args: argparse.Namespace) -> int:
               val_designs=args.val_designs, val_metric=args.val_metric,
               weight_ema=args.weight_ema, rollout_share=args.rollout_loss,
               rollout_steps=args.rollout_steps, density_limit=args.density_limit,
-              density_iters=args.density_iters, init_from=args.init_from or '')
+              density_iters=args.density_iters, init_from=args.init_from or '',
+              grow_init=args.grow_init)
     if args.weights:
         kw['weights'] = args.weights
     meta = train(config_from_args(**kw), progress=not args.quiet)
@@ -121,6 +122,11 @@ def add_parsers(sub) -> None:
                    'weights file instead of a random model: fine-tuning; the model options '
                    'must match the file\'s, except a larger --mp-steps (the extra steps start as '
                    'the identity) and --density-limit')
+    p.add_argument('--grow-init', choices=['identity', 'stack'], default='identity',
+                   help='with --init-from and a larger --mp-steps: the extra steps start as the '
+                   'identity (the same function; their gains start at 0 and grew slowly in '
+                   'session 8) or as copies of the file\'s steps (stack: the processor runs '
+                   'twice)')
     p.add_argument('--pushforward', type=float, default=0.0,
                    help='share of steps trained on the model\'s own 1..--unroll step rollout '
                    '(pushforward trick; 0: noise injection only)')

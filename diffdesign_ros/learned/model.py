@@ -245,17 +245,26 @@ class GNS(nn.Module):
         return torch.cat([hist[:, :, 1:], x_new[:, :, None]], 2)
 
 
-def grow(src: GNS, cfg: GNSConfig) -> GNS:
-    """Return a model of ``cfg`` computing what ``src`` does, with more message-passing steps.
+GROW_INITS = ('identity', 'stack')
+
+
+def grow(src: GNS, cfg: GNSConfig, init: str = 'identity') -> GNS:
+    """Return a model of ``cfg`` built from ``src``, with more message-passing steps.
 
     ``cfg`` may differ from ``src.cfg`` only in ``mp_steps`` (>= the source's) and the
-    post-step constraints. Every parameter and statistic of ``src`` is copied; each extra
-    processor step ``m >= src.cfg.mp_steps`` starts as the identity: the last layer of its two
-    residual branches (edge and node update) outputs zero (LayerNorm gain and bias 0, or the
-    last Linear 0 without LayerNorm), so ``e + 0`` and ``v + 0`` pass the latents through.
-    Those gains still get gradients, so training can use the larger receptive field
-    (``M x R``) from the source's trained state instead of from scratch.
+    post-step constraints. Every parameter and statistic of ``src`` is copied. The extra
+    processor steps ``m >= src.cfg.mp_steps`` start as:
+
+    * ``'identity'``: the last layer of their two residual branches (edge and node update)
+      outputs zero (LayerNorm gain and bias 0, or the last Linear 0 without LayerNorm), so the
+      grown model computes exactly what ``src`` does. Those gains still get gradients, but
+      from zero they grow slowly (BENCHMARKS.md, session 8).
+    * ``'stack'``: copies of the source's steps, ``m`` from step ``m mod M_src`` (progressive
+      stacking, Gong et al. 2019): the processor runs twice, which changes the function, but
+      the new steps start from trained weights instead of a saddle.
     """
+    if init not in GROW_INITS:
+        raise ValueError(f'grow init must be one of {GROW_INITS}, got {init!r}')
     base = replace(cfg, mp_steps=src.cfg.mp_steps, density_limit=src.cfg.density_limit,
                    density_iters=src.cfg.density_iters)
     if base != src.cfg or cfg.mp_steps < src.cfg.mp_steps:
@@ -265,8 +274,13 @@ def grow(src: GNS, cfg: GNSConfig) -> GNS:
     missing, unexpected = model.load_state_dict(src.state_dict(), strict=False)
     if unexpected or any(int(k.split('.')[1]) < src.cfg.mp_steps for k in missing):
         raise ValueError(f'state of the source model does not fit: {missing} {unexpected}')
+    per_step = (model.edge_e, model.edge_s, model.edge_r, model.edge_out, model.node_mlp)
     with torch.no_grad():
         for m in range(src.cfg.mp_steps, cfg.mp_steps):
+            if init == 'stack':
+                for modules in per_step:
+                    modules[m].load_state_dict(modules[m % src.cfg.mp_steps].state_dict())
+                continue
             for branch in (model.edge_out[m], model.node_mlp[m]):
                 last = branch[-1]  # LayerNorm, or the last Linear without it
                 last.weight.zero_()

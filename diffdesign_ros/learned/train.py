@@ -108,6 +108,7 @@ class TrainConfig:
     # The model config must match the file's except for more mp_steps (the extra steps start
     # as the identity, see model.grow) and the density bound.
     init_from: str = ''
+    grow_init: str = 'identity'  # how extra message-passing steps start (model.grow)
 
 
 @dataclass
@@ -414,10 +415,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                              '--resume continues it: drop --init-from to resume, or use '
                              'another --run-dir')
         src, src_meta = load_weights(cfg.init_from)
-        model = grow(src, cfg.model)
+        model = grow(src, cfg.model, cfg.grow_init)
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         init_meta = {'init_from': str(cfg.init_from), 'init_from_steps': src_meta.get('steps'),
-                     'init_from_mp_steps': src.cfg.mp_steps}
+                     'init_from_mp_steps': src.cfg.mp_steps, 'grow_init': cfg.grow_init}
         if progress:
             print(f'new run from {cfg.init_from} (M {src.cfg.mp_steps} -> '
                   f'{cfg.model.mp_steps})')
