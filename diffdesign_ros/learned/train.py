@@ -106,7 +106,7 @@ class TrainConfig:
     # Start a new run from a weights file instead of the data statistics and a random
     # initialisation (fine-tuning, with its own --steps/--lr schedule and a fresh optimiser).
     # The model config must match the file's except for more mp_steps (the extra steps start
-    # as the identity, see model.grow) and the density bound.
+    # as ``grow_init`` says, see model.grow) and the density bound.
     init_from: str = ''
     grow_init: str = 'identity'  # how extra message-passing steps start (model.grow)
 
