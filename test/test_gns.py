@@ -307,7 +307,8 @@ def test_grown_model_computes_the_same_and_its_new_steps_learn(layer_norm):
     d = torch.as_tensor(task.random_design(2, seed=5))
     with torch.no_grad():
         a, _ = rollout_tensor(src, task, d, n_steps=4)
-        b, _ = rollout_tensor(replace_limit(big, 0.0), task, d, n_steps=4)
+        same = grow(src, replace(cfg, mp_steps=4)).double().eval()
+        b, _ = rollout_tensor(same, task, d, n_steps=4)
     assert torch.equal(a, b)  # the extra steps are exactly the identity
     # ... and not dead: the zeroed node-update gains get gradients at once; the edge-update
     # gains (whose output reaches the loss only through a node update) after one step
@@ -324,13 +325,6 @@ def test_grown_model_computes_the_same_and_its_new_steps_learn(layer_norm):
     assert all(g > 0 for g in grads[1])
     # the source's own parameters were copied, not shared
     assert big.edge_e[0].weight.data_ptr() != src.edge_e[0].weight.data_ptr()
-
-
-def replace_limit(model, limit):
-    """Return the same parameters under another density bound (a constraint, not learned)."""
-    other = GNS(replace(model.cfg, density_limit=limit)).to(next(model.parameters()).dtype)
-    other.load_state_dict(model.state_dict())
-    return other.eval()
 
 
 def test_stacked_growth_copies_the_trained_steps():

@@ -245,6 +245,16 @@ class GNS(nn.Module):
         return torch.cat([hist[:, :, 1:], x_new[:, :, None]], 2)
 
 
+# constraints applied after the network, not learned: a run may resume with other values
+CONSTRAINT_FIELDS = ('density_limit', 'density_iters')
+
+
+def same_architecture(a: GNSConfig, b: GNSConfig) -> bool:
+    """Whether ``a`` and ``b`` differ at most in the post-step constraints (resumable)."""
+    keep = {k: getattr(a, k) for k in CONSTRAINT_FIELDS}
+    return replace(b, **keep) == a
+
+
 GROW_INITS = ('identity', 'stack')
 
 
@@ -265,15 +275,12 @@ def grow(src: GNS, cfg: GNSConfig, init: str = 'identity') -> GNS:
     """
     if init not in GROW_INITS:
         raise ValueError(f'grow init must be one of {GROW_INITS}, got {init!r}')
-    base = replace(cfg, mp_steps=src.cfg.mp_steps, density_limit=src.cfg.density_limit,
-                   density_iters=src.cfg.density_iters)
-    if base != src.cfg or cfg.mp_steps < src.cfg.mp_steps:
+    if (cfg.mp_steps < src.cfg.mp_steps
+            or not same_architecture(src.cfg, replace(cfg, mp_steps=src.cfg.mp_steps))):
         raise ValueError(f'cannot grow {src.cfg.to_dict()} into {cfg.to_dict()}: only '
                          'mp_steps (upwards) and the density bound may change')
     model = GNS(cfg)
-    missing, unexpected = model.load_state_dict(src.state_dict(), strict=False)
-    if unexpected or any(int(k.split('.')[1]) < src.cfg.mp_steps for k in missing):
-        raise ValueError(f'state of the source model does not fit: {missing} {unexpected}')
+    model.load_state_dict(src.state_dict(), strict=False)  # the extra steps are not in it
     per_step = (model.edge_e, model.edge_s, model.edge_r, model.edge_out, model.node_mlp)
     with torch.no_grad():
         for m in range(src.cfg.mp_steps, cfg.mp_steps):

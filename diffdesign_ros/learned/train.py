@@ -47,7 +47,7 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from diffdesign_ros.learned.dataset import TaskData, load_split
 from diffdesign_ros.learned.evaluate import chamfer, spearman
-from diffdesign_ros.learned.model import GNS, GNSConfig, grow
+from diffdesign_ros.learned.model import GNS, GNSConfig, grow, same_architecture
 from diffdesign_ros.learned.simulator import (
     DEFAULT_WEIGHTS,
     WEIGHTS_FORMAT,
@@ -404,24 +404,24 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     val = {**val_key, 'history': [], 'history_ema': [], 'best_step': None, 'best_score': None,
            'best_source': None, 'best_state_dict': None}
     ckpt_path = Path(cfg.run_dir) / 'checkpoint.pt'
-    model = GNS(cfg.model)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     start, elapsed0, stored_ema, ema = 0, 0.0, None, None
     resuming = cfg.resume and ckpt_path.is_file()
     init_meta: dict = {}
-    if cfg.init_from:
+    if not cfg.init_from:
+        model = GNS(cfg.model)
+    else:
         if resuming:
             raise ValueError(f'--init-from starts a new run, but {ckpt_path} exists and '
                              '--resume continues it: drop --init-from to resume, or use '
                              'another --run-dir')
         src, src_meta = load_weights(cfg.init_from)
         model = grow(src, cfg.model, cfg.grow_init)
-        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         init_meta = {'init_from': str(cfg.init_from), 'init_from_steps': src_meta.get('steps'),
                      'init_from_mp_steps': src.cfg.mp_steps, 'grow_init': cfg.grow_init}
         if progress:
             print(f'new run from {cfg.init_from} (M {src.cfg.mp_steps} -> '
                   f'{cfg.model.mp_steps})')
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     if resuming:
         blob = torch.load(ckpt_path, map_location='cpu', weights_only=True)
         if not same_architecture(GNSConfig.from_dict(blob['config']), cfg.model):
@@ -510,16 +510,6 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         print(f'step {done}/{cfg.steps}, loss(ema) {ema}, {elapsed / 60:.1f} min; '
               f'wrote {cfg.weights}')
     return meta
-
-
-# constraints applied after the network, not learned: a run may resume with other values
-_CONSTRAINT_FIELDS = ('density_limit', 'density_iters')
-
-
-def same_architecture(a: GNSConfig, b: GNSConfig) -> bool:
-    """Whether ``a`` and ``b`` differ at most in the post-step constraints (resumable)."""
-    keep = {k: getattr(a, k) for k in _CONSTRAINT_FIELDS}
-    return replace(b, **keep) == a
 
 
 def config_from_args(**kw) -> TrainConfig:
