@@ -323,6 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help='sim: ground-truth simulator vs NumPy; gns: learned simulator vs '
                    'ground truth; dds: evaluate over DDS vs in process')
     p.add_argument('--weights', help='gns: weights file (default: the shipped file)')
+    p.add_argument('--threads', type=int,
+                   help="gns: torch threads (default: torch's, one per core, as the nodes run)")
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=cmd_bench)
     _add_ros_parsers(sub)

@@ -61,8 +61,12 @@ class _PeakRss:
         self.peak = max(self.peak, _rss_mb())
 
 
-def run(weights: str | None = None, repeats: int = 2, threads: int = 1) -> dict:
-    """Measure and return the figures as a dict."""
+def run(weights: str | None = None, repeats: int = 2, threads: int | None = None) -> dict:
+    """Measure and return the figures as a dict.
+
+    ``threads``: torch threads; None keeps torch's default (one per core), which is what the
+    simulator node's learned backend runs with.
+    """
     from torch.utils.flop_counter import FlopCounterMode  # noqa: PLC0415
 
     from diffdesign_ros.learned.simulator import LearnedSimulator, rollout_tensor  # noqa: PLC0415
@@ -71,7 +75,9 @@ def run(weights: str | None = None, repeats: int = 2, threads: int = 1) -> dict:
     from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
     from diffdesign_ros.physics.tasks import load_task  # noqa: PLC0415
 
-    torch.set_num_threads(threads)
+    if threads is not None:
+        torch.set_num_threads(threads)
+    threads = torch.get_num_threads()
     task = load_task(TASK)
     designs = task.random_design(BATCH, seed=0)
     with stdout_to_stderr():
@@ -129,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--json', action='store_true')
     ap.add_argument('--weights')
     ap.add_argument('--repeats', type=int, default=2)
-    ap.add_argument('--threads', type=int, default=1)
+    ap.add_argument('--threads', type=int,
+                    help="torch threads (default: torch's, one per core, as the nodes run)")
     args = ap.parse_args(argv)
     res = run(args.weights, args.repeats, args.threads)
     if args.json:

@@ -77,6 +77,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     argv = ['--json'] if args.json else []
     if getattr(args, 'weights', None):
         argv += ['--weights', args.weights]
+    if getattr(args, 'threads', None):
+        argv += ['--threads', str(args.threads)]
     return bench_main(argv)
 
 
