@@ -30,6 +30,9 @@ from diffdesign_ros.physics.tasks import load_task
 
 TINY = GNSConfig(latent=8, mp_steps=2, radius=0.02, frame_stride=2, history=2, type_embed=4,
                  kinematic_spacing=0.01)
+# the same with the coarse-grid branch (learned/grid.py), randomly initialised, so it acts
+TINY_GRID = replace(TINY, grid_res=8, grid_layers=2, grid_channels=4)
+BOTH = pytest.mark.parametrize('cfg', [TINY, TINY_GRID], ids=['particles', 'grid'])
 
 
 def tiny_model(dtype=torch.float64, cfg=TINY, seed=0) -> GNS:
@@ -73,9 +76,10 @@ def test_radius_graph_with_clumps_and_empty_neighbourhoods():
     assert len(s) == len(r) == 0
 
 
-def test_translation_of_whole_scene_changes_nothing():
+@BOTH
+def test_translation_of_whole_scene_changes_nothing(cfg):
     task = load_task('contain')
-    m = tiny_model()
+    m = tiny_model(cfg=cfg)
     d = torch.as_tensor(task.random_design(2, seed=1))
     kin, kt, segs = scene_geometry(task, d, TINY.kinematic_spacing)
     x0 = torch.as_tensor(task.initial_positions())
@@ -121,9 +125,10 @@ def test_kinematic_particles_follow_the_design_exactly(name):
         assert torch.equal(kin[0, n_tool:], kin[2, n_tool:])
 
 
-def test_batch_equals_loop():
+@BOTH
+def test_batch_equals_loop(cfg):
     task = load_task('contain_shift')
-    m = tiny_model(torch.float32)
+    m = tiny_model(torch.float32, cfg=cfg)
     d = torch.as_tensor(task.random_design(4, seed=3), dtype=torch.float32)
     with torch.no_grad():
         batch, _ = rollout_tensor(m, task, d, n_steps=6)
@@ -137,9 +142,10 @@ def _contact_design(task):
     return d
 
 
-def test_gradients_finite_and_match_finite_differences():
+@BOTH
+def test_gradients_finite_and_match_finite_differences(cfg):
     task = load_task('contain')
-    m = tiny_model(torch.float64)
+    m = tiny_model(torch.float64, cfg=cfg)
     base = torch.as_tensor(_contact_design(task))[None]
 
     def e_of(x):

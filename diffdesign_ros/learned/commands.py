@@ -37,7 +37,8 @@ def cmd_train(args: argparse.Namespace) -> int:
               weight_ema=args.weight_ema, rollout_share=args.rollout_loss,
               rollout_steps=args.rollout_steps, density_limit=args.density_limit,
               density_iters=args.density_iters, init_from=args.init_from or '',
-              grow_init=args.grow_init)
+              grow_init=args.grow_init, grid_res=args.grid_res,
+              grid_layers=args.grid_layers, grid_channels=args.grid_channels)
     if args.weights:
         kw['weights'] = args.weights
     meta = train(config_from_args(**kw), progress=not args.quiet)
@@ -108,6 +109,11 @@ def add_parsers(sub) -> None:
     p.add_argument('--collider-radius', type=float, default=0.04,
                    help='range of the wall and collider node features')
     p.add_argument('--frame-stride', type=int, default=1, help='ground-truth frames a step')
+    p.add_argument('--grid-res', type=int, default=0,
+                   help='coarse-grid branch: cells per side over the walls (0 = off; with '
+                   '--init-from a file without one, it starts as the identity)')
+    p.add_argument('--grid-layers', type=int, default=3, help='3 x 3 convolutions of the grid')
+    p.add_argument('--grid-channels', type=int, default=16, help='channels of the grid')
     p.add_argument('--history', type=int, default=3, help='past velocities in the features')
     p.add_argument('--noise-std', type=float, default=3e-4)
     p.add_argument('--steps', type=int, default=80000)

@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from diffdesign_ros.learned.graph import radius_graph
+from diffdesign_ros.learned.grid import GridBranch
 
 FLUID, TOOL, OBSTACLE = 0, 1, 2
 N_TYPES = 3
@@ -54,13 +55,23 @@ class GNSConfig:
     # limit_density, a compression-only position-based-fluids projection.
     density_limit: float = 0.0
     density_iters: int = 3  # projection iterations of limit_density per step
+    # coarse-grid branch after the first message-passing step (learned/grid.py): cells per
+    # side over the wall box (0 = off), its 3 x 3 convolutions and their channels
+    grid_res: int = 0
+    grid_layers: int = 3
+    grid_channels: int = 16
 
     def __post_init__(self) -> None:
-        """Refuse a density bound that would silently do nothing."""
+        """Refuse a density bound that would silently do nothing, and a degenerate grid."""
         if not self.density_limit >= 0:
             raise ValueError(f'density_limit must be >= 0 (0 = off), got {self.density_limit}')
         if self.density_iters < 1:
             raise ValueError(f'density_iters must be >= 1, got {self.density_iters}')
+        if self.grid_res == 1 or self.grid_res < 0:
+            raise ValueError(f'grid_res must be 0 (off) or >= 2, got {self.grid_res}')
+        if self.grid_layers < 1 or self.grid_channels < 1:
+            raise ValueError('grid_layers and grid_channels must be >= 1, got '
+                             f'{self.grid_layers} and {self.grid_channels}')
 
     @classmethod
     def from_dict(cls, d: dict) -> GNSConfig:
@@ -133,6 +144,8 @@ class GNS(nn.Module):
         self.node_mlp = nn.ModuleList(mlp(2 * lat, lat, lat, cfg.layer_norm)
                                       for _ in range(cfg.mp_steps))
         self.decoder = mlp(lat, lat, 2, False)
+        self.grid = (GridBranch(lat, cfg.grid_res, cfg.grid_layers, cfg.grid_channels)
+                     if cfg.grid_res else None)
         self.register_buffer('vel_mean', torch.zeros(2))
         self.register_buffer('vel_std', torch.ones(2))
         self.register_buffer('acc_mean', torch.zeros(2))
@@ -220,6 +233,9 @@ class GNS(nn.Module):
             agg = v.new_zeros(v.shape).index_add_(0, receivers, e * weight)
             vf = v[fluid_idx]
             vf = vf + self.node_mlp[m](torch.cat([vf, agg[fluid_idx]], -1))
+            if m == 0 and self.grid is not None:  # long-range coupling (learned/grid.py)
+                far = self.grid(v.index_copy(0, fluid_idx, vf).reshape(b, n, -1), pos, walls)
+                vf = vf + far.reshape(b * n, -1)[fluid_idx]
             v = v.index_copy(0, fluid_idx, vf)
         out = self.decoder(v[fluid_idx])
         return out.reshape(b, nf, 2)
@@ -256,14 +272,18 @@ def same_architecture(a: GNSConfig, b: GNSConfig) -> bool:
 
 
 GROW_INITS = ('identity', 'stack')
+GRID_FIELDS = ('grid_res', 'grid_layers', 'grid_channels')
 
 
 def grow(src: GNS, cfg: GNSConfig, init: str = 'identity') -> GNS:
     """Return a model of ``cfg`` built from ``src``, with more message-passing steps.
 
-    ``cfg`` may differ from ``src.cfg`` only in ``mp_steps`` (>= the source's) and the
-    post-step constraints. Every parameter and statistic of ``src`` is copied. The extra
-    processor steps ``m >= src.cfg.mp_steps`` start as:
+    ``cfg`` may differ from ``src.cfg`` only in ``mp_steps`` (>= the source's), the
+    post-step constraints and, if ``src`` has no grid branch, the grid fields (a grid branch
+    added to a source without one starts with its output layer zero, so the grown model
+    computes what ``src`` does and the output layer gets gradients at once). Every parameter
+    and statistic of ``src`` is copied. The extra processor steps ``m >= src.cfg.mp_steps``
+    start as:
 
     * ``'identity'``: the last layer of their two residual branches (edge and node update)
       outputs zero (LayerNorm gain and bias 0, or the last Linear 0 without LayerNorm), so the
@@ -275,12 +295,19 @@ def grow(src: GNS, cfg: GNSConfig, init: str = 'identity') -> GNS:
     """
     if init not in GROW_INITS:
         raise ValueError(f'grow init must be one of {GROW_INITS}, got {init!r}')
-    if (cfg.mp_steps < src.cfg.mp_steps
-            or not same_architecture(src.cfg, replace(cfg, mp_steps=src.cfg.mp_steps))):
+    same = {'mp_steps': src.cfg.mp_steps}
+    if not src.cfg.grid_res:
+        same.update({k: getattr(src.cfg, k) for k in GRID_FIELDS})
+    if cfg.mp_steps < src.cfg.mp_steps or not same_architecture(src.cfg, replace(cfg, **same)):
         raise ValueError(f'cannot grow {src.cfg.to_dict()} into {cfg.to_dict()}: only '
-                         'mp_steps (upwards) and the density bound may change')
+                         'mp_steps (upwards), the density bound and a new grid branch may '
+                         'change')
     model = GNS(cfg)
     model.load_state_dict(src.state_dict(), strict=False)  # the extra steps are not in it
+    if model.grid is not None and src.grid is None:
+        with torch.no_grad():
+            model.grid.out.weight.zero_()
+            model.grid.out.bias.zero_()
     per_step = (model.edge_e, model.edge_s, model.edge_r, model.edge_out, model.node_mlp)
     with torch.no_grad():
         for m in range(src.cfg.mp_steps, cfg.mp_steps):
