@@ -102,6 +102,20 @@ def test_init_from_grows_a_trained_model_and_records_where_it_started(data_dir, 
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])['grow_init'] == 'stack'
     stacked, _ = load_weights(tmp_path / 's.pt')
     assert torch.equal(stacked.node_mlp[1][0].weight, a.node_mlp[0][0].weight)
+    # a grid branch added to the file starts as the identity, and then trains
+    assert main(cmd('g', 'g.pt', '--mp-steps', '1', '--steps', '0', '--init-from', src,
+                    '--grid-res', '8', '--grid-layers', '2', '--grid-channels', '4')) == 0
+    capsys.readouterr()
+    gridded, _ = load_weights(tmp_path / 'g.pt')
+    assert gridded.cfg.grid_res == 8 and gridded.grid is not None
+    with torch.no_grad():
+        assert torch.equal(rollout_tensor(a, task, x, n_steps=3)[0],
+                           rollout_tensor(gridded, task, x, n_steps=3)[0])
+    assert main(cmd('g', 'g.pt', '--mp-steps', '1', '--steps', '2', '--resume',
+                    '--grid-res', '8', '--grid-layers', '2', '--grid-channels', '4')) == 0
+    capsys.readouterr()
+    trained, _ = load_weights(tmp_path / 'g.pt')
+    assert float(trained.grid.out.weight.abs().sum()) > 0
     # training from there, then resuming the run, keeps the record of its start
     assert main(cmd('c', 'c.pt', '--mp-steps', '2', '--steps', '2', '--init-from', src)) == 0
     capsys.readouterr()

@@ -14,6 +14,10 @@ segments (positions from the differentiable forward kinematics; they only send m
 * Processor: ``mp_steps`` rounds of residual edge and node updates (MeshGraphNets style);
   messages are summed at the receiver weighted by a smooth cutoff ``(1 - (d / R)^2)^2``, so the
   learned dynamics are continuous when edges enter or leave the radius.
+* Optional coarse-grid branch (``grid_res > 0``, :mod:`diffdesign_ros.learned.grid`): after
+  the first message-passing step, node latents and mass go to a grid over the walls, through
+  a few convolutions and back into the fluid latents, for the long-range coupling of a
+  pressure wave that the particle graph (``mp_steps * radius``) cannot reach in one step.
 * Decoder: fluid latent to normalised acceleration; semi-implicit Euler integration
   ``v' = v + a``, ``x' = x + v'`` (in units of one learned step), then, if
   ``density_limit`` is set, a projection that keeps the fluid's kernel density below it
