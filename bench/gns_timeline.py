@@ -6,7 +6,8 @@ Two measurements on held-out designs of ``out/gns_data`` (``diffdesign data gns`
    correlation of the learned and the true energy *of frame t* (as if the rollout ended
    there), the Spearman of the true energy of frame t with the true *final* energy (how early
    the ground truth's own ranking is decided), the mean Chamfer distance of the particle sets,
-   and the ratio of the mean particle speed, learned / true.
+   the ratio of the mean particle speed, learned / true, and the mean offset of the water's
+   centre of mass, learned - true (x and y).
 2. **Short rollouts from true states.** From the true history at ``t0`` (before impact, and
    after it), ``K`` learned steps: mean position error and speed ratio per step. A one-step
    model that is unbiased from true histories can still lose speed in its own rollouts.
@@ -51,6 +52,8 @@ def timeline(sim: LearnedSimulator, task_name: str, n: int, data_dir: str) -> li
                      'spearman_true_vs_true_final': round(spearman(e_t, e_final), 3),
                      'chamfer': round(float(chamfer(learned[t], true[t]).mean()), 4),
                      'speed_ratio': round(speed(learned, t) / speed(true, t), 3),
+                     'com_dx': round(float((learned[t, ..., 0] - true[t, ..., 0]).mean()), 4),
+                     'com_dy': round(float((learned[t, ..., 1] - true[t, ..., 1]).mean()), 4),
                      'true_energy_std': round(float(e_t.std()), 4)})
     return rows
 
