@@ -297,6 +297,11 @@ def test_rollout_loss_reduces_to_the_one_step_loss_and_trains(data_dir, tmp_path
         seq = torch.cat([hist[b, None, :, -1], future[b]])  # [4, N, 2]
         assert any(torch.equal(seq, frames[r, s:s + 4]) for r in range(len(frames))
                    for s in range(frames.shape[1] - 3))
+    # with a latest start, every rollout starts at or before it (frames 0 or 30 here)
+    early, _, _, _, _ = rollout_batch(t, mcfg, 16, 2, gen, noise=False, start_max=45)
+    for b in range(16):
+        assert any(torch.equal(early[b, :, -1], t.frames[r, s]) for r in range(len(t.frames))
+                   for s in (0, 30))
     # the gradient of a 3-step loss reaches the parameters through every step
     loss = rollout_loss(model, t, hist, kin, segs, n_valid, future)
     loss.backward()
@@ -307,9 +312,10 @@ def test_rollout_loss_reduces_to_the_one_step_loss_and_trains(data_dir, tmp_path
                  '8', '--mp-steps', '1', '--history', '2', '--frame-stride', '30', '--batch',
                  '2', '--threads', '1', '--quiet', '--run-dir', str(tmp_path / 'r'),
                  '--weights', str(tmp_path / 'w.pt'), '--steps', '4', '--rollout-loss', '0.5',
-                 '--rollout-steps', '3']) == 0
+                 '--rollout-steps', '3', '--rollout-start-max', '30']) == 0
     meta = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert (meta['rollout_share'], meta['rollout_steps']) == (0.5, 3)
+    assert meta['rollout_start_max'] == 30
     assert np.isfinite(meta['loss_ema'])
     bad = dict(data_dir=str(data_dir), tasks=('contain',), model=mcfg, steps=1,
                run_dir=str(tmp_path / 'b'), weights=str(tmp_path / 'b.pt'))
@@ -317,6 +323,9 @@ def test_rollout_loss_reduces_to_the_one_step_loss_and_trains(data_dir, tmp_path
         train(TrainConfig(**bad, rollout_share=0.6, pushforward=0.6), progress=False)
     with pytest.raises(ValueError, match='rollout_steps must be in'):
         train(TrainConfig(**bad, rollout_share=0.5, rollout_steps=6), progress=False)
+    with pytest.raises(ValueError, match='rollout_start_max must be'):
+        train(TrainConfig(**bad, rollout_share=0.5, rollout_steps=2, rollout_start_max=-1),
+              progress=False)
 
 
 def test_eval_reports_missing_weights(data_dir, tmp_path, capsys):

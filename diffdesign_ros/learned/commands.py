@@ -35,7 +35,8 @@ def cmd_train(args: argparse.Namespace) -> int:
               unroll=args.unroll, val_dir=args.val_dir or '', val_every=args.val_every,
               val_designs=args.val_designs, val_metric=args.val_metric,
               weight_ema=args.weight_ema, rollout_share=args.rollout_loss,
-              rollout_steps=args.rollout_steps, density_limit=args.density_limit,
+              rollout_steps=args.rollout_steps, rollout_start_max=args.rollout_start_max,
+              density_limit=args.density_limit,
               density_iters=args.density_iters, init_from=args.init_from or '',
               grow_init=args.grow_init, grid_res=args.grid_res,
               grid_layers=args.grid_layers, grid_channels=args.grid_channels)
@@ -143,6 +144,9 @@ def add_parsers(sub) -> None:
                    help='share of steps trained through a --rollout-steps learned rollout, '
                    'with gradients through every step, on the positions of each step (0: off)')
     p.add_argument('--rollout-steps', type=int, default=4, help='length of those rollouts')
+    p.add_argument('--rollout-start-max', type=int, default=0, metavar='FRAME',
+                   help='those rollouts start no later than this frame (0: anywhere; e.g. 30 '
+                   'trains through the impact on the tool)')
     p.add_argument('--density-limit', type=float, default=0.0,
                    help='bound on the fluid kernel density, enforced after every learned step '
                    '(the ground truth stays below 20; 0: off); stored in the weights, and may '

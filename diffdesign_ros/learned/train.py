@@ -90,6 +90,10 @@ class TrainConfig:
     # rollout with gradients through all of it (see the module docstring).
     rollout_share: float = 0.0
     rollout_steps: int = 4
+    # Those rollouts start no later than this frame (0: anywhere). The shipped model loses the
+    # water's speed in its own rollouts through the impact on the tool, frames ~17-40
+    # (BENCHMARKS.md, "Where the ranking is lost"), which uniform starts reach rarely.
+    rollout_start_max: int = 0
     # Model selection by held-out rollouts: ``val_dir`` holds data of other designs than
     # ``data_dir``'s (``diffdesign data gns --seed S --out DIR``); its held-out split is rolled
     # out every ``val_every`` steps. Empty: no validation, the last state is written.
@@ -193,8 +197,12 @@ def _noise_walk(hist: torch.Tensor, cfg: GNSConfig, gen: torch.Generator) -> tor
 
 
 def rollout_batch(t: _TaskTensors, cfg: GNSConfig, batch: int, steps: int,
-                  gen: torch.Generator, noise: bool = True) -> tuple[torch.Tensor, ...]:
+                  gen: torch.Generator, noise: bool = True, start_max: int = 0
+                  ) -> tuple[torch.Tensor, ...]:
     """Start states and the true positions of the ``steps`` learned steps that follow.
+
+    Starts are uniform over the learned-step grid, or over its frames ``<= start_max`` if that
+    is > 0.
 
     Returns ``hist`` ``[B, N, C + 1, 2]`` (noised like :func:`sample_batch`), kinematic
     positions, segments, ``n_valid`` ``[B]`` of the start and ``future`` ``[B, S, N, 2]``
@@ -203,7 +211,10 @@ def rollout_batch(t: _TaskTensors, cfg: GNSConfig, batch: int, steps: int,
     k, c = cfg.frame_stride, cfg.history
     n_roll, n_frames = t.frames.shape[:2]
     r = torch.randint(n_roll, (batch,), generator=gen)
-    start = torch.randint((n_frames - 1) // k - steps + 1, (batch,), generator=gen) * k
+    n_starts = (n_frames - 1) // k - steps + 1
+    if start_max > 0:
+        n_starts = min(n_starts, start_max // k + 1)
+    start = torch.randint(n_starts, (batch,), generator=gen) * k
     hist = _history(t, r, start, k, c)
     future = t.frames[r[:, None], start[:, None] + k * torch.arange(1, steps + 1)[None]]
     if noise and cfg.noise_std > 0:
@@ -352,7 +363,8 @@ def _step_loss(cfg: TrainConfig, model: GNS, t: _TaskTensors, gen: torch.Generat
     draw = float(torch.rand(1, generator=gen)) if mixed else 1.0
     if draw < cfg.rollout_share:
         hist, kin, segs, n_valid, future = rollout_batch(t, cfg.model, cfg.batch,
-                                                         cfg.rollout_steps, gen)
+                                                         cfg.rollout_steps, gen,
+                                                         start_max=cfg.rollout_start_max)
         return rollout_loss(model, t, hist, kin, segs, n_valid, future)
     if draw < cfg.rollout_share + cfg.pushforward:
         hist, kin, segs, n_valid, acc = pushforward_batch(t, model, cfg.batch, cfg.unroll, gen)
@@ -395,6 +407,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         shortest = min((t.frames.shape[1] - 1) // cfg.model.frame_stride for t in tasks)
         if not 1 <= cfg.rollout_steps <= shortest:
             raise ValueError(f'rollout_steps must be in [1, {shortest}], got {cfg.rollout_steps}')
+    if cfg.rollout_start_max < 0:
+        raise ValueError(f'rollout_start_max must be >= 0 (0: anywhere), got '
+                         f'{cfg.rollout_start_max}')
     names = [t.data.task.name for t in tasks]
     val_data = _prepare_val(cfg, names) if cfg.val_dir else None
     val_key = {'metric': cfg.val_metric, 'designs': cfg.val_designs,
@@ -494,7 +509,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             'lr': cfg.lr, 'lr_final': cfg.lr_final, 'seed': cfg.seed,
             'target_steps': cfg.steps, 'pushforward': cfg.pushforward, 'unroll': cfg.unroll,
             'weight_ema': cfg.weight_ema, 'rollout_share': cfg.rollout_share,
-            'rollout_steps': cfg.rollout_steps, **init_meta}
+            'rollout_steps': cfg.rollout_steps, 'rollout_start_max': cfg.rollout_start_max,
+            **init_meta}
     if val_data is not None:
         model.load_state_dict(val['best_state_dict'])  # the checkpoint keeps the last state
         meta.update(val_dir=cfg.val_dir, val_designs=cfg.val_designs, val_metric=cfg.val_metric,
