@@ -69,6 +69,32 @@ def test_train_resume_eval(data_dir, tmp_path, capsys):
     assert (tmp_path / 'gns_contain.gif').stat().st_size > 0
 
 
+def test_stop_at_stops_on_the_schedule_of_steps(data_dir, tmp_path):
+    import torch
+
+    from diffdesign_ros.learned.model import GNSConfig
+    from diffdesign_ros.learned.simulator import load_weights
+    from diffdesign_ros.learned.train import TrainConfig, train
+
+    def run(name, **kw):
+        cfg = TrainConfig(model=GNSConfig(latent=8, mp_steps=1, history=2, frame_stride=30),
+                          data_dir=str(data_dir), tasks=('contain',), batch=2, lr=1e-2,
+                          run_dir=str(tmp_path / name), weights=str(tmp_path / f'{name}.pt'),
+                          **kw)
+        return train(cfg, progress=False), load_weights(tmp_path / f'{name}.pt')[0]
+
+    meta, a = run('a', steps=6, stop_at=3)
+    assert (meta['steps'], meta['target_steps']) == (3, 6)
+    _, again = run('b', steps=6, stop_at=3)
+    _, short = run('c', steps=3)  # the same 3 steps on a 3-step schedule: other rates
+    for (name, p), q in zip(a.named_parameters(), again.parameters(), strict=True):
+        assert torch.equal(p, q), name
+    assert any(not torch.equal(p, r) for p, r in zip(a.parameters(), short.parameters(),
+                                                      strict=True))
+    with pytest.raises(ValueError, match='stop_at must be'):
+        run('d', steps=6, stop_at=-1)
+
+
 def test_init_from_grows_a_trained_model_and_records_where_it_started(data_dir, tmp_path,
                                                                       capsys):
     import torch

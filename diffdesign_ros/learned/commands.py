@@ -30,6 +30,7 @@ def cmd_train(args: argparse.Namespace) -> int:
               frame_stride=args.frame_stride, history=args.history,
               noise_std=args.noise_std, data_dir=args.data_dir, run_dir=args.run_dir,
               tasks=tuple(args.tasks or ()), steps=args.steps, minutes=args.minutes,
+              stop_at=args.stop_at,
               batch=args.batch, lr=args.lr, lr_final=args.lr_final, seed=args.seed,
               threads=args.threads, resume=args.resume, pushforward=args.pushforward,
               unroll=args.unroll, val_dir=args.val_dir or '', val_every=args.val_every,
@@ -119,6 +120,9 @@ def add_parsers(sub) -> None:
     p.add_argument('--noise-std', type=float, default=3e-4)
     p.add_argument('--steps', type=int, default=80000)
     p.add_argument('--minutes', type=float, default=0.0, help='wall-time limit (0: none)')
+    p.add_argument('--stop-at', type=int, default=0, metavar='STEP',
+                   help='stop at this step, on the schedule of --steps (0: none); replays a '
+                   'run that --minutes stopped')
     p.add_argument('--batch', type=int, default=4)
     p.add_argument('--lr', type=float, default=1e-3)
     p.add_argument('--lr-final', type=float, default=1e-4)

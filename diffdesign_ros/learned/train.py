@@ -73,6 +73,10 @@ class TrainConfig:
     tasks: tuple[str, ...] = ()  # empty: every task with data
     steps: int = 80000
     minutes: float = 0.0  # stop (and checkpoint) after this wall time; 0: no limit
+    # stop (and checkpoint) after this many steps, keeping the schedule of ``steps``; 0: no
+    # stop. What ``minutes`` does by the clock, by the step: it replays a run that a time limit
+    # stopped, e.g. the shipped file's last leg
+    stop_at: int = 0
     batch: int = 4  # rollouts (scenes) per step
     early_fraction: float = 0.1  # share of samples from the first history + 1 learned steps
     lr: float = 1e-3
@@ -393,6 +397,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     if not 0 <= cfg.rollout_share <= 1 or cfg.pushforward + cfg.rollout_share > 1:
         raise ValueError('rollout_share must be in [0, 1] and pushforward + rollout_share <= 1, '
                          f'got {cfg.rollout_share} and {cfg.pushforward}')
+    if cfg.stop_at < 0:
+        raise ValueError(f'stop_at must be >= 0 (0: no stop), got {cfg.stop_at}')
     if not 0 <= cfg.weight_ema < 1:
         raise ValueError(f'weight_ema must be in [0, 1) (0: off), got {cfg.weight_ema}')
     torch.set_num_threads(max(1, cfg.threads))
@@ -467,7 +473,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             averaged.n_averaged.fill_(int(stored_ema['n']))
     model.train()
     t0 = time.perf_counter()
-    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc='train gns',
+    end = min(cfg.steps, max(cfg.stop_at, start)) if cfg.stop_at else cfg.steps
+    bar = tqdm(range(start, end), initial=start, total=cfg.steps, desc='train gns',
                unit='step', disable=not progress, mininterval=2.0)
     step = start
     for step in bar:
@@ -497,7 +504,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         if out_of_time:
             break
     bar.close()
-    done = step + 1 if cfg.steps > start else start
+    done = step + 1 if end > start else start
     if val_data is not None and (not val['history'] or val['history'][-1][0] != done):
         _validate_all(model, averaged, val_data, val, done, cfg.val_metric)  # the last too
     elapsed = elapsed0 + time.perf_counter() - t0
