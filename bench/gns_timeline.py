@@ -24,7 +24,7 @@ import json
 import numpy as np
 import torch
 
-from diffdesign_ros.learned.dataset import load_split
+from diffdesign_ros.learned.dataset import TaskData, load_split
 from diffdesign_ros.learned.evaluate import chamfer, spearman
 from diffdesign_ros.learned.simulator import LearnedSimulator, scene_geometry, walls
 from diffdesign_ros.physics.energy import energy
@@ -39,9 +39,8 @@ def speed(frames: np.ndarray, t: int) -> float:
     return float(np.linalg.norm(frames[t] - frames[t - 1], axis=-1).mean())
 
 
-def timeline(sim: LearnedSimulator, task_name: str, n: int, data_dir: str) -> list[dict]:
-    """Rows of measurement 1 for the first ``n`` held-out designs of ``task_name``."""
-    d = load_split(data_dir, task_name, 'heldout')
+def timeline(sim: LearnedSimulator, d: TaskData, n: int) -> list[dict]:
+    """Rows of measurement 1 for the first ``n`` designs of the held-out split ``d``."""
     learned = sim.rollout(d.task, d.designs[:n], return_frames=True).frames
     true = np.transpose(d.frames[:n], (1, 0, 2, 3))
     e_final = energy(d.task, true[-1])
@@ -59,9 +58,8 @@ def timeline(sim: LearnedSimulator, task_name: str, n: int, data_dir: str) -> li
 
 
 @torch.no_grad()
-def short_rollouts(sim: LearnedSimulator, task_name: str, n: int, data_dir: str) -> dict:
-    """Measurement 2: ``{t0: [{'frame', 'pos_err', 'speed_ratio'}, ...]}``."""
-    d = load_split(data_dir, task_name, 'heldout')
+def short_rollouts(sim: LearnedSimulator, d: TaskData, n: int) -> dict:
+    """Measurement 2 on the held-out split ``d``: ``{t0: [{'frame', 'pos_err', ...}]}``."""
     m, task = sim.model, d.task
     c = m.cfg.history
     x = torch.as_tensor(d.designs[:n], dtype=sim.dtype)
@@ -129,10 +127,10 @@ def main() -> None:
         raise SystemExit('this diagnostic assumes frame_stride 1')
     results = {}
     for name in args.tasks:
-        results[name] = {'timeline': timeline(sim, name, args.n, args.data_dir)}
+        d = load_split(args.data_dir, name, 'heldout')
+        results[name] = {'timeline': timeline(sim, d, args.n)}
         if name == args.tasks[0]:  # the short rollouts once: tasks share the physics
-            results[name]['short_rollouts'] = short_rollouts(sim, name, min(args.n, 16),
-                                                             args.data_dir)
+            results[name]['short_rollouts'] = short_rollouts(sim, d, min(args.n, 16))
     if args.png:
         plot(results, args.png)
     if args.json:

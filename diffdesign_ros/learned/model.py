@@ -237,10 +237,10 @@ class GNS(nn.Module):
             agg = v.new_zeros(v.shape).index_add_(0, receivers, e * weight)
             vf = v[fluid_idx]
             vf = vf + self.node_mlp[m](torch.cat([vf, agg[fluid_idx]], -1))
-            if m == 0 and self.grid is not None:  # long-range coupling (learned/grid.py)
-                far = self.grid(v.index_copy(0, fluid_idx, vf).reshape(b, n, -1), pos, walls)
-                vf = vf + far.reshape(b * n, -1)[fluid_idx]
             v = v.index_copy(0, fluid_idx, vf)
+            if m == 0 and self.grid is not None:  # long-range coupling (learned/grid.py)
+                far = self.grid(v.reshape(b, n, -1), pos, walls).reshape(b * n, -1)
+                v = v.index_add(0, fluid_idx, far.index_select(0, fluid_idx))
         out = self.decoder(v[fluid_idx])
         return out.reshape(b, nf, 2)
 
