@@ -7,6 +7,7 @@ import pytest
 
 from diffdesign_ros.cli import main
 from diffdesign_ros.learned.dataset import DatasetConfig, generate, load_split
+from diffdesign_ros.learned.evaluate import spearman
 from diffdesign_ros.learned.simulator import DEFAULT_WEIGHTS, LearnedSimulator
 
 
@@ -63,6 +64,11 @@ def test_train_resume_eval(data_dir, tmp_path, capsys):
                 'final_chamfer', 'gt_floor_final_pos_err', 'gt_floor_spearman'):
         assert key in row
     assert np.isfinite(row['rollout_pos_err'])
+    # the per-design energies are the ones the summary figures were computed from
+    e_l, e_t = np.array(row['energies_learned']), np.array(row['energies_true'])
+    assert e_l.shape == e_t.shape == (2,)
+    assert np.isclose(np.abs(e_l - e_t).mean(), row['energy_mae'])
+    assert np.isclose(spearman(e_l, e_t), row['spearman'])
     # a set distance never exceeds the matched (per-particle) distance
     assert 0 <= row['final_chamfer'] <= row['final_pos_err'] + 1e-9
     assert 0 <= row['gt_floor_final_chamfer'] <= row['gt_floor_final_pos_err'] + 1e-9

@@ -10,7 +10,9 @@ never used in training):
 * ``final_chamfer``: symmetric mean nearest-neighbour distance between the learned and the
   true final particle *sets* (permutation invariant: what the RBF energy sees);
 * ``energy_mae``: mean absolute error of the energy; ``spearman``: rank correlation of learned
-  vs ground-truth energies over the held-out designs;
+  vs ground-truth energies over the held-out designs; ``energies_learned`` and
+  ``energies_true``: the per-design energies themselves (in held-out order), so rankings of
+  several weights files can be compared or combined afterwards;
 * ``gt_floor_*``: the same position figures and rank correlation for the *ground truth itself*
   when every design parameter is moved by a tiny ``floor_eps`` (default 1e-3, i.e. 0.06 deg):
   the splashing water is chaotic, so per-particle errors grow even between two ground-truth
@@ -139,7 +141,9 @@ def evaluate_task(sim: LearnedSimulator, data_dir: str | Path, task_name: str,
            'energy_mae': float(np.abs(e_learned - e_true).mean()),
            'spearman': spearman(e_learned, e_true),
            'energy_true_mean': float(e_true.mean()), 'energy_true_std': float(e_true.std()),
-           'rollout_seconds': round(wall, 2)}
+           'rollout_seconds': round(wall, 2),
+           'energies_learned': [float(v) for v in e_learned],
+           'energies_true': [float(v) for v in e_true]}
     if floor_eps:
         out.update(ground_truth_floor(task, x, true[:, -1], e_true, floor_eps, ground_truth))
     if gif:
