@@ -316,6 +316,12 @@ def test_grown_model_computes_the_same_and_its_new_steps_learn(layer_norm):
         same = grow(src, replace(cfg, mp_steps=4)).double().eval()
         b, _ = rollout_tensor(same, task, d, n_steps=4)
     assert torch.equal(a, b)  # the extra steps are exactly the identity
+    # another training noise changes nothing the model computes (its statistics are copied)
+    with torch.no_grad():
+        quiet = grow(src, replace(cfg, noise_std=1e-4)).double().eval()
+        c, _ = rollout_tensor(quiet, task, d, n_steps=4)
+    assert quiet.cfg.noise_std == 1e-4 and torch.equal(a, c)
+    assert torch.equal(quiet.vel_std, src.vel_std.double())
     # ... and not dead: the zeroed node-update gains get gradients at once; the edge-update
     # gains (whose output reaches the loss only through a node update) after one step
     opt = torch.optim.SGD(big.parameters(), lr=1e-2)

@@ -117,7 +117,10 @@ def add_parsers(sub) -> None:
     p.add_argument('--grid-layers', type=int, default=3, help='3 x 3 convolutions of the grid')
     p.add_argument('--grid-channels', type=int, default=16, help='channels of the grid')
     p.add_argument('--history', type=int, default=3, help='past velocities in the features')
-    p.add_argument('--noise-std', type=float, default=3e-4)
+    p.add_argument('--noise-std', type=float, default=3e-4,
+                   help='training noise: std of the random walk on the fluid history\'s last '
+                   'position (GNS); may differ from an --init-from file\'s, whose '
+                   'normalisation statistics are kept')
     p.add_argument('--steps', type=int, default=80000)
     p.add_argument('--minutes', type=float, default=0.0, help='wall-time limit (0: none)')
     p.add_argument('--stop-at', type=int, default=0, metavar='STEP',

@@ -283,7 +283,9 @@ def grow(src: GNS, cfg: GNSConfig, init: str = 'identity') -> GNS:
     """Return a model of ``cfg`` built from ``src``, with more message-passing steps.
 
     ``cfg`` may differ from ``src.cfg`` only in ``mp_steps`` (>= the source's), the
-    post-step constraints and, if ``src`` has no grid branch, the grid fields (a grid branch
+    post-step constraints, the training noise ``noise_std`` (used by training only; the
+    normalisation statistics are the source's) and, if ``src`` has no grid branch, the grid
+    fields (a grid branch
     added to a source without one starts with its output layer zero, so the grown model
     computes what ``src`` does and the output layer gets gradients at once). Every parameter
     and statistic of ``src`` is copied. The extra processor steps ``m >= src.cfg.mp_steps``
@@ -299,13 +301,13 @@ def grow(src: GNS, cfg: GNSConfig, init: str = 'identity') -> GNS:
     """
     if init not in GROW_INITS:
         raise ValueError(f'grow init must be one of {GROW_INITS}, got {init!r}')
-    same = {'mp_steps': src.cfg.mp_steps}
+    same = {'mp_steps': src.cfg.mp_steps, 'noise_std': src.cfg.noise_std}
     if not src.cfg.grid_res:
         same.update({k: getattr(src.cfg, k) for k in GRID_FIELDS})
     if cfg.mp_steps < src.cfg.mp_steps or not same_architecture(src.cfg, replace(cfg, **same)):
         raise ValueError(f'cannot grow {src.cfg.to_dict()} into {cfg.to_dict()}: only '
-                         'mp_steps (upwards), the density bound and a new grid branch may '
-                         'change')
+                         'mp_steps (upwards), the density bound, the training noise and a '
+                         'new grid branch may change')
     model = GNS(cfg)
     model.load_state_dict(src.state_dict(), strict=False)  # the extra steps are not in it
     if model.grid is not None and src.grid is None:

@@ -114,7 +114,8 @@ class TrainConfig:
     # Start a new run from a weights file instead of the data statistics and a random
     # initialisation (fine-tuning, with its own --steps/--lr schedule and a fresh optimiser).
     # The model config must match the file's except for more mp_steps (the extra steps start
-    # as ``grow_init`` says, see model.grow) and the density bound.
+    # as ``grow_init`` says, see model.grow), the density bound, the training noise and a
+    # grid branch added to a file without one.
     init_from: str = ''
     grow_init: str = 'identity'  # how extra message-passing steps start (model.grow)
 
