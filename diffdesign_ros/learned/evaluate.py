@@ -142,8 +142,7 @@ def evaluate_task(sim: LearnedSimulator, data_dir: str | Path, task_name: str,
            'spearman': spearman(e_learned, e_true),
            'energy_true_mean': float(e_true.mean()), 'energy_true_std': float(e_true.std()),
            'rollout_seconds': round(wall, 2),
-           'energies_learned': [float(v) for v in e_learned],
-           'energies_true': [float(v) for v in e_true]}
+           'energies_learned': e_learned.tolist(), 'energies_true': e_true.tolist()}
     if floor_eps:
         out.update(ground_truth_floor(task, x, true[:, -1], e_true, floor_eps, ground_truth))
     if gif:

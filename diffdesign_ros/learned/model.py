@@ -285,11 +285,10 @@ def grow(src: GNS, cfg: GNSConfig, init: str = 'identity') -> GNS:
     ``cfg`` may differ from ``src.cfg`` only in ``mp_steps`` (>= the source's), the
     post-step constraints, the training noise ``noise_std`` (used by training only; the
     normalisation statistics are the source's) and, if ``src`` has no grid branch, the grid
-    fields (a grid branch
-    added to a source without one starts with its output layer zero, so the grown model
-    computes what ``src`` does and the output layer gets gradients at once). Every parameter
-    and statistic of ``src`` is copied. The extra processor steps ``m >= src.cfg.mp_steps``
-    start as:
+    fields (a grid branch added to a source without one starts with its output layer zero, so
+    the grown model computes what ``src`` does and the output layer gets gradients at once).
+    Every parameter and statistic of ``src`` is copied. The extra processor steps
+    ``m >= src.cfg.mp_steps`` start as:
 
     * ``'identity'``: the last layer of their two residual branches (edge and node update)
       outputs zero (LayerNorm gain and bias 0, or the last Linear 0 without LayerNorm), so the
