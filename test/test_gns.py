@@ -19,6 +19,7 @@ from diffdesign_ros.learned.model import (
 from diffdesign_ros.learned.simulator import (
     LearnedSimulator,
     load_weights,
+    rollout_final,
     rollout_tensor,
     save_weights,
     scene_geometry,
@@ -170,6 +171,35 @@ def test_gradients_finite_and_match_finite_differences(cfg):
     assert torch.allclose(g, g2, atol=1e-12)
 
 
+@BOTH
+@pytest.mark.parametrize('task_name', ['contain', 'obstacle'])
+def test_reverse_sweep_equals_one_autograd_graph(cfg, task_name):
+    """rollout_final: the same final state and design gradients as backprop through one graph."""
+    task = load_task(task_name)
+    m = tiny_model(torch.float64, cfg=cfg)
+    d = torch.as_tensor(task.random_design(3, seed=1))
+    d[0] = torch.as_tensor(_contact_design(task))
+    weights = torch.tensor([[1.0], [-2.0], [0.5]], dtype=torch.float64)  # per-design weights
+
+    def grad(final, x):
+        (g,) = torch.autograd.grad((energy(task, final) * weights[:, 0]).sum(), x)
+        return g
+
+    x = d.clone().requires_grad_(True)
+    ref, _ = rollout_tensor(m, task, x, n_steps=5)
+    g_ref = grad(ref, x)
+    x2 = d.clone().requires_grad_(True)
+    out = rollout_final(m, task, x2, n_steps=5)
+    assert torch.equal(out, ref.detach())
+    g = grad(out, x2)
+    assert g.abs().sum() > 0
+    assert torch.allclose(g, g_ref, rtol=1e-10, atol=1e-14)
+    # each design's gradient depends on its own rollout only (batch equals loop)
+    x3 = d[1:2].clone().requires_grad_(True)
+    (g1,) = torch.autograd.grad(energy(task, rollout_final(m, task, x3, n_steps=5)).sum(), x3)
+    assert torch.allclose(g1 * weights[1, 0], g[1:2], rtol=1e-10, atol=1e-14)
+
+
 def test_learned_simulator_api(tmp_path):
     path = save_weights(tmp_path / 'w.pt', tiny_model(torch.float32,
                                                       cfg=replace(TINY, frame_stride=50)))
@@ -185,6 +215,11 @@ def test_learned_simulator_api(tmp_path):
     assert e.shape == (3,) and g.shape == (3, task.design_dim)
     assert np.allclose(e, e2, atol=1e-6)
     assert np.isfinite(g).all()
+    assert not any(p.requires_grad for p in sim.model.parameters())  # frozen
+    sim.checkpoint = False  # one autograd graph instead of the reverse sweep: same numbers
+    e3, g3 = sim.energy_and_grad(task, d)
+    assert np.array_equal(e2, e3)
+    assert np.allclose(g, g3, rtol=1e-4, atol=1e-6 * np.abs(g).max())
     with pytest.raises(ValueError, match='outside its bounds'):
         sim.energy(task, task.upper[None] + 1.0)
 

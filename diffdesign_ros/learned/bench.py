@@ -6,7 +6,9 @@ Contain task, 16 uniform random designs (``task.random_design(16, seed=0)``), fu
 * ground truth: ``GroundTruthSimulator().rollout`` after a one-frame warm-up (kernel compile);
 * learned forward: ``LearnedSimulator.rollout`` (no gradient), best of ``repeats``;
 * learned forward + backward: ``LearnedSimulator.energy_and_grad`` (energy and its gradient
-  w.r.t. all 16 designs through the whole rollout, gradient checkpointing per step);
+  w.r.t. all 16 designs through the whole rollout, by the reverse sweep of
+  ``rollout_final``: per-step recomputation, ``bench/gns_backward.py`` compares it with
+  ``torch.utils.checkpoint``);
 * peak memory: resident set size sampled every 5 ms during forward + backward, minus the RSS
   before it (``peak_rss_delta_mb``), and the process's lifetime peak (``ru_maxrss``);
 * FLOPs per learned step: ``torch.utils.flop_counter`` over one full forward rollout (matrix

@@ -162,6 +162,90 @@ def rollout_tensor(model: GNS, task: Task, designs: torch.Tensor, *, n_steps: in
     return hist[:, :, -1], traj
 
 
+def _history(traj: torch.Tensor, i: int, history: int) -> torch.Tensor:
+    """Input history ``[B, N, C + 1, 2]`` of learned step ``i`` from ``traj`` ``[S + 1, B, N, 2]``.
+
+    The rollout starts at rest, so positions before the start are the initial ones.
+    """
+    idx = torch.arange(i - history, i + 1).clamp(min=0)
+    return traj.index_select(0, idx).permute(1, 2, 0, 3)
+
+
+class _ReverseSweep(torch.autograd.Function):
+    """Final fluid positions of a full rollout, differentiable in the designs only.
+
+    The forward pass runs without autograd and keeps only the fluid positions after every
+    step (``[S + 1, B, N, 2]``). The backward pass walks the steps from last to first: it
+    rebuilds step ``i`` with autograd from the kept positions (its graph is queried again, the
+    same edges), backpropagates the gradient of the step's output into its input history and
+    the kinematic particles and collider segments, and frees the step before the next. The
+    design gradient is then the chain rule through the forward kinematics, once. This is
+    per-step gradient checkpointing done by hand: the same recomputation as
+    ``torch.utils.checkpoint``, but the forward pass builds no autograd graph and the memory
+    is freed step by step (BENCHMARKS.md, "Forward + backward by a reverse sweep").
+    Gradients w.r.t. the model's parameters are not computed.
+    """
+
+    @staticmethod
+    def forward(ctx, designs, model, task, steps):  # noqa: D102 - see the class docstring
+        cfg = model.cfg
+        kin, kin_type, segs = scene_geometry(task, designs, cfg.kinematic_spacing)
+        x0 = torch.as_tensor(task.initial_positions(), dtype=designs.dtype)
+        b = designs.shape[0]
+        hist = x0[None, :, None].expand(b, -1, cfg.history + 1, -1).contiguous()
+        traj = hist.new_empty((steps + 1, b, x0.shape[0], 2))
+        traj[0] = hist[:, :, -1]
+        box, rad = walls(task), task.sim.tool_radius
+        for i in range(steps):
+            n_valid = torch.full((b,), min(i, cfg.history), dtype=torch.long)
+            hist = model.step(hist, kin, kin_type, segs, box, rad, n_valid)
+            traj[i + 1] = hist[:, :, -1]
+        ctx.save_for_backward(designs, traj)
+        ctx.model, ctx.task = model, task
+        return traj[-1].clone()
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g_final):  # noqa: D102 - see the class docstring
+        designs, traj = ctx.saved_tensors
+        model, task = ctx.model, ctx.task
+        cfg = model.cfg
+        steps, b = traj.shape[0] - 1, traj.shape[1]
+        box, rad = walls(task), task.sim.tool_radius
+        with torch.enable_grad():
+            d = designs.detach().requires_grad_(True)
+            kin, kin_type, segs = scene_geometry(task, d, cfg.kinematic_spacing)
+            kin_leaf = kin.detach().requires_grad_(True)
+            segs_leaf = segs.detach().requires_grad_(True)
+            g_hist = traj.new_zeros((b, traj.shape[2], cfg.history + 1, 2))
+            g_hist[:, :, -1] = g_final
+            g_kin, g_segs = torch.zeros_like(kin), torch.zeros_like(segs)
+            for i in reversed(range(steps)):
+                n_valid = torch.full((b,), min(i, cfg.history), dtype=torch.long)
+                h = _history(traj, i, cfg.history).requires_grad_(True)
+                out = model.step(h, kin_leaf, kin_type, segs_leaf, box, rad, n_valid)
+                gh, gk, gs = torch.autograd.grad(out, (h, kin_leaf, segs_leaf), g_hist,
+                                                 allow_unused=True)
+                g_hist = gh
+                if gk is not None:
+                    g_kin += gk
+                if gs is not None:
+                    g_segs += gs
+            (g_d,) = torch.autograd.grad((kin, segs), d, (g_kin, g_segs), allow_unused=True)
+        return (torch.zeros_like(designs) if g_d is None else g_d), None, None, None
+
+
+def rollout_final(model: GNS, task: Task, designs: torch.Tensor, *,
+                  n_steps: int | None = None) -> torch.Tensor:
+    """Return the final fluid positions ``[B, N, 2]`` of ``designs`` ``[B, D]`` (reverse sweep).
+
+    The same values as :func:`rollout_tensor`; differentiable in ``designs`` (not in the
+    model's parameters) with memory ``O(steps * B * N)``, see :class:`_ReverseSweep`.
+    """
+    steps = n_learned_steps(task, model.cfg) if n_steps is None else int(n_steps)
+    return _ReverseSweep.apply(designs, model, task, steps)
+
+
 class LearnedSimulator:
     """The learned GNS simulator: same contract as the ground truth, plus design gradients."""
 
@@ -172,11 +256,16 @@ class LearnedSimulator:
                  density_limit: float | None = None) -> None:
         """Load ``weights`` (default: the shipped file); ValueError if it is bad.
 
+        ``checkpoint``: design gradients by the reverse sweep of :func:`rollout_final`
+        (memory per step: the fluid positions), else through one autograd graph of the whole
+        rollout (memory per step: all activations, about 0.2 GB for 16 Contain designs).
         ``density_limit`` replaces the weights' own ``GNSConfig.density_limit`` (0 = off), to
-        measure what the density projection does to a trained model.
+        measure what the density projection does to a trained model. The model is frozen
+        (no parameter gradients): the simulator differentiates with respect to designs only.
         """
         self.weights_path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
         self.model, self.meta = load_weights(self.weights_path)
+        self.model.requires_grad_(False)
         if density_limit is not None:  # GNSConfig refuses a negative bound
             self.model.cfg = replace(self.model.cfg, density_limit=float(density_limit))
         self.model.to(dtype)
@@ -225,7 +314,10 @@ class LearnedSimulator:
         for i in range(0, len(x), self.max_batch):
             d = torch.tensor(x[i:i + self.max_batch], dtype=self.dtype, requires_grad=True)
             with torch.enable_grad():
-                final, _ = rollout_tensor(self.model, task, d, checkpoint=self.checkpoint)
+                if self.checkpoint:
+                    final = rollout_final(self.model, task, d)
+                else:
+                    final, _ = rollout_tensor(self.model, task, d)
                 e = task_energy(task, final)
                 (g,) = torch.autograd.grad(e.sum(), d)
             es.append(e.detach().double().numpy())

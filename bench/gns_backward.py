@@ -1,0 +1,121 @@
+"""Design gradients through the full learned rollout: reverse sweep against torch's checkpoint.
+
+The batch of ``diffdesign bench gns`` (Contain, 16 random designs, seed 0, full rollout),
+energy and ``d energy / d design`` by two methods that compute the same numbers:
+
+* ``checkpoint`` (the reference, the method up to session 10): ``rollout_tensor(...,
+  checkpoint=True)``, ``torch.utils.checkpoint`` around every learned step, its forward pass
+  under autograd;
+* ``sweep``: ``rollout_final`` (learned/simulator.py), a forward pass without autograd that
+  keeps the fluid positions of every step, then a backward sweep from the last step to the
+  first that rebuilds one step at a time.
+
+Each measurement runs in a fresh process (the resident-memory peak of one does not hide the
+other's), the methods alternate, ``--repeats`` times each, on the shipped weights or
+``--weights``. Reported per method: forward + backward seconds, peak RSS increase, and the
+largest difference of the energies and the gradients against the reference's.
+
+Usage: ``.venv/bin/python bench/gns_backward.py [--repeats 3] [--threads 2] [--weights W]
+[--json]`` (about a minute per repeat).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+METHODS = ('checkpoint', 'sweep')
+
+
+def measure(method: str, weights: str | None, threads: int, out: Path) -> None:
+    """Time one forward + backward of ``method`` and save its energies and gradients."""
+    import torch  # noqa: PLC0415
+
+    from diffdesign_ros.learned.bench import BATCH, TASK, _PeakRss  # noqa: PLC0415
+    from diffdesign_ros.learned.simulator import (  # noqa: PLC0415
+        LearnedSimulator,
+        rollout_final,
+        rollout_tensor,
+    )
+    from diffdesign_ros.physics.energy import energy  # noqa: PLC0415
+    from diffdesign_ros.physics.tasks import load_task  # noqa: PLC0415
+
+    torch.set_num_threads(threads)
+    sim = LearnedSimulator(weights)
+    task = load_task(TASK)
+    designs = torch.as_tensor(task.random_design(BATCH, seed=0), dtype=sim.dtype)
+    sim.rollout(task, designs[:2].numpy())  # warm-up
+    x = designs.clone().requires_grad_(True)
+    with _PeakRss() as mem:
+        t0 = time.perf_counter()
+        if method == 'sweep':
+            final = rollout_final(sim.model, task, x)
+        else:
+            final, _ = rollout_tensor(sim.model, task, x, checkpoint=True)
+        e = energy(task, final)
+        (g,) = torch.autograd.grad(e.sum(), x)
+        seconds = time.perf_counter() - t0
+    np.savez(out, energy=e.detach().double().numpy(), grad=g.double().numpy(),
+             seconds=seconds, peak_mb=mem.peak - mem.base)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Alternate the methods in fresh processes and print the comparison."""
+    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    ap.add_argument('--repeats', type=int, default=3, help='measurements per method')
+    ap.add_argument('--threads', type=int, default=2, help='torch threads per measurement')
+    ap.add_argument('--weights', help='GNS weights file (default: the shipped one)')
+    ap.add_argument('--json', action='store_true', help='print one JSON object')
+    ap.add_argument('--one', choices=METHODS, help=argparse.SUPPRESS)
+    ap.add_argument('--out', help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.repeats < 1 or args.threads < 1:
+        ap.error('--repeats and --threads must be >= 1')
+    if args.one:
+        measure(args.one, args.weights, args.threads, Path(args.out))
+        return 0
+    runs: dict[str, list[dict]] = {m: [] for m in METHODS}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.repeats):
+            for m in METHODS:
+                out = Path(tmp) / f'{m}{r}.npz'
+                cmd = [sys.executable, __file__, '--one', m, '--out', str(out),
+                       '--threads', str(args.threads)]
+                if args.weights:
+                    cmd += ['--weights', args.weights]
+                subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+                with np.load(out) as z:
+                    runs[m].append({k: z[k].copy() for k in z.files})
+                print(f'{m:10s} repeat {r + 1}: {float(runs[m][-1]["seconds"]):.1f} s',
+                      file=sys.stderr)
+    ref = runs['checkpoint'][0]
+    scale = float(np.abs(ref['grad']).max())
+    res = {'task': 'contain', 'batch': 16, 'threads': args.threads, 'repeats': args.repeats,
+           'weights': args.weights or 'shipped'}
+    for m in METHODS:
+        s = [float(v['seconds']) for v in runs[m]]
+        res[m] = {'forward_backward_s': [round(v, 2) for v in s],
+                  'median_s': round(float(np.median(s)), 2),
+                  'peak_rss_delta_mb': [round(float(v['peak_mb'])) for v in runs[m]],
+                  'max_energy_diff': max(float(np.abs(v['energy'] - ref['energy']).max())
+                                         for v in runs[m]),
+                  'max_grad_diff_rel': max(float(np.abs(v['grad'] - ref['grad']).max())
+                                           for v in runs[m]) / scale}
+    res['speedup_median'] = round(res['checkpoint']['median_s'] / res['sweep']['median_s'], 2)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        for k, v in res.items():
+            print(f'{k:16s} {v}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
