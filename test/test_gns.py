@@ -392,3 +392,44 @@ def test_grow_refuses_other_architectures():
                 replace(TINY, radius=0.03)):
         with pytest.raises(ValueError, match='cannot grow'):
             grow(src, bad)
+
+
+_FAULTS = '''
+import resource, sys
+import torch
+from diffdesign_ros.learned.malloc import retain_freed_memory
+applied = retain_freed_memory() if sys.argv[1] == 'on' else None
+
+
+def step():  # a learned step in small: 8 tensors of 4 MiB alive together, then all freed
+    xs = [torch.ones(1 << 20) for _ in range(8)]
+    del xs
+
+
+step()  # the first mapping of the memory is not counted
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(20):
+    step()
+print(applied, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+'''
+
+
+def test_retained_memory_is_reused_without_page_faults():
+    """By default glibc returns a step's freed tensors to the kernel; retained, they are reused."""
+    import subprocess  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+
+    from diffdesign_ros.learned.malloc import retain_freed_memory  # noqa: PLC0415
+
+    out = {}
+    for mode in ('off', 'on'):
+        res = subprocess.run([sys.executable, '-c', _FAULTS, mode], capture_output=True,
+                             text=True, check=True)
+        applied, faults = res.stdout.split()
+        out[mode] = (applied, int(faults))
+    assert out['on'][0] == 'True'
+    pages = 20 * (32 << 20) // 4096
+    assert out['off'][1] > 0.5 * pages  # every step faulted its pages in again
+    assert out['on'][1] < 0.05 * pages
+    with pytest.raises(ValueError, match='>= 1 MiB'):
+        retain_freed_memory(trim_mb=0)

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch.utils.checkpoint import checkpoint as torch_checkpoint
 
+from diffdesign_ros.learned.malloc import retain_freed_memory
 from diffdesign_ros.learned.model import GNS, OBSTACLE, TOOL, GNSConfig
 from diffdesign_ros.physics.energy import energy as task_energy
 from diffdesign_ros.physics.kinematics import tool_segments
@@ -253,7 +254,7 @@ class LearnedSimulator:
 
     def __init__(self, weights: str | Path | None = None, *, dtype: torch.dtype = torch.float32,
                  checkpoint: bool = True, max_batch: int = 64,
-                 density_limit: float | None = None) -> None:
+                 density_limit: float | None = None, retain_memory: bool = True) -> None:
         """Load ``weights`` (default: the shipped file); ValueError if it is bad.
 
         ``checkpoint``: design gradients by the reverse sweep of :func:`rollout_final`
@@ -262,7 +263,12 @@ class LearnedSimulator:
         ``density_limit`` replaces the weights' own ``GNSConfig.density_limit`` (0 = off), to
         measure what the density projection does to a trained model. The model is frozen
         (no parameter gradients): the simulator differentiates with respect to designs only.
+        ``retain_memory`` keeps freed memory in the process for reuse
+        (:func:`diffdesign_ros.learned.malloc.retain_freed_memory`, process-wide glibc
+        settings): without it a rollout spends 2-3 s of every 8 in page faults.
         """
+        if retain_memory:
+            retain_freed_memory()
         self.weights_path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
         self.model, self.meta = load_weights(self.weights_path)
         self.model.requires_grad_(False)
