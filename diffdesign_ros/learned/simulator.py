@@ -168,7 +168,7 @@ def _history(traj: torch.Tensor, i: int, history: int) -> torch.Tensor:
 
     The rollout starts at rest, so positions before the start are the initial ones.
     """
-    idx = torch.arange(i - history, i + 1).clamp(min=0)
+    idx = torch.arange(i - history, i + 1, device=traj.device).clamp(min=0)
     return traj.index_select(0, idx).permute(1, 2, 0, 3)
 
 
@@ -191,14 +191,16 @@ class _ReverseSweep(torch.autograd.Function):
     def forward(ctx, designs, model, task, steps):  # noqa: D102 - see the class docstring
         cfg = model.cfg
         kin, kin_type, segs = scene_geometry(task, designs, cfg.kinematic_spacing)
-        x0 = torch.as_tensor(task.initial_positions(), dtype=designs.dtype)
+        x0 = torch.as_tensor(task.initial_positions(), dtype=designs.dtype,
+                             device=designs.device)
         b = designs.shape[0]
         hist = x0[None, :, None].expand(b, -1, cfg.history + 1, -1).contiguous()
         traj = hist.new_empty((steps + 1, b, x0.shape[0], 2))
         traj[0] = hist[:, :, -1]
         box, rad = walls(task), task.sim.tool_radius
         for i in range(steps):
-            n_valid = torch.full((b,), min(i, cfg.history), dtype=torch.long)
+            n_valid = torch.full((b,), min(i, cfg.history), dtype=torch.long,
+                                 device=designs.device)
             hist = model.step(hist, kin, kin_type, segs, box, rad, n_valid)
             traj[i + 1] = hist[:, :, -1]
         ctx.save_for_backward(designs, traj)
@@ -222,7 +224,8 @@ class _ReverseSweep(torch.autograd.Function):
             g_hist[:, :, -1] = g_final
             g_kin, g_segs = torch.zeros_like(kin), torch.zeros_like(segs)
             for i in reversed(range(steps)):
-                n_valid = torch.full((b,), min(i, cfg.history), dtype=torch.long)
+                n_valid = torch.full((b,), min(i, cfg.history), dtype=torch.long,
+                                     device=traj.device)
                 h = _history(traj, i, cfg.history).requires_grad_(True)
                 out = model.step(h, kin_leaf, kin_type, segs_leaf, box, rad, n_valid)
                 gh, gk, gs = torch.autograd.grad(out, (h, kin_leaf, segs_leaf), g_hist,
