@@ -1,5 +1,9 @@
 """Learned GNS simulator: graph, invariances, kinematics, batching, gradients, weights files."""
 
+import os
+import platform
+import subprocess
+import sys
 from dataclasses import replace
 
 import numpy as np
@@ -7,6 +11,7 @@ import pytest
 import torch
 
 from diffdesign_ros.learned.graph import brute_force_graph, radius_graph
+from diffdesign_ros.learned.malloc import OPERATOR_ENV, OPT_OUT_ENV, retain_freed_memory
 from diffdesign_ros.learned.model import (
     GNS,
     TOOL,
@@ -176,7 +181,7 @@ def test_gradients_finite_and_match_finite_differences(cfg):
 def test_reverse_sweep_equals_one_autograd_graph(cfg, task_name):
     """rollout_final: the same final state and design gradients as backprop through one graph."""
     task = load_task(task_name)
-    m = tiny_model(torch.float64, cfg=cfg)
+    m = tiny_model(torch.float64, cfg=cfg).requires_grad_(False)
     d = torch.as_tensor(task.random_design(3, seed=1))
     d[0] = torch.as_tensor(_contact_design(task))
     weights = torch.tensor([[1.0], [-2.0], [0.5]], dtype=torch.float64)  # per-design weights
@@ -198,6 +203,21 @@ def test_reverse_sweep_equals_one_autograd_graph(cfg, task_name):
     x3 = d[1:2].clone().requires_grad_(True)
     (g1,) = torch.autograd.grad(energy(task, rollout_final(m, task, x3, n_steps=5)).sum(), x3)
     assert torch.allclose(g1 * weights[1, 0], g[1:2], rtol=1e-10, atol=1e-14)
+
+
+def test_reverse_sweep_refuses_what_it_cannot_differentiate():
+    task = load_task('contain')
+    m = tiny_model(torch.float64)  # trainable: the sweep would drop the parameters' gradients
+    x = torch.as_tensor(task.random_design(1, seed=0)).requires_grad_(True)
+    with pytest.raises(ValueError, match='trainable parameters'):
+        rollout_final(m, task, x, n_steps=2)
+    with torch.no_grad():  # no gradient asked for: nothing to drop
+        assert rollout_final(m, task, x, n_steps=2).shape == (1, len(task.initial_positions()), 2)
+    m.requires_grad_(False)
+    (g,) = torch.autograd.grad(energy(task, rollout_final(m, task, x, n_steps=2)).sum(), x,
+                               create_graph=True)
+    with pytest.raises(RuntimeError):  # a second derivative is an error, never silent
+        torch.autograd.grad(g.sum(), x)
 
 
 def test_learned_simulator_api(tmp_path):
@@ -412,24 +432,27 @@ for _ in range(20):
     step()
 print(applied, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 '''
+_GLIBC_AS_IS = (platform.libc_ver()[0] == 'glibc' and 'LD_PRELOAD' not in os.environ
+                and not any(k in os.environ for k in OPERATOR_ENV))
 
 
+@pytest.mark.skipif(not _GLIBC_AS_IS, reason='needs glibc with its default allocator settings')
 def test_retained_memory_is_reused_without_page_faults():
-    """By default glibc returns a step's freed tensors to the kernel; retained, they are reused."""
-    import subprocess  # noqa: PLC0415
-    import sys  # noqa: PLC0415
+    """Retained, a step's freed tensors are reused by the next step instead of faulted in again.
 
-    from diffdesign_ros.learned.malloc import retain_freed_memory  # noqa: PLC0415
-
+    (With glibc's defaults the same loop faults in every page of every step in most processes,
+    163,000 faults, but not in all: where the heap lands decides, so that is not asserted.)
+    """
     out = {}
-    for mode in ('off', 'on'):
-        res = subprocess.run([sys.executable, '-c', _FAULTS, mode], capture_output=True,
-                             text=True, check=True)
+    env = {k: v for k, v in os.environ.items() if k != OPT_OUT_ENV}
+    for mode, extra in (('on', {}), ('opt-out', {OPT_OUT_ENV: '0'})):
+        res = subprocess.run([sys.executable, '-c', _FAULTS, 'on'], capture_output=True,
+                             text=True, check=True, env={**env, **extra})
         applied, faults = res.stdout.split()
         out[mode] = (applied, int(faults))
     assert out['on'][0] == 'True'
-    pages = 20 * (32 << 20) // 4096
-    assert out['off'][1] > 0.5 * pages  # every step faulted its pages in again
-    assert out['on'][1] < 0.05 * pages
-    with pytest.raises(ValueError, match='>= 1 MiB'):
-        retain_freed_memory(trim_mb=0)
+    assert out['on'][1] < 0.05 * 20 * (32 << 20) // 4096  # pages the 20 steps touch
+    assert out['opt-out'][0] == 'False'  # DIFFDESIGN_RETAIN_MEMORY=0 leaves glibc alone
+    for bad in ({'trim_mb': 0}, {'mmap_mb': 4096}):
+        with pytest.raises(ValueError, match='MiB'):
+            retain_freed_memory(**bad)

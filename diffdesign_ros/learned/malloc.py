@@ -1,51 +1,59 @@
 """Keep freed memory in the process: glibc's allocator settings for the learned simulator.
 
-A learned step allocates and frees tens of tensors of 1-10 MB (edge latents, ``E x 32``).
-glibc serves a request of at least its mmap threshold with a fresh ``mmap`` and returns it
-on free; the threshold then rises to the freed size, so the next request of the same size
-is again at least the threshold and is mapped anew. Every such tensor costs a page fault
-per 4 KiB page, and the top of the heap is given back to the kernel as soon as 2x the
-threshold is free. Measured on a full forward rollout of 16 Contain designs
-(BENCHMARKS.md, "Forward + backward by a reverse sweep"): 1.5-1.7 million minor page faults
-and 2-3 s of system time per rollout with glibc's defaults, about 1,000 faults and 0.05 s
-with the thresholds below, at the same peak resident memory.
+A learned step allocates and frees tens of tensors of 1-10 MB (edge latents, ``E x 32``),
+and their sizes change from step to step with the number of edges. With glibc's defaults a
+request above the (dynamic) mmap threshold is mapped anew, and the top of the heap is given
+back to the kernel as soon as more than twice the threshold is free there, which is what
+happens at the end of every step; the next step faults the same memory in again, one fault
+per 4 KiB page. Measured on a full forward rollout of 16 Contain designs (BENCHMARKS.md,
+"Forward + backward by a reverse sweep"): 0.3-1.7 million minor page faults and 2-3 s of
+system time per rollout with the defaults, 18-27 thousand with the thresholds below, at no
+higher peak resident memory.
 
 :func:`retain_freed_memory` sets ``M_MMAP_THRESHOLD`` (requests below it come from the
 heap) and ``M_TRIM_THRESHOLD`` (free memory kept at the top of the heap before it is given
-back) with ``mallopt(3)``. The settings are process-wide; on a C library without
-``mallopt`` (not glibc) nothing changes.
+back) with ``mallopt(3)``. The settings are process-wide. Nothing changes on a C library
+without ``mallopt``, when the operator has set glibc's own allocator environment
+(``MALLOC_TRIM_THRESHOLD_``, ``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TOP_PAD_``,
+``GLIBC_TUNABLES``), or when ``DIFFDESIGN_RETAIN_MEMORY=0``.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 
 M_TRIM_THRESHOLD = -1
 M_MMAP_THRESHOLD = -3
+OPERATOR_ENV = ('MALLOC_TRIM_THRESHOLD_', 'MALLOC_MMAP_THRESHOLD_', 'MALLOC_TOP_PAD_',
+                'GLIBC_TUNABLES')
+OPT_OUT_ENV = 'DIFFDESIGN_RETAIN_MEMORY'
 _applied: tuple[int, int] | None = None
 
 
 def retain_freed_memory(trim_mb: int = 512, mmap_mb: int = 64) -> bool:
     """Set glibc's trim and mmap thresholds (MiB); return whether they are in effect.
 
-    Idempotent. A process keeps up to ``trim_mb`` of freed heap for reuse instead of
-    faulting it in again; requests of ``mmap_mb`` or more are still mapped on demand.
+    Idempotent. A process keeps up to ``trim_mb`` of freed heap (per malloc arena) for reuse
+    instead of faulting it in again; requests of ``mmap_mb`` or more are still mapped on
+    demand. Returns False, changing nothing, where the module docstring says so.
     """
     global _applied  # noqa: PLW0603 - one setting per process, as mallopt's
-    if trim_mb < 1 or mmap_mb < 1:
-        raise ValueError(f'thresholds must be >= 1 MiB, got trim {trim_mb}, mmap {mmap_mb}')
+    if not (1 <= trim_mb < 2048 and 1 <= mmap_mb < 2048):
+        raise ValueError(f'thresholds must be in [1, 2048) MiB, got trim {trim_mb}, '
+                         f'mmap {mmap_mb}')
+    if os.environ.get(OPT_OUT_ENV, '1') == '0' or any(k in os.environ for k in OPERATOR_ENV):
+        return False
     if _applied == (trim_mb, mmap_mb):
         return True
-    name = ctypes.util.find_library('c')
     try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
+        mallopt = ctypes.CDLL(ctypes.util.find_library('c')).mallopt
     except (OSError, AttributeError, TypeError):
         return False
     mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
-    ok = (mallopt(M_MMAP_THRESHOLD, mmap_mb << 20) == 1
-          and mallopt(M_TRIM_THRESHOLD, trim_mb << 20) == 1)
-    if ok:
+    ok_mmap = mallopt(M_MMAP_THRESHOLD, mmap_mb << 20) == 1
+    ok_trim = mallopt(M_TRIM_THRESHOLD, trim_mb << 20) == 1
+    if ok_mmap and ok_trim:
         _applied = (trim_mb, mmap_mb)
-    return ok
+    return ok_mmap and ok_trim

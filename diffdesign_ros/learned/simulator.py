@@ -150,7 +150,8 @@ def rollout_tensor(model: GNS, task: Task, designs: torch.Tensor, *, n_steps: in
         return model.step(h, k, kin_type, s, box, rad, nv, None if snd is None else (snd, rcv))
 
     for i in range(steps):
-        n_valid = torch.full((designs.shape[0],), min(i, cfg.history), dtype=torch.long)
+        n_valid = torch.full((designs.shape[0],), min(i, cfg.history), dtype=torch.long,
+                             device=designs.device)
         if checkpoint and torch.is_grad_enabled():
             # the radius query runs once; the recomputation in the backward pass reuses it
             snd, rcv = model.graph(hist, kin)
@@ -243,9 +244,15 @@ def rollout_final(model: GNS, task: Task, designs: torch.Tensor, *,
                   n_steps: int | None = None) -> torch.Tensor:
     """Return the final fluid positions ``[B, N, 2]`` of ``designs`` ``[B, D]`` (reverse sweep).
 
-    The same values as :func:`rollout_tensor`; differentiable in ``designs`` (not in the
-    model's parameters) with memory ``O(steps * B * N)``, see :class:`_ReverseSweep`.
+    The same values as :func:`rollout_tensor`; differentiable once in ``designs`` (a second
+    derivative raises) with memory ``O(steps * B * N)``, see :class:`_ReverseSweep`. The
+    model must be frozen: ValueError if a parameter requires grad while grad is enabled.
     """
+    if torch.is_grad_enabled() and any(p.requires_grad for p in model.parameters()):
+        raise ValueError('rollout_final differentiates in the designs only, but the model has '
+                         'trainable parameters, whose gradients it would silently drop: freeze '
+                         'the model (model.requires_grad_(False)) or use rollout_tensor(..., '
+                         'checkpoint=True)')
     steps = n_learned_steps(task, model.cfg) if n_steps is None else int(n_steps)
     return _ReverseSweep.apply(designs, model, task, steps)
 
@@ -268,7 +275,9 @@ class LearnedSimulator:
         (no parameter gradients): the simulator differentiates with respect to designs only.
         ``retain_memory`` keeps freed memory in the process for reuse
         (:func:`diffdesign_ros.learned.malloc.retain_freed_memory`, process-wide glibc
-        settings): without it a rollout spends 2-3 s of every 8 in page faults.
+        settings, skipped where the operator set glibc's allocator environment or
+        ``DIFFDESIGN_RETAIN_MEMORY=0``): without it a rollout spends 2-3 s of every 8 in
+        page faults.
         """
         if retain_memory:
             retain_freed_memory()
