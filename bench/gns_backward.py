@@ -26,7 +26,6 @@ Usage: ``.venv/bin/python bench/gns_backward.py [--repeats 3] [--threads 2] [--w
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import tempfile
@@ -34,6 +33,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from diffdesign_ros.learned.bench import print_result
 
 METHODS = ('checkpoint+glibc', 'sweep+glibc', 'sweep+retained')
 
@@ -128,11 +129,7 @@ def main(argv: list[str] | None = None) -> int:
                                                       / res[m]['forward_backward_median_s'], 2)
         res[m]['forward_speedup_vs_reference_median'] = round(
             float(np.median(res[METHODS[0]]['forward_s']) / np.median(res[m]['forward_s'])), 2)
-    if args.json:
-        print(json.dumps(res))
-    else:
-        for k, v in res.items():
-            print(f'{k:16s} {v}')
+    print_result(res, args.json, width=16)
     return 0
 
 

@@ -131,6 +131,15 @@ def run(weights: str | None = None, repeats: int = 2, threads: int | None = None
     }
 
 
+def print_result(res: dict, as_json: bool, width: int = 34) -> None:
+    """Print a benchmark's figures: one JSON object, or one ``key value`` line per figure."""
+    if as_json:
+        print(json.dumps(res))
+        return
+    for k, v in res.items():
+        print(f'{k:{width}s} {v}')
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry: print the figures (one JSON object with ``--json``)."""
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
@@ -140,12 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--threads', type=int,
                     help="torch threads (default: torch's, one per core, as the nodes run)")
     args = ap.parse_args(argv)
-    res = run(args.weights, args.repeats, args.threads)
-    if args.json:
-        print(json.dumps(res))
-    else:
-        for k, v in res.items():
-            print(f'{k:34s} {v}')
+    print_result(run(args.weights, args.repeats, args.threads), args.json)
     return 0
 
 
