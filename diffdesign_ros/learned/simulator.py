@@ -264,7 +264,7 @@ class LearnedSimulator:
 
     def __init__(self, weights: str | Path | None = None, *, dtype: torch.dtype = torch.float32,
                  checkpoint: bool = True, max_batch: int = 64,
-                 density_limit: float | None = None, retain_memory: bool = True) -> None:
+                 density_limit: float | None = None, retain_memory: bool = False) -> None:
         """Load ``weights`` (default: the shipped file); ValueError if it is bad.
 
         ``checkpoint``: design gradients by the reverse sweep of :func:`rollout_final`
@@ -273,11 +273,10 @@ class LearnedSimulator:
         ``density_limit`` replaces the weights' own ``GNSConfig.density_limit`` (0 = off), to
         measure what the density projection does to a trained model. The model is frozen
         (no parameter gradients): the simulator differentiates with respect to designs only.
-        ``retain_memory`` keeps freed memory in the process for reuse
+        ``retain_memory`` (opt-in) keeps freed memory in the process for reuse
         (:func:`diffdesign_ros.learned.malloc.retain_freed_memory`, process-wide glibc
-        settings, skipped where the operator set glibc's allocator environment or
-        ``DIFFDESIGN_RETAIN_MEMORY=0``): without it a rollout spends 2-3 s of every 8 in
-        page faults.
+        settings): measured 1.24x faster forward rollouts with one weights file and 0.9x
+        with another (BENCHMARKS.md), so it is off by default.
         """
         if retain_memory:
             retain_freed_memory()

@@ -47,7 +47,6 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from diffdesign_ros.learned.dataset import TaskData, load_split
 from diffdesign_ros.learned.evaluate import chamfer, spearman
-from diffdesign_ros.learned.malloc import retain_freed_memory
 from diffdesign_ros.learned.model import GNS, GNSConfig, grow, same_architecture
 from diffdesign_ros.learned.simulator import (
     DEFAULT_WEIGHTS,
@@ -404,7 +403,6 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     if not 0 <= cfg.weight_ema < 1:
         raise ValueError(f'weight_ema must be in [0, 1) (0: off), got {cfg.weight_ema}')
     torch.set_num_threads(max(1, cfg.threads))
-    retain_freed_memory()  # no page faults for every freed and reallocated latent tensor
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     tasks = _prepare(cfg)
