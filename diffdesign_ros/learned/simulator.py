@@ -190,20 +190,8 @@ class _ReverseSweep(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, designs, model, task, steps):  # noqa: D102 - see the class docstring
-        cfg = model.cfg
-        kin, kin_type, segs = scene_geometry(task, designs, cfg.kinematic_spacing)
-        x0 = torch.as_tensor(task.initial_positions(), dtype=designs.dtype,
-                             device=designs.device)
-        b = designs.shape[0]
-        hist = x0[None, :, None].expand(b, -1, cfg.history + 1, -1).contiguous()
-        traj = hist.new_empty((steps + 1, b, x0.shape[0], 2))
-        traj[0] = hist[:, :, -1]
-        box, rad = walls(task), task.sim.tool_radius
-        for i in range(steps):
-            n_valid = torch.full((b,), min(i, cfg.history), dtype=torch.long,
-                                 device=designs.device)
-            hist = model.step(hist, kin, kin_type, segs, box, rad, n_valid)
-            traj[i + 1] = hist[:, :, -1]
+        _, frames = rollout_tensor(model, task, designs, n_steps=steps, record=True)
+        traj = torch.stack(frames)  # autograd is off inside forward: the plain rollout
         ctx.save_for_backward(designs, traj)
         ctx.model, ctx.task = model, task
         return traj[-1].clone()
