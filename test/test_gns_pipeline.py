@@ -308,6 +308,7 @@ def test_rollout_loss_reduces_to_the_one_step_loss_and_trains(data_dir, tmp_path
         rollout_loss,
         train,
     )
+    from diffdesign_ros.physics.energy import kernel_mmd2
 
     mcfg = GNSConfig(latent=8, mp_steps=1, history=2, frame_stride=30, project=False)
     cfg = TrainConfig(model=mcfg, data_dir=str(data_dir), tasks=('contain',))
@@ -339,15 +340,26 @@ def test_rollout_loss_reduces_to_the_one_step_loss_and_trains(data_dir, tmp_path
     loss.backward()
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
     assert model.decoder[0].weight.grad.abs().sum() > 0
+    # the set term adds the weight times the squared MMD of the last (3 < MMD_EVERY) state
+    with torch.no_grad():
+        last = hist
+        for i in range(3):
+            last = model.step(last, kin, t.kin_type, segs, walls(t.data.task),
+                              t.data.task.sim.tool_radius, torch.clamp(n_valid + i, max=2))
+        mmd = kernel_mmd2(last[:, :, -1], future[:, -1], t.data.task.sigma).mean()
+        with_mmd = rollout_loss(model, t, hist, kin, segs, n_valid, future, mmd_weight=7.0)
+    assert float(mmd) > 0
+    assert float(with_mmd) == pytest.approx(float(loss) + 7.0 * float(mmd), rel=1e-5)
     # end to end, and clear errors for impossible settings
     assert main(['train', 'gns', '--data-dir', str(data_dir), '--tasks', 'contain', '--latent',
                  '8', '--mp-steps', '1', '--history', '2', '--frame-stride', '30', '--batch',
                  '2', '--threads', '1', '--quiet', '--run-dir', str(tmp_path / 'r'),
                  '--weights', str(tmp_path / 'w.pt'), '--steps', '4', '--rollout-loss', '0.5',
-                 '--rollout-steps', '3', '--rollout-start-max', '30']) == 0
+                 '--rollout-steps', '3', '--rollout-start-max', '30', '--rollout-mmd',
+                 '5']) == 0
     meta = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert (meta['rollout_share'], meta['rollout_steps']) == (0.5, 3)
-    assert meta['rollout_start_max'] == 30
+    assert (meta['rollout_start_max'], meta['rollout_mmd']) == (30, 5)
     assert np.isfinite(meta['loss_ema'])
     bad = dict(data_dir=str(data_dir), tasks=('contain',), model=mcfg, steps=1,
                run_dir=str(tmp_path / 'b'), weights=str(tmp_path / 'b.pt'))
@@ -355,6 +367,11 @@ def test_rollout_loss_reduces_to_the_one_step_loss_and_trains(data_dir, tmp_path
         train(TrainConfig(**bad, rollout_share=0.6, pushforward=0.6), progress=False)
     with pytest.raises(ValueError, match='rollout_steps must be in'):
         train(TrainConfig(**bad, rollout_share=0.5, rollout_steps=6), progress=False)
+    with pytest.raises(ValueError, match='set rollout_share > 0'):
+        train(TrainConfig(**bad, rollout_mmd=1.0), progress=False)
+    with pytest.raises(ValueError, match='rollout_mmd must be >= 0'):
+        train(TrainConfig(**bad, rollout_share=0.5, rollout_steps=2, rollout_mmd=float('nan')),
+              progress=False)
     with pytest.raises(ValueError, match='rollout_start_max must be'):
         train(TrainConfig(**bad, rollout_share=0.5, rollout_steps=2, rollout_start_max=-1),
               progress=False)

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from diffdesign_ros.physics import available_tasks, load_task
-from diffdesign_ros.physics.energy import energy, rbf_energy
+from diffdesign_ros.physics.energy import energy, kernel_mmd2, rbf_energy
 from diffdesign_ros.physics.kinematics import collider_segments, tool_segments, tool_vertices
 
 TASKS = ('contain', 'contain_shift', 'ramp', 'obstacle', 'bimodal', 'multitool')
@@ -144,3 +144,23 @@ def test_energy_is_in_range_and_prefers_the_goal():
     assert torch.isfinite(x.grad).all()
     with pytest.raises(ValueError, match=r'\[B, N, 2\]'):
         energy(t, np.zeros((256, 2)))
+
+
+def test_kernel_mmd_is_a_permutation_invariant_bound_on_the_energy_error():
+    rng = np.random.default_rng(4)
+    x = torch.as_tensor(rng.uniform(0.1, 0.9, (3, 64, 2)))
+    y = x + torch.as_tensor(rng.normal(0, 0.03, x.shape))
+    perm = torch.as_tensor(rng.permutation(64))
+    assert torch.allclose(kernel_mmd2(x, x, 0.1), torch.zeros(3, dtype=x.dtype), atol=1e-12)
+    assert torch.allclose(kernel_mmd2(x, y, 0.1), kernel_mmd2(x, y[:, perm], 0.1))
+    m2 = kernel_mmd2(x, y, 0.1)
+    assert (m2 > 0).all()
+    # |E(x) - E(y)| <= MMD(x, y) for every goal set, here each task's and random ones
+    for name in ('contain', 'bimodal'):
+        t = load_task(name)
+        for goals in (t.goal_points(), rng.uniform(0, 1, (5, 2)), rng.uniform(0, 1, (1, 2))):
+            g = torch.as_tensor(goals)
+            gap = (rbf_energy(x, g, t.sigma) - rbf_energy(y, g, t.sigma)).abs()
+            assert (gap <= kernel_mmd2(x, y, t.sigma).sqrt() + 1e-12).all()
+    # different particle counts compare too (the bound needs no pairing)
+    assert kernel_mmd2(x, y[:, :40], 0.1).shape == (3,)

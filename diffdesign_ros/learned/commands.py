@@ -37,7 +37,7 @@ def cmd_train(args: argparse.Namespace) -> int:
               val_designs=args.val_designs, val_metric=args.val_metric,
               weight_ema=args.weight_ema, rollout_share=args.rollout_loss,
               rollout_steps=args.rollout_steps, rollout_start_max=args.rollout_start_max,
-              density_limit=args.density_limit,
+              rollout_mmd=args.rollout_mmd, density_limit=args.density_limit,
               density_iters=args.density_iters, init_from=args.init_from or '',
               grow_init=args.grow_init, grid_res=args.grid_res,
               grid_layers=args.grid_layers, grid_channels=args.grid_channels)
@@ -154,6 +154,11 @@ def add_parsers(sub) -> None:
     p.add_argument('--rollout-start-max', type=int, default=0, metavar='FRAME',
                    help='those rollouts start no later than this frame (0: anywhere; e.g. 30 '
                    'trains through the impact on the tool)')
+    p.add_argument('--rollout-mmd', type=float, default=0.0, metavar='WEIGHT',
+                   help='add this weight times a set distance to those rollouts\' loss: the '
+                   'squared MMD of the learned and true water under the task\'s energy '
+                   'kernel, which bounds the energy error for any goal and does not ask '
+                   'which particle is where (0: off)')
     p.add_argument('--density-limit', type=float, default=0.0,
                    help='bound on the fluid kernel density, enforced after every learned step '
                    '(the ground truth stays below 20; 0: off); stored in the weights, and may '

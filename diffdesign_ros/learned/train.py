@@ -59,6 +59,7 @@ from diffdesign_ros.learned.simulator import (
     walls,
 )
 from diffdesign_ros.physics.energy import energy as task_energy
+from diffdesign_ros.physics.energy import kernel_mmd2
 from diffdesign_ros.physics.tasks import available_tasks
 
 
@@ -98,6 +99,10 @@ class TrainConfig:
     # water's speed in its own rollouts through the impact on the tool, frames ~17-40
     # (BENCHMARKS.md, "Where the ranking is lost"), which uniform starts reach rarely.
     rollout_start_max: int = 0
+    # Weight of a set distance in those rollouts' loss: the squared MMD of the learned and true
+    # fluid under the task's energy kernel (rollout_loss), 0: off. The position loss asks the
+    # chaotic flow for every particle's place; the energy only sees the density.
+    rollout_mmd: float = 0.0
     # Model selection by held-out rollouts: ``val_dir`` holds data of other designs than
     # ``data_dir``'s (``diffdesign data gns --seed S --out DIR``); its held-out split is rolled
     # out every ``val_every`` steps. Empty: no validation, the last state is written.
@@ -201,6 +206,11 @@ def _noise_walk(hist: torch.Tensor, cfg: GNSConfig, gen: torch.Generator) -> tor
     return torch.cat([torch.zeros_like(hist[:, :, :1]), torch.cumsum(step, 2)], 2)
 
 
+# the MMD term of :func:`rollout_loss` is taken every this many steps (and at the last): a
+# step's pair sums cost about as much as the step itself with 512 particles
+MMD_EVERY = 5
+
+
 def rollout_batch(t: _TaskTensors, cfg: GNSConfig, batch: int, steps: int,
                   gen: torch.Generator, noise: bool = True, start_max: int = 0
                   ) -> tuple[torch.Tensor, ...]:
@@ -230,25 +240,35 @@ def rollout_batch(t: _TaskTensors, cfg: GNSConfig, batch: int, steps: int,
 
 
 def rollout_loss(model: GNS, t: _TaskTensors, hist: torch.Tensor, kin: torch.Tensor,
-                 segs: torch.Tensor, n_valid: torch.Tensor, future: torch.Tensor
-                 ) -> torch.Tensor:
+                 segs: torch.Tensor, n_valid: torch.Tensor, future: torch.Tensor,
+                 mmd_weight: float = 0.0) -> torch.Tensor:
     """Mean over steps ``i = 1..S`` of ``|x_pred - x_true|^2 / (acc_std i (i + 1) / 2)^2``.
 
     Differentiable through every step. ``future`` ``[B, S, N, 2]``; the model steps with its
     hard constraints, as in a rollout. A constant acceleration error ``e`` moves the position
     by ``e i (i + 1) / 2`` after ``i`` steps, so each term is the acceleration error it
     implies, in the units of the one-step loss.
+
+    With ``mmd_weight`` > 0, plus that weight times the mean over every ``MMD_EVERY``-th step
+    (and the last) of the squared MMD of the predicted and true fluid under the task's energy
+    kernel (:func:`~diffdesign_ros.physics.energy.kernel_mmd2`): a term that does not care
+    which particle is where, only where the water is, at the scale the energy sees, and that
+    bounds the energy error of the state for any goal.
     """
-    box, tool_radius = walls(t.data.task), t.data.task.sim.tool_radius
-    c = model.cfg.history
-    losses = []
-    for i in range(future.shape[1]):
+    task = t.data.task
+    box, tool_radius = walls(task), task.sim.tool_radius
+    c, steps = model.cfg.history, future.shape[1]
+    losses, mmds = [], []
+    for i in range(steps):
         hist = model.step(hist, kin, t.kin_type, segs, box, tool_radius,
                           torch.clamp(n_valid + i, max=c))
         growth = (i + 1) * (i + 2) / 2
         err = (hist[:, :, -1] - future[:, i]) / (model.acc_std * growth)
         losses.append((err ** 2).mean())
-    return torch.stack(losses).mean()
+        if mmd_weight > 0 and ((i + 1) % MMD_EVERY == 0 or i == steps - 1):
+            mmds.append(kernel_mmd2(hist[:, :, -1], future[:, i], task.sigma).mean())
+    loss = torch.stack(losses).mean()
+    return loss + mmd_weight * torch.stack(mmds).mean() if mmds else loss
 
 
 @torch.no_grad()
@@ -370,7 +390,7 @@ def _step_loss(cfg: TrainConfig, model: GNS, t: _TaskTensors, gen: torch.Generat
         hist, kin, segs, n_valid, future = rollout_batch(t, cfg.model, cfg.batch,
                                                          cfg.rollout_steps, gen,
                                                          start_max=cfg.rollout_start_max)
-        return rollout_loss(model, t, hist, kin, segs, n_valid, future)
+        return rollout_loss(model, t, hist, kin, segs, n_valid, future, cfg.rollout_mmd)
     if draw < cfg.rollout_share + cfg.pushforward:
         hist, kin, segs, n_valid, acc = pushforward_batch(t, model, cfg.batch, cfg.unroll, gen)
     else:
@@ -414,6 +434,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         shortest = min((t.frames.shape[1] - 1) // cfg.model.frame_stride for t in tasks)
         if not 1 <= cfg.rollout_steps <= shortest:
             raise ValueError(f'rollout_steps must be in [1, {shortest}], got {cfg.rollout_steps}')
+    if not cfg.rollout_mmd >= 0:
+        raise ValueError(f'rollout_mmd must be >= 0 (0: off), got {cfg.rollout_mmd}')
+    if cfg.rollout_mmd > 0 and cfg.rollout_share == 0:
+        raise ValueError('rollout_mmd weighs a term of the rollout loss: set rollout_share > 0')
     if cfg.rollout_start_max < 0:
         raise ValueError(f'rollout_start_max must be >= 0 (0: anywhere), got '
                          f'{cfg.rollout_start_max}')
@@ -518,7 +542,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             'target_steps': cfg.steps, 'pushforward': cfg.pushforward, 'unroll': cfg.unroll,
             'weight_ema': cfg.weight_ema, 'rollout_share': cfg.rollout_share,
             'rollout_steps': cfg.rollout_steps, 'rollout_start_max': cfg.rollout_start_max,
-            **init_meta}
+            'rollout_mmd': cfg.rollout_mmd, **init_meta}
     if val_data is not None:
         model.load_state_dict(val['best_state_dict'])  # the checkpoint keeps the last state
         meta.update(val_dir=cfg.val_dir, val_designs=cfg.val_designs, val_metric=cfg.val_metric,
