@@ -340,16 +340,25 @@ def test_rollout_loss_reduces_to_the_one_step_loss_and_trains(data_dir, tmp_path
     loss.backward()
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
     assert model.decoder[0].weight.grad.abs().sum() > 0
-    # the set term adds the weight times the squared MMD of the last (3 < MMD_EVERY) state
+    # the set term adds the weight times the squared MMD of the last (3 < MMD_EVERY) state,
+    # with its gradient through that last step only
+    args = (kin, t.kin_type, segs, walls(t.data.task), t.data.task.sim.tool_radius)
     with torch.no_grad():
-        last = hist
-        for i in range(3):
-            last = model.step(last, kin, t.kin_type, segs, walls(t.data.task),
-                              t.data.task.sim.tool_radius, torch.clamp(n_valid + i, max=2))
-        mmd = kernel_mmd2(last[:, :, -1], future[:, -1], t.data.task.sigma).mean()
-        with_mmd = rollout_loss(model, t, hist, kin, segs, n_valid, future, mmd_weight=7.0)
+        prev = hist
+        for i in range(2):
+            prev = model.step(prev, *args, torch.clamp(n_valid + i, max=2))
+    model.zero_grad()
+    last = model.step(prev, *args, torch.clamp(n_valid + 2, max=2))
+    mmd = kernel_mmd2(last[:, :, -1], future[:, -1], t.data.task.sigma).mean()
+    mmd.backward()
+    expected = [p.grad.clone() for p in model.parameters()]
+    model.zero_grad()
+    with_mmd = rollout_loss(model, t, hist, kin, segs, n_valid, future, mmd_weight=7.0)
     assert float(mmd) > 0
     assert float(with_mmd) == pytest.approx(float(loss) + 7.0 * float(mmd), rel=1e-5)
+    (with_mmd - rollout_loss(model, t, hist, kin, segs, n_valid, future)).backward()
+    for p, g in zip(model.parameters(), expected):
+        torch.testing.assert_close(p.grad, 7.0 * g, rtol=1e-3, atol=1e-6)
     # end to end, and clear errors for impossible settings
     assert main(['train', 'gns', '--data-dir', str(data_dir), '--tasks', 'contain', '--latent',
                  '8', '--mp-steps', '1', '--history', '2', '--frame-stride', '30', '--batch',

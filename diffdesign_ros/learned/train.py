@@ -253,20 +253,24 @@ def rollout_loss(model: GNS, t: _TaskTensors, hist: torch.Tensor, kin: torch.Ten
     (and the last) of the squared MMD of the predicted and true fluid under the task's energy
     kernel (:func:`~diffdesign_ros.physics.energy.kernel_mmd2`): a term that does not care
     which particle is where, only where the water is, at the scale the energy sees, and that
-    bounds the energy error of the state for any goal.
+    bounds the energy error of the state for any goal. Its gradient goes through that one
+    step only, from the model's own (detached) state before it, as in pushforward: through
+    all the steps before, without the position terms' ``1 / growth^2`` damping, it made
+    training diverge (BENCHMARKS.md, session 12).
     """
     task = t.data.task
     box, tool_radius = walls(task), task.sim.tool_radius
     c, steps = model.cfg.history, future.shape[1]
     losses, mmds = [], []
     for i in range(steps):
-        hist = model.step(hist, kin, t.kin_type, segs, box, tool_radius,
-                          torch.clamp(n_valid + i, max=c))
+        prev, valid = hist, torch.clamp(n_valid + i, max=c)
+        hist = model.step(prev, kin, t.kin_type, segs, box, tool_radius, valid)
         growth = (i + 1) * (i + 2) / 2
         err = (hist[:, :, -1] - future[:, i]) / (model.acc_std * growth)
         losses.append((err ** 2).mean())
         if mmd_weight > 0 and ((i + 1) % MMD_EVERY == 0 or i == steps - 1):
-            mmds.append(kernel_mmd2(hist[:, :, -1], future[:, i], task.sigma).mean())
+            one = model.step(prev.detach(), kin, t.kin_type, segs, box, tool_radius, valid)
+            mmds.append(kernel_mmd2(one[:, :, -1], future[:, i], task.sigma).mean())
     loss = torch.stack(losses).mean()
     return loss + mmd_weight * torch.stack(mmds).mean() if mmds else loss
 
