@@ -357,7 +357,7 @@ def test_rollout_loss_reduces_to_the_one_step_loss_and_trains(data_dir, tmp_path
     assert float(mmd) > 0
     assert float(with_mmd) == pytest.approx(float(loss) + 7.0 * float(mmd), rel=1e-5)
     (with_mmd - rollout_loss(model, t, hist, kin, segs, n_valid, future)).backward()
-    for p, g in zip(model.parameters(), expected):
+    for p, g in zip(model.parameters(), expected, strict=True):
         torch.testing.assert_close(p.grad, 7.0 * g, rtol=1e-3, atol=1e-6)
     # end to end, and clear errors for impossible settings
     assert main(['train', 'gns', '--data-dir', str(data_dir), '--tasks', 'contain', '--latent',
