@@ -206,8 +206,8 @@ def _noise_walk(hist: torch.Tensor, cfg: GNSConfig, gen: torch.Generator) -> tor
     return torch.cat([torch.zeros_like(hist[:, :, :1]), torch.cumsum(step, 2)], 2)
 
 
-# the MMD term of :func:`rollout_loss` is taken every this many steps (and at the last): a
-# step's pair sums cost about as much as the step itself with 512 particles
+# the MMD term of :func:`rollout_loss` is taken every this many steps (and at the last), to
+# bound its cost: each costs one more model step and three N x N pair sums
 MMD_EVERY = 5
 
 
