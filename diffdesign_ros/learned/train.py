@@ -101,7 +101,9 @@ class TrainConfig:
     rollout_start_max: int = 0
     # Weight of a set distance in those rollouts' loss: the squared MMD of the learned and true
     # fluid under the task's energy kernel (rollout_loss), 0: off. The position loss asks the
-    # chaotic flow for every particle's place; the energy only sees the density.
+    # chaotic flow for every particle's place; the energy only sees the density. Measured
+    # (BENCHMARKS.md, session 12): 1.0 gave the closest final sets of any model but a worse
+    # energy ranking; the shipped weights do not use it.
     rollout_mmd: float = 0.0
     # Model selection by held-out rollouts: ``val_dir`` holds data of other designs than
     # ``data_dir``'s (``diffdesign data gns --seed S --out DIR``); its held-out split is rolled
