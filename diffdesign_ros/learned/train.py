@@ -266,12 +266,15 @@ def rollout_loss(model: GNS, t: _TaskTensors, hist: torch.Tensor, kin: torch.Ten
     losses, mmds = [], []
     for i in range(steps):
         prev, valid = hist, torch.clamp(n_valid + i, max=c)
-        hist = model.step(prev, kin, t.kin_type, segs, box, tool_radius, valid)
+        with_mmd = mmd_weight > 0 and ((i + 1) % MMD_EVERY == 0 or i == steps - 1)
+        edges = model.graph(prev, kin) if with_mmd else None  # one radius query for both
+        hist = model.step(prev, kin, t.kin_type, segs, box, tool_radius, valid, edges)
         growth = (i + 1) * (i + 2) / 2
         err = (hist[:, :, -1] - future[:, i]) / (model.acc_std * growth)
         losses.append((err ** 2).mean())
-        if mmd_weight > 0 and ((i + 1) % MMD_EVERY == 0 or i == steps - 1):
-            one = model.step(prev.detach(), kin, t.kin_type, segs, box, tool_radius, valid)
+        if with_mmd:
+            one = model.step(prev.detach(), kin, t.kin_type, segs, box, tool_radius, valid,
+                             edges)
             mmds.append(kernel_mmd2(one[:, :, -1], future[:, i], task.sigma).mean())
     loss = torch.stack(losses).mean()
     return loss + mmd_weight * torch.stack(mmds).mean() if mmds else loss
