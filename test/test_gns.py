@@ -38,7 +38,10 @@ TINY = GNSConfig(latent=8, mp_steps=2, radius=0.02, frame_stride=2, history=2, t
                  kinematic_spacing=0.01)
 # the same with the coarse-grid branch (learned/grid.py), randomly initialised, so it acts
 TINY_GRID = replace(TINY, grid_res=8, grid_layers=2, grid_channels=4)
-BOTH = pytest.mark.parametrize('cfg', [TINY, TINY_GRID], ids=['particles', 'grid'])
+# and a grid pass after every message-passing step
+TINY_GRID2 = replace(TINY_GRID, grid_passes=2)
+BOTH = pytest.mark.parametrize('cfg', [TINY, TINY_GRID, TINY_GRID2],
+                               ids=['particles', 'grid', 'grid2'])
 
 
 def tiny_model(dtype=torch.float64, cfg=TINY, seed=0) -> GNS:

@@ -97,3 +97,35 @@ def test_grid_grown_onto_a_model_without_one_starts_as_the_identity_and_learns()
     # a file that has a grid cannot be given another one
     with pytest.raises(ValueError, match='cannot grow'):
         grow(big, replace(big.cfg, grid_res=16))
+
+
+def test_grid_passes_grown_start_as_the_identity_learn_and_are_checked():
+    cfg = GNSConfig(latent=8, mp_steps=2, radius=0.02, frame_stride=50, history=2,
+                    type_embed=4, grid_res=8, grid_layers=2, grid_channels=4)
+    torch.manual_seed(0)
+    src = GNS(cfg).eval()
+    src.vel_std.fill_(0.01)
+    src.acc_std.fill_(0.002)
+    two = grow(src, replace(cfg, grid_passes=2))
+    assert len(two.grid_more) == 1
+    task = load_task('contain')
+    d = torch.as_tensor(task.random_design(2, seed=3), dtype=torch.float32)
+    with torch.no_grad():
+        a, _ = rollout_tensor(src, task, d, n_steps=2)
+        b, _ = rollout_tensor(two.eval(), task, d, n_steps=2)
+    assert torch.equal(a, b)  # the trained pass is copied, the new one adds zero
+    assert torch.equal(two.grid.out.weight, src.grid.out.weight)
+    final, _ = rollout_tensor(two, task, d, n_steps=2)
+    final.square().sum().backward()
+    assert float(two.grid_more[0].out.weight.grad.abs().sum()) > 0  # not a dead branch
+    # with trained weights in the second pass, the model computes something else
+    with torch.no_grad():
+        two.grid_more[0].out.weight.normal_(0, 1.0)
+        c, _ = rollout_tensor(two.eval(), task, d, n_steps=2)
+    assert not torch.equal(a, c)
+    with pytest.raises(ValueError, match='cannot grow'):  # passes only grow
+        grow(two, cfg)
+    with pytest.raises(ValueError, match='grid_passes'):  # one pass per message-passing step
+        GNSConfig(mp_steps=2, grid_res=8, grid_passes=3)
+    with pytest.raises(ValueError, match='grid_passes'):
+        GNSConfig(grid_res=8, grid_passes=0)

@@ -148,6 +148,16 @@ def test_init_from_grows_a_trained_model_and_records_where_it_started(data_dir, 
     capsys.readouterr()
     trained, _ = load_weights(tmp_path / 'g.pt')
     assert float(trained.grid.out.weight.abs().sum()) > 0
+    # a second grid pass (after the new second message-passing step) also starts as the identity
+    assert main(cmd('g2', 'g2.pt', '--mp-steps', '2', '--steps', '0', '--init-from',
+                    str(tmp_path / 'g.pt'), '--grid-res', '8', '--grid-layers', '2',
+                    '--grid-channels', '4', '--grid-passes', '2')) == 0
+    capsys.readouterr()
+    passes, _ = load_weights(tmp_path / 'g2.pt')
+    assert passes.cfg.grid_passes == 2 and len(passes.grid_more) == 1
+    with torch.no_grad():
+        assert torch.equal(rollout_tensor(trained, task, x, n_steps=3)[0],
+                           rollout_tensor(passes, task, x, n_steps=3)[0])
     # training from there, then resuming the run, keeps the record of its start
     assert main(cmd('c', 'c.pt', '--mp-steps', '2', '--steps', '2', '--init-from', src)) == 0
     capsys.readouterr()

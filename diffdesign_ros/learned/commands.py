@@ -40,7 +40,8 @@ def cmd_train(args: argparse.Namespace) -> int:
               rollout_mmd=args.rollout_mmd, density_limit=args.density_limit,
               density_iters=args.density_iters, init_from=args.init_from or '',
               grow_init=args.grow_init, grid_res=args.grid_res,
-              grid_layers=args.grid_layers, grid_channels=args.grid_channels)
+              grid_layers=args.grid_layers, grid_channels=args.grid_channels,
+              grid_passes=args.grid_passes)
     if args.weights:
         kw['weights'] = args.weights
     meta = train(config_from_args(**kw), progress=not args.quiet)
@@ -116,6 +117,9 @@ def add_parsers(sub) -> None:
                    '--init-from a file without one, it starts as the identity)')
     p.add_argument('--grid-layers', type=int, default=3, help='3 x 3 convolutions of the grid')
     p.add_argument('--grid-channels', type=int, default=16, help='channels of the grid')
+    p.add_argument('--grid-passes', type=int, default=1,
+                   help='a grid branch (own weights) after each of the first this many '
+                   'message-passing steps; passes added by --init-from start as the identity')
     p.add_argument('--history', type=int, default=3, help='past velocities in the features')
     p.add_argument('--noise-std', type=float, default=3e-4,
                    help='training noise: std of the random walk on the fluid history\'s last '

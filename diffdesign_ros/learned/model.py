@@ -15,9 +15,10 @@ segments (positions from the differentiable forward kinematics; they only send m
   messages are summed at the receiver weighted by a smooth cutoff ``(1 - (d / R)^2)^2``, so the
   learned dynamics are continuous when edges enter or leave the radius.
 * Optional coarse-grid branch (``grid_res > 0``, :mod:`diffdesign_ros.learned.grid`): after
-  the first message-passing step, node latents and mass go to a grid over the walls, through
-  a few convolutions and back into the fluid latents, for the long-range coupling of a
-  pressure wave that the particle graph (``mp_steps * radius``) cannot reach in one step.
+  the first message-passing step (or each of the first ``grid_passes``, with their own
+  weights), node latents and mass go to a grid over the walls, through a few convolutions and
+  back into the fluid latents, for the long-range coupling of a pressure wave that the
+  particle graph (``mp_steps * radius``) cannot reach in one step.
 * Decoder: fluid latent to normalised acceleration; semi-implicit Euler integration
   ``v' = v + a``, ``x' = x + v'`` (in units of one learned step), then, if
   ``density_limit`` is set, a projection that keeps the fluid's kernel density below it
@@ -64,6 +65,9 @@ class GNSConfig:
     grid_res: int = 0
     grid_layers: int = 3
     grid_channels: int = 16
+    # a grid branch (own weights, same shape) after each of the first grid_passes steps:
+    # each pass widens the reach of one learned step by the grid's, on refined latents
+    grid_passes: int = 1
 
     def __post_init__(self) -> None:
         """Refuse a density bound that would silently do nothing, and a degenerate grid."""
@@ -76,6 +80,9 @@ class GNSConfig:
         if self.grid_layers < 1 or self.grid_channels < 1:
             raise ValueError('grid_layers and grid_channels must be >= 1, got '
                              f'{self.grid_layers} and {self.grid_channels}')
+        if not 1 <= self.grid_passes <= max(self.mp_steps, 1):
+            raise ValueError(f'grid_passes must be in 1..mp_steps ({self.mp_steps}), got '
+                             f'{self.grid_passes}')
 
     @classmethod
     def from_dict(cls, d: dict) -> GNSConfig:
@@ -150,6 +157,10 @@ class GNS(nn.Module):
         self.decoder = mlp(lat, lat, 2, False)
         self.grid = (GridBranch(lat, cfg.grid_res, cfg.grid_layers, cfg.grid_channels)
                      if cfg.grid_res else None)
+        # the passes after the first (their own module list, so a one-pass file's keys stay)
+        self.grid_more = nn.ModuleList(
+            GridBranch(lat, cfg.grid_res, cfg.grid_layers, cfg.grid_channels)
+            for _ in range(cfg.grid_passes - 1 if cfg.grid_res else 0))
         self.register_buffer('vel_mean', torch.zeros(2))
         self.register_buffer('vel_std', torch.ones(2))
         self.register_buffer('acc_mean', torch.zeros(2))
@@ -238,8 +249,9 @@ class GNS(nn.Module):
             vf = v[fluid_idx]
             vf = vf + self.node_mlp[m](torch.cat([vf, agg[fluid_idx]], -1))
             v = v.index_copy(0, fluid_idx, vf)
-            if m == 0 and self.grid is not None:  # long-range coupling (learned/grid.py)
-                far = self.grid(v.reshape(b, n, -1), pos, walls).reshape(b * n, -1)
+            if self.grid is not None and m < cfg.grid_passes:  # long range (learned/grid.py)
+                branch = self.grid if m == 0 else self.grid_more[m - 1]
+                far = branch(v.reshape(b, n, -1), pos, walls).reshape(b * n, -1)
                 v = v.index_add(0, fluid_idx, far.index_select(0, fluid_idx))
         out = self.decoder(v[fluid_idx])
         return out.reshape(b, nf, 2)
@@ -276,7 +288,7 @@ def same_architecture(a: GNSConfig, b: GNSConfig) -> bool:
 
 
 GROW_INITS = ('identity', 'stack')
-GRID_FIELDS = ('grid_res', 'grid_layers', 'grid_channels')
+GRID_FIELDS = ('grid_res', 'grid_layers', 'grid_channels', 'grid_passes')
 
 
 def grow(src: GNS, cfg: GNSConfig, init: str = 'identity') -> GNS:
@@ -284,9 +296,10 @@ def grow(src: GNS, cfg: GNSConfig, init: str = 'identity') -> GNS:
 
     ``cfg`` may differ from ``src.cfg`` only in ``mp_steps`` (>= the source's), the
     post-step constraints, the training noise ``noise_std`` (used by training only; the
-    normalisation statistics are the source's) and, if ``src`` has no grid branch, the grid
-    fields (a grid branch added to a source without one starts with its output layer zero, so
-    the grown model computes what ``src`` does and the output layer gets gradients at once).
+    normalisation statistics are the source's), ``grid_passes`` (upwards) and, if ``src`` has
+    no grid branch, the grid fields. A grid branch added to a source without one, and every
+    added grid pass, starts with its output layer zero, so the grown model computes what
+    ``src`` does and the output layer gets gradients at once.
     Every parameter and statistic of ``src`` is copied. The extra processor steps
     ``m >= src.cfg.mp_steps`` start as:
 
@@ -300,19 +313,24 @@ def grow(src: GNS, cfg: GNSConfig, init: str = 'identity') -> GNS:
     """
     if init not in GROW_INITS:
         raise ValueError(f'grow init must be one of {GROW_INITS}, got {init!r}')
-    same = {'mp_steps': src.cfg.mp_steps, 'noise_std': src.cfg.noise_std}
+    same = {'mp_steps': src.cfg.mp_steps, 'noise_std': src.cfg.noise_std,
+            'grid_passes': src.cfg.grid_passes}
     if not src.cfg.grid_res:
         same.update({k: getattr(src.cfg, k) for k in GRID_FIELDS})
-    if cfg.mp_steps < src.cfg.mp_steps or not same_architecture(src.cfg, replace(cfg, **same)):
+    if (cfg.mp_steps < src.cfg.mp_steps or (src.cfg.grid_res and cfg.grid_passes
+                                            < src.cfg.grid_passes)
+            or not same_architecture(src.cfg, replace(cfg, **same))):
         raise ValueError(f'cannot grow {src.cfg.to_dict()} into {cfg.to_dict()}: only '
-                         'mp_steps (upwards), the density bound, the training noise and a '
-                         'new grid branch may change')
+                         'mp_steps and grid_passes (upwards), the density bound, the training '
+                         'noise and a new grid branch may change')
     model = GNS(cfg)
     model.load_state_dict(src.state_dict(), strict=False)  # the extra steps are not in it
-    if model.grid is not None and src.grid is None:
-        with torch.no_grad():
-            model.grid.out.weight.zero_()
-            model.grid.out.bias.zero_()
+    new = [] if model.grid is None else [model.grid, *model.grid_more]
+    new = new[len([src.grid, *src.grid_more]) if src.grid is not None else 0:]
+    with torch.no_grad():
+        for branch in new:
+            branch.out.weight.zero_()
+            branch.out.bias.zero_()
     per_step = (model.edge_e, model.edge_s, model.edge_r, model.edge_out, model.node_mlp)
     with torch.no_grad():
         for m in range(src.cfg.mp_steps, cfg.mp_steps):
