@@ -73,6 +73,24 @@ def test_train_resume_eval(data_dir, tmp_path, capsys):
     assert 0 <= row['final_chamfer'] <= row['final_pos_err'] + 1e-9
     assert 0 <= row['gt_floor_final_chamfer'] <= row['gt_floor_final_pos_err'] + 1e-9
     assert (tmp_path / 'gns_contain.gif').stat().st_size > 0
+    # the same figures on the training split: its one random design, not the structured ones
+    assert main(['eval', 'gns', '--weights', str(weights), '--data-dir', str(data_dir),
+                 '--tasks', 'contain', '--n', '5', '--floor-eps', '0', '--json', '--split',
+                 'train', '--threads', '1']) == 0
+    row = json.loads(capsys.readouterr().out)['tasks'][0]
+    train = load_split(data_dir, 'contain', 'train')
+    assert row['split'] == 'train' and row['designs'] == 1
+    assert row['energies_true'] == train.energies[train.kinds == 'random'].tolist()
+    # a training split without random designs is an error, not an empty report
+    no_random = tmp_path / 'no_random'
+    no_random.mkdir()
+    with np.load(data_dir / 'contain_train.npz') as z:
+        arrays = dict(z)
+    arrays['kinds'] = np.full_like(arrays['kinds'], 'flat')
+    np.savez(no_random / 'contain_train.npz', **arrays)
+    assert main(['eval', 'gns', '--weights', str(weights), '--data-dir', str(no_random),
+                 '--tasks', 'contain', '--floor-eps', '0', '--split', 'train']) == 2
+    assert 'no random designs' in capsys.readouterr().err
 
 
 def test_stop_at_stops_on_the_schedule_of_steps(data_dir, tmp_path):

@@ -56,7 +56,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     res = evaluate(args.weights, args.data_dir, tuple(args.tasks or available_tasks()),
                    n=args.n, gif_dir=args.gif_dir, threads=args.threads,
-                   floor_eps=args.floor_eps or None, density_limit=args.density_limit)
+                   floor_eps=args.floor_eps or None, density_limit=args.density_limit,
+                   split=args.split)
     if args.json:
         print(json.dumps(res))
         return 0
@@ -192,6 +193,9 @@ def add_parsers(sub) -> None:
     p.add_argument('--data-dir', default='out/gns_data')
     p.add_argument('--tasks', nargs='*', help='tasks (default: all)')
     p.add_argument('--n', type=int, default=64, help='held-out designs per task')
+    p.add_argument('--split', choices=['heldout', 'train'], default='heldout',
+                   help='train: the same figures on the random designs of the training split '
+                   '(how well the model fits what it was trained on, against held-out)')
     p.add_argument('--gif-dir', help='write a ground truth | learned GIF per task here')
     p.add_argument('--floor-eps', type=float, default=1e-3,
                    help='also report the ground truth vs itself with every design parameter '

@@ -19,6 +19,11 @@ never used in training):
   runs; no surrogate can be expected below this floor.
 
 Optionally writes a GIF per task: ground truth and learned rollout of one design side by side.
+
+``split='train'`` computes the same figures on the uniform random designs of the training
+split instead (``{task}_train.npz``, its structured designs left out, so both splits come from
+the same distribution): how well the model fits the rollouts it was trained on, against how
+well it generalises to the held-out ones.
 """
 
 from __future__ import annotations
@@ -116,16 +121,26 @@ def one_step_mse(sim: LearnedSimulator, task: Task, designs: np.ndarray, frames:
                           one_step_predictions(sim, task, designs, frames, every, batch)]))
 
 
+SPLITS = ('heldout', 'train')
+
+
 def evaluate_task(sim: LearnedSimulator, data_dir: str | Path, task_name: str,
                   n: int = 64, gif: str | Path | None = None, one_step_every: int = 5,
-                  floor_eps: float | None = 1e-3, ground_truth=None) -> dict:
+                  floor_eps: float | None = 1e-3, ground_truth=None,
+                  split: str = 'heldout') -> dict:
     """Figures of one task (see the module docstring); writes ``gif`` if given.
 
-    ``ground_truth`` (a GroundTruthSimulator, default a new one) rolls out the floor designs.
+    ``ground_truth`` (a GroundTruthSimulator, default a new one) rolls out the floor designs;
+    ``split`` is ``'heldout'`` or ``'train'`` (its random designs only).
     """
-    data = load_split(data_dir, task_name, 'heldout')
+    if split not in SPLITS:
+        raise ValueError(f'split must be one of {SPLITS}, got {split!r}')
+    data = load_split(data_dir, task_name, split)
     task, k = data.task, sim.config.frame_stride
-    x, gt = data.designs[:n], data.frames[:n]
+    rows = np.flatnonzero(data.kinds == 'random')[:n]
+    if not len(rows):
+        raise ValueError(f'the {split} split of {task_name} in {data_dir} has no random designs')
+    x, gt = data.designs[rows], data.frames[rows]
     t0 = time.perf_counter()
     roll = sim.rollout(task, x, return_frames=True)
     wall = time.perf_counter() - t0
@@ -133,8 +148,8 @@ def evaluate_task(sim: LearnedSimulator, data_dir: str | Path, task_name: str,
     true = gt[:, ::k]
     err = np.linalg.norm(learned - true, axis=-1)  # [R, S + 1, N]
     e_learned = task_energy(task, roll.final_positions)
-    e_true = data.energies[:n]
-    out = {'task': task_name, 'designs': len(x),
+    e_true = data.energies[rows]
+    out = {'task': task_name, 'split': split, 'designs': len(x),
            'one_step_mse': one_step_mse(sim, task, x, gt, every=one_step_every),
            'rollout_pos_err': float(err.mean()), 'final_pos_err': float(err[:, -1].mean()),
            'final_chamfer': float(chamfer(roll.final_positions, true[:, -1]).mean()),
@@ -181,11 +196,15 @@ def save_comparison_gif(path: str | Path, task: Task, true: np.ndarray, learned:
 
 def evaluate(weights: str | Path | None, data_dir: str | Path, tasks: tuple[str, ...],
              n: int = 64, gif_dir: str | Path | None = None, threads: int = 2,
-             floor_eps: float | None = 1e-3, density_limit: float | None = None) -> dict:
+             floor_eps: float | None = 1e-3, density_limit: float | None = None,
+             split: str = 'heldout') -> dict:
     """Evaluate every task; returns ``{'tasks': [per-task dicts], 'weights': ..., ...}``.
 
-    ``density_limit`` overrides the weights' own (see :class:`LearnedSimulator`).
+    ``density_limit`` overrides the weights' own (see :class:`LearnedSimulator`); ``split``
+    see :func:`evaluate_task`.
     """
+    if split not in SPLITS:
+        raise ValueError(f'split must be one of {SPLITS}, got {split!r}')
     torch.set_num_threads(max(1, threads))
     sim = LearnedSimulator(weights, density_limit=density_limit)
     ground_truth = None
@@ -197,6 +216,6 @@ def evaluate(weights: str | Path | None, data_dir: str | Path, tasks: tuple[str,
     for name in tasks:
         gif = Path(gif_dir) / f'gns_{name}.gif' if gif_dir else None
         rows.append(evaluate_task(sim, data_dir, name, n=n, gif=gif, floor_eps=floor_eps,
-                                  ground_truth=ground_truth))
+                                  ground_truth=ground_truth, split=split))
     return {'weights': str(sim.weights_path), 'config': sim.config.to_dict(),
             'meta': sim.meta, 'tasks': rows}
