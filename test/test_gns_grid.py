@@ -129,3 +129,5 @@ def test_grid_passes_grown_start_as_the_identity_learn_and_are_checked():
         GNSConfig(mp_steps=2, grid_res=8, grid_passes=3)
     with pytest.raises(ValueError, match='grid_passes'):
         GNSConfig(grid_res=8, grid_passes=0)
+    with pytest.raises(ValueError, match='needs a grid branch'):  # not silently ignored
+        GNSConfig(mp_steps=2, grid_passes=2)

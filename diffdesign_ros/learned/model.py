@@ -83,6 +83,8 @@ class GNSConfig:
         if not 1 <= self.grid_passes <= max(self.mp_steps, 1):
             raise ValueError(f'grid_passes must be in 1..mp_steps ({self.mp_steps}), got '
                              f'{self.grid_passes}')
+        if self.grid_passes > 1 and not self.grid_res:
+            raise ValueError(f'grid_passes {self.grid_passes} needs a grid branch (grid_res > 0)')
 
     @classmethod
     def from_dict(cls, d: dict) -> GNSConfig:
