@@ -201,10 +201,8 @@ def evaluate(weights: str | Path | None, data_dir: str | Path, tasks: tuple[str,
     """Evaluate every task; returns ``{'tasks': [per-task dicts], 'weights': ..., ...}``.
 
     ``density_limit`` overrides the weights' own (see :class:`LearnedSimulator`); ``split``
-    see :func:`evaluate_task`.
+    see :func:`evaluate_task` (which checks it).
     """
-    if split not in SPLITS:
-        raise ValueError(f'split must be one of {SPLITS}, got {split!r}')
     torch.set_num_threads(max(1, threads))
     sim = LearnedSimulator(weights, density_limit=density_limit)
     ground_truth = None

@@ -159,14 +159,19 @@ class GNS(nn.Module):
         self.decoder = mlp(lat, lat, 2, False)
         self.grid = (GridBranch(lat, cfg.grid_res, cfg.grid_layers, cfg.grid_channels)
                      if cfg.grid_res else None)
-        # the passes after the first (their own module list, so a one-pass file's keys stay)
+        # the passes after the first (their own module list, so a one-pass file's keys stay;
+        # the config refuses more than one pass without a grid)
         self.grid_more = nn.ModuleList(
             GridBranch(lat, cfg.grid_res, cfg.grid_layers, cfg.grid_channels)
-            for _ in range(cfg.grid_passes - 1 if cfg.grid_res else 0))
+            for _ in range(cfg.grid_passes - 1))
         self.register_buffer('vel_mean', torch.zeros(2))
         self.register_buffer('vel_std', torch.ones(2))
         self.register_buffer('acc_mean', torch.zeros(2))
         self.register_buffer('acc_std', torch.ones(2))
+
+    def grid_branches(self) -> list[GridBranch]:
+        """Return the grid passes in order: item ``m`` follows message-passing step ``m``."""
+        return [] if self.grid is None else [self.grid, *self.grid_more]
 
     def _tail(self, lat: int) -> nn.Sequential:
         layers: list[nn.Module] = [nn.SiLU(), nn.Linear(lat, lat)]
@@ -238,6 +243,7 @@ class GNS(nn.Module):
         v = self.node_encoder(feats).reshape(b * n, -1)
         fluid = (torch.arange(b * n, device=pos.device) % n) < nf
         fluid_idx = fluid.nonzero(as_tuple=True)[0]
+        grids = self.grid_branches()
         for m in range(cfg.mp_steps):
             # W_e e + b_e + W_s v_s + W_r v_r, with the bias added per node and the edge term
             # accumulated by addmm into the gathered node terms (fewer passes over E x latent)
@@ -251,9 +257,8 @@ class GNS(nn.Module):
             vf = v[fluid_idx]
             vf = vf + self.node_mlp[m](torch.cat([vf, agg[fluid_idx]], -1))
             v = v.index_copy(0, fluid_idx, vf)
-            if self.grid is not None and m < cfg.grid_passes:  # long range (learned/grid.py)
-                branch = self.grid if m == 0 else self.grid_more[m - 1]
-                far = branch(v.reshape(b, n, -1), pos, walls).reshape(b * n, -1)
+            if m < len(grids):  # long-range coupling (learned/grid.py)
+                far = grids[m](v.reshape(b, n, -1), pos, walls).reshape(b * n, -1)
                 v = v.index_add(0, fluid_idx, far.index_select(0, fluid_idx))
         out = self.decoder(v[fluid_idx])
         return out.reshape(b, nf, 2)
@@ -327,10 +332,8 @@ def grow(src: GNS, cfg: GNSConfig, init: str = 'identity') -> GNS:
                          'noise and a new grid branch may change')
     model = GNS(cfg)
     model.load_state_dict(src.state_dict(), strict=False)  # the extra steps are not in it
-    new = [] if model.grid is None else [model.grid, *model.grid_more]
-    new = new[len([src.grid, *src.grid_more]) if src.grid is not None else 0:]
     with torch.no_grad():
-        for branch in new:
+        for branch in model.grid_branches()[len(src.grid_branches()):]:  # the added passes
             branch.out.weight.zero_()
             branch.out.bias.zero_()
     per_step = (model.edge_e, model.edge_s, model.edge_r, model.edge_out, model.node_mlp)
