@@ -98,7 +98,8 @@ def gt_window_errors(task, designs: np.ndarray, frames: np.ndarray, start: int, 
     _check(sigma, mode)
     _check_window(frames, start, steps)
     solver, state, col = _start(task, designs)
-    solver.advance(state, col, task.sim.substeps_per_frame * start)
+    for _ in range(start):  # frame by frame, as the simulator's rollout: bit-equal states
+        solver.advance(state, col, task.sim.substeps_per_frame)
     rng = np.random.default_rng(seed)
     err = []
     for i in range(1, steps + 1):
