@@ -34,7 +34,7 @@ import torch
 from tqdm import tqdm
 
 from diffdesign_ros.learned.dataset import load_split
-from diffdesign_ros.learned.evaluate import chamfer, spearman
+from diffdesign_ros.learned.evaluate import chamfer, spearman, true_history
 from diffdesign_ros.learned.simulator import LearnedSimulator, scene_geometry, walls
 from diffdesign_ros.physics.energy import energy
 from diffdesign_ros.physics.kinematics import collider_segments
@@ -120,7 +120,7 @@ def learned_window_errors(task, designs: np.ndarray, frames: np.ndarray, start: 
     f = torch.as_tensor(frames, dtype=torch.float32)
     kin, kt, segs = scene_geometry(task, torch.as_tensor(designs, dtype=torch.float32),
                                    cfg.kinematic_spacing)
-    hist = f[:, [max(start - j, 0) for j in range(cfg.history, -1, -1)]].permute(0, 2, 1, 3)
+    hist = true_history(f, start, 1, cfg.history)
     err = []
     with torch.no_grad():
         for i in range(1, steps + 1):

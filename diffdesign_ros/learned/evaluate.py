@@ -90,6 +90,15 @@ def ground_truth_floor(task: Task, designs: np.ndarray, final: np.ndarray, energ
             'gt_floor_spearman': spearman(e, energies)}
 
 
+def true_history(frames: torch.Tensor, t: int, k: int, c: int) -> torch.Tensor:
+    """Return the model input ``[B, N, C + 1, 2]``: the true frames ``t - k C .. t``.
+
+    ``frames`` ``[B, F + 1, N, 2]``; frames before the start are the initial frame (the
+    padding the model sees at rest).
+    """
+    return frames[:, [max(t - k * j, 0) for j in range(c, -1, -1)]].permute(0, 2, 1, 3)
+
+
 def one_step_predictions(sim: LearnedSimulator, task: Task, designs: np.ndarray,
                          frames: np.ndarray, every: int = 1, batch: int = 16):
     """Yield ``(s, predicted, true)`` for learned steps ``s = 0, every, ..`` from true history.
@@ -107,8 +116,7 @@ def one_step_predictions(sim: LearnedSimulator, task: Task, designs: np.ndarray,
             f = torch.as_tensor(frames[i:i + batch], dtype=sim.dtype)
             for s in range(0, task.sim.frames // k, every):
                 t = s * k
-                idx = [max(t - k * j, 0) for j in range(c, -1, -1)]
-                hist = f[:, idx].permute(0, 2, 1, 3)
+                hist = true_history(f, t, k, c)
                 nv = torch.full((len(d),), min(s, c), dtype=torch.long)
                 out = model.step(hist, kin, kt, segs, walls(task), task.sim.tool_radius, nv)
                 yield s, out[:, :, -1], f[:, t + k]
