@@ -34,8 +34,8 @@ import torch
 from tqdm import tqdm
 
 from diffdesign_ros.learned.dataset import load_split
-from diffdesign_ros.learned.evaluate import chamfer, spearman, true_history
-from diffdesign_ros.learned.simulator import LearnedSimulator, scene_geometry, walls
+from diffdesign_ros.learned.evaluate import chamfer, spearman, window_errors
+from diffdesign_ros.learned.simulator import LearnedSimulator
 from diffdesign_ros.physics.energy import energy
 from diffdesign_ros.physics.kinematics import collider_segments
 from diffdesign_ros.physics.mpm_taichi import TaichiMPMSolver
@@ -114,20 +114,11 @@ def learned_window_errors(task, designs: np.ndarray, frames: np.ndarray, start: 
     """Return the same errors ``[steps]`` of the learned model from the true history."""
     _check_window(frames, start, steps)
     model = LearnedSimulator(weights).model
-    cfg = model.cfg
-    if cfg.frame_stride != 1:
+    if model.cfg.frame_stride != 1:
         raise ValueError('the window compares frame by frame: needs a frame_stride 1 model')
-    f = torch.as_tensor(frames, dtype=torch.float32)
-    kin, kt, segs = scene_geometry(task, torch.as_tensor(designs, dtype=torch.float32),
-                                   cfg.kinematic_spacing)
-    hist = true_history(f, start, 1, cfg.history)
-    err = []
-    with torch.no_grad():
-        for i in range(1, steps + 1):
-            valid = torch.full((len(designs),), min(start + i - 1, cfg.history))
-            hist = model.step(hist, kin, kt, segs, walls(task), task.sim.tool_radius, valid)
-            err.append(float((hist[:, :, -1] - f[:, start + i]).norm(dim=-1).mean()))
-    return np.array(err)
+    err = window_errors(model, task, torch.as_tensor(designs, dtype=torch.float32),
+                        torch.as_tensor(frames, dtype=torch.float32), start, steps)
+    return err.numpy().astype(np.float64)
 
 
 def _check_window(frames: np.ndarray, start: int, steps: int) -> None:

@@ -247,6 +247,65 @@ def test_train_keeps_the_state_with_the_best_validation_rollout(data_dir, tmp_pa
                           steps=1), progress=False)
 
 
+def test_window_metric_measures_error_growth_from_true_states(data_dir, tmp_path, capsys):
+    import torch
+
+    from diffdesign_ros.learned.evaluate import one_step_predictions, window_errors
+    from diffdesign_ros.learned.simulator import LearnedSimulator, load_weights
+    from diffdesign_ros.learned.train import TrainConfig, _prepare_val, rollout_score, train
+
+    val_dir = tmp_path / 'val'
+    generate(DatasetConfig(out_dir=str(val_dir), tasks=('contain',), n_random_train=0,
+                           n_structured=0, n_heldout=2, seed=97, batch=4), progress=False)
+    weights = tmp_path / 'w.pt'
+    common = ['train', 'gns', '--data-dir', str(data_dir), '--run-dir', str(tmp_path / 'run'),
+              '--weights', str(weights), '--tasks', 'contain', '--latent', '8',
+              '--mp-steps', '1', '--history', '2', '--frame-stride', '30', '--batch', '2',
+              '--threads', '1', '--quiet', '--val-dir', str(val_dir), '--val-every', '2',
+              '--val-designs', '2', '--val-metric', 'window']
+    window = ['--val-window-starts', '30', '75', '--val-window-frames', '60']
+    assert main(common + window + ['--steps', '4', '--lr', '0.05']) == 0
+    meta = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert meta['val_metric'] == 'window' and meta['val_window'] == [[30, 75], 60]
+    hist = meta['val_history']
+    assert [h[0] for h in hist] == [2, 4] and all(h[1] > 0 for h in hist)
+    assert meta['val_best_score'] == min(h[1] for h in hist)
+    # the score is the mean error of 2 learned steps from frames 30 and 60 (75 on the grid)
+    model, _ = load_weights(weights)
+    val = _prepare_val(TrainConfig(data_dir=str(data_dir), val_dir=str(val_dir),
+                                   val_designs=2, val_metric='window'), ['contain'])
+    task, x, frames, _ = val[0]
+    errs = [window_errors(model, task, x, frames, s, 2) for s in (30, 60)]
+    assert float(torch.stack(errs).mean()) == pytest.approx(meta['val_best_score'], rel=1e-5)
+    assert rollout_score(model, val, 'window', ([30, 60], 2)) == pytest.approx(
+        meta['val_best_score'], rel=1e-5)
+    # batch equals loop, and the first step is the one-step prediction from the true history
+    one = [window_errors(model, task, x[i:i + 1], frames[i:i + 1], 30, 2) for i in range(2)]
+    assert torch.allclose(errs[0], (one[0] + one[1]) / 2, atol=1e-7)
+    sim = LearnedSimulator(weights)
+    for s, pred, true in one_step_predictions(sim, task, x.numpy(), frames.numpy()):
+        if s == 1:
+            assert float(errs[0][0]) == pytest.approx(
+                float((pred - true).norm(dim=-1).mean()), rel=1e-5)
+    # another window is another validation: a fresh history on resume
+    assert main(common + ['--steps', '6', '--resume']) == 0
+    meta2 = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert meta2['val_window'] == [[20, 60], 50] and [h[0] for h in meta2['val_history']] == [6]
+    # bad windows: a clear error, from the function and from train
+    with pytest.raises(ValueError, match='step grid'):
+        window_errors(model, task, x, frames, 31, 1)
+    with pytest.raises(ValueError, match='end by frame 150'):
+        window_errors(model, task, x, frames, 120, 2)
+    with pytest.raises(ValueError, match='val_window_frames 150'):
+        train(TrainConfig(data_dir=str(data_dir), val_dir=str(val_dir), tasks=('contain',),
+                          val_metric='window', val_window_starts=(30,), val_window_frames=150,
+                          run_dir=str(tmp_path / 'r2'), weights=str(tmp_path / 'w2.pt'),
+                          steps=1), progress=False)
+    assert main(common + ['--steps', '1', '--run-dir', str(tmp_path / 'r3'),
+                          '--val-window-frames', '10']) == 2
+    assert 'val_window_frames 10' in capsys.readouterr().err
+
+
 def test_weight_average_is_kept_resumed_validated_and_written(data_dir, tmp_path, capsys):
     import torch
 

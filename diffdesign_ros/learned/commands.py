@@ -35,6 +35,8 @@ def cmd_train(args: argparse.Namespace) -> int:
               threads=args.threads, resume=args.resume, pushforward=args.pushforward,
               unroll=args.unroll, val_dir=args.val_dir or '', val_every=args.val_every,
               val_designs=args.val_designs, val_metric=args.val_metric,
+              val_window_starts=tuple(args.val_window_starts),
+              val_window_frames=args.val_window_frames,
               weight_ema=args.weight_ema, rollout_share=args.rollout_loss,
               rollout_steps=args.rollout_steps, rollout_start_max=args.rollout_start_max,
               rollout_mmd=args.rollout_mmd, density_limit=args.density_limit,
@@ -176,9 +178,16 @@ def add_parsers(sub) -> None:
                    'instead of the last state')
     p.add_argument('--val-every', type=int, default=5000, help='steps between validations')
     p.add_argument('--val-designs', type=int, default=8, help='validation designs per task')
-    p.add_argument('--val-metric', choices=['chamfer', 'spearman'], default='chamfer',
-                   help='select by the mean final Chamfer distance (default) or by 1 - the '
-                   'Spearman correlation of learned and true energies (use >= 16 designs)')
+    p.add_argument('--val-metric', choices=['chamfer', 'spearman', 'window'], default='chamfer',
+                   help='select by the mean final Chamfer distance (default), by 1 - the '
+                   'Spearman correlation of learned and true energies (use >= 16 designs), or '
+                   'by the mean particle error of --val-window-frames learned frames from the '
+                   'true states at --val-window-starts (how fast the errors add up: steadier '
+                   'than a Spearman over few designs)')
+    p.add_argument('--val-window-starts', type=int, nargs='+', default=[20, 60],
+                   metavar='FRAME', help='--val-metric window: true start frames')
+    p.add_argument('--val-window-frames', type=int, default=50,
+                   help='--val-metric window: frames of learned steps from each start')
     p.add_argument('--weight-ema', type=float, default=0.0, metavar='DECAY',
                    help='keep an exponential moving average of the weights with this decay '
                    'per step (e.g. 0.9995, about the last 2,000 steps; 0: off); with --val-dir '

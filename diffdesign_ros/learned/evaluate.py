@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from diffdesign_ros.learned.dataset import load_split
+from diffdesign_ros.learned.model import GNS
 from diffdesign_ros.learned.simulator import LearnedSimulator, scene_geometry, walls
 from diffdesign_ros.physics.energy import energy as task_energy
 from diffdesign_ros.physics.tasks import Task
@@ -97,6 +98,31 @@ def true_history(frames: torch.Tensor, t: int, k: int, c: int) -> torch.Tensor:
     padding the model sees at rest).
     """
     return frames[:, [max(t - k * j, 0) for j in range(c, -1, -1)]].permute(0, 2, 1, 3)
+
+
+def window_errors(model: GNS, task: Task, designs: torch.Tensor, frames: torch.Tensor,
+                  start: int, steps: int) -> torch.Tensor:
+    """Return the mean particle error ``[steps]`` after each learned step from a true state.
+
+    The error growth from the true history at frame ``start`` (a multiple of the model's
+    ``frame_stride`` k) against the true frames ``start + k i``: how fast the learned errors
+    add up, measured over ``B x N`` particles, so much steadier than a rank correlation over a
+    few designs (BENCHMARKS.md, session 14). ``designs`` ``[B, D]``; ``frames`` ``[B, F + 1, N,
+    2]`` their ground-truth rollouts.
+    """
+    k, c = model.cfg.frame_stride, model.cfg.history
+    if start % k or start < 0 or steps < 1 or start + k * steps > frames.shape[1] - 1:
+        raise ValueError(f'a window of {steps} steps of {k} frames from frame {start} must '
+                         f'start on the step grid and end by frame {frames.shape[1] - 1}')
+    kin, kt, segs = scene_geometry(task, designs, model.cfg.kinematic_spacing)
+    hist = true_history(frames, start, k, c)
+    err = []
+    with torch.no_grad():
+        for i in range(steps):
+            valid = torch.full((len(designs),), min(start // k + i, c))
+            hist = model.step(hist, kin, kt, segs, walls(task), task.sim.tool_radius, valid)
+            err.append((hist[:, :, -1] - frames[:, start + k * (i + 1)]).norm(dim=-1).mean())
+    return torch.stack(err)
 
 
 def one_step_predictions(sim: LearnedSimulator, task: Task, designs: np.ndarray,

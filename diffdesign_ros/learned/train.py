@@ -15,7 +15,8 @@ Model selection by rollouts (``val_dir``): a lower one-step loss does not mean b
 150-step rollouts here (BENCHMARKS.md, sessions 3-4), so with a validation data set the
 model rolls out its first ``val_designs`` held-out designs per task every ``val_every`` steps
 and the weights file receives the best state by ``val_metric`` (final Chamfer distance to the
-ground truth, or the Spearman correlation of learned and true energies), not the last one.
+ground truth, the Spearman correlation of learned and true energies, or the error growth over
+short windows of learned steps from true states), not the last one.
 
 Training through short rollouts (``rollout_share``): that share of the steps rolls the model
 ``rollout_steps`` learned steps forward from a (noised) true state, with gradients through
@@ -46,7 +47,7 @@ import torch
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from diffdesign_ros.learned.dataset import TaskData, load_split
-from diffdesign_ros.learned.evaluate import chamfer, spearman
+from diffdesign_ros.learned.evaluate import chamfer, spearman, window_errors
 from diffdesign_ros.learned.model import GNS, GNSConfig, grow, same_architecture
 from diffdesign_ros.learned.simulator import (
     DEFAULT_WEIGHTS,
@@ -113,8 +114,14 @@ class TrainConfig:
     val_designs: int = 8
     # 'chamfer': mean final Chamfer distance to the ground truth; 'spearman': 1 - mean over
     # tasks of the Spearman correlation of learned and true energies (what eval gns targets;
-    # noisy with few designs, so use more ``val_designs``). Lower is better for both.
+    # noisy with few designs, so use more ``val_designs``); 'window': the mean particle error
+    # over ``val_window_frames`` frames of learned steps from the true states at the frames
+    # ``val_window_starts`` (evaluate.window_errors; how fast the errors add up, steadier than
+    # a Spearman over few designs and ordering models like it, BENCHMARKS.md session 14).
+    # Lower is better for all.
     val_metric: str = 'chamfer'
+    val_window_starts: tuple[int, ...] = (20, 60)
+    val_window_frames: int = 50
     # Exponential moving average of the weights with this decay per step (0: off); 0.9995
     # averages over roughly the last 2,000 steps.
     weight_ema: float = 0.0
@@ -309,43 +316,69 @@ def pushforward_batch(t: _TaskTensors, model: GNS, batch: int, unroll: int,
     return hist, kin, segs, torch.clamp(start // k + u, max=c), acc
 
 
+VAL_METRICS = ('chamfer', 'spearman', 'window')
+
+
+def _window_steps(cfg: TrainConfig) -> tuple[list[int], int]:
+    """Return the ``window`` metric's start frames (on the step grid) and steps per window."""
+    k = cfg.model.frame_stride
+    return [s - s % k for s in cfg.val_window_starts], cfg.val_window_frames // k
+
+
 def _prepare_val(cfg: TrainConfig, names: list[str]) -> list[tuple]:
-    """Per task: the task, designs ``[V, D]``, true final positions ``[V, N, 2]``, energies."""
+    """Per task: the task, designs ``[V, D]``, true frames ``[V, F + 1, N, 2]``, energies."""
     if Path(cfg.val_dir).resolve() == Path(cfg.data_dir).resolve():
         raise ValueError(f'val_dir {cfg.val_dir} is the data dir: its held-out split is the '
                          'evaluation set, and selecting on it would bias eval gns; generate '
                          'other designs with `diffdesign data gns --seed S --out DIR`')
     if cfg.val_every < 1 or cfg.val_designs < 1:
         raise ValueError('val_every and val_designs must be >= 1')
-    if cfg.val_metric not in ('chamfer', 'spearman'):
-        raise ValueError(f"val_metric must be 'chamfer' or 'spearman', got {cfg.val_metric!r}")
+    if cfg.val_metric not in VAL_METRICS:
+        raise ValueError(f'val_metric must be one of {VAL_METRICS}, got {cfg.val_metric!r}')
     if cfg.val_metric == 'spearman' and cfg.val_designs < 3:
         raise ValueError('a Spearman correlation needs val_designs >= 3')
     out = []
     for name in names:
         d = load_split(cfg.val_dir, name, 'heldout')
         x = torch.as_tensor(d.designs[:cfg.val_designs], dtype=torch.float32)
-        out.append((d.task, x, d.frames[:cfg.val_designs, -1], d.energies[:cfg.val_designs]))
+        out.append((d.task, x, torch.as_tensor(d.frames[:cfg.val_designs]),
+                    d.energies[:cfg.val_designs]))
+    if cfg.val_metric == 'window':
+        starts, steps = _window_steps(cfg)
+        n_frames = out[0][2].shape[1] - 1
+        if not starts or steps < 1 or min(starts) < 0 or max(starts) + \
+                steps * cfg.model.frame_stride > n_frames:
+            raise ValueError(f'val_window_starts {list(cfg.val_window_starts)} and '
+                             f'val_window_frames {cfg.val_window_frames} must give windows of '
+                             f'>= 1 step of {cfg.model.frame_stride} frames within the '
+                             f'{n_frames} frames')
     return out
 
 
 @torch.no_grad()
-def rollout_score(model: GNS, val: list[tuple], metric: str = 'chamfer') -> float:
-    """Score full learned rollouts of the validation designs (lower is better).
+def rollout_score(model: GNS, val: list[tuple], metric: str = 'chamfer',
+                  window: tuple[list[int], int] = ([20, 60], 50)) -> float:
+    """Score learned rollouts of the validation designs (lower is better).
 
     ``chamfer``: mean over tasks of the mean final Chamfer distance to the ground truth;
     ``spearman``: 1 - mean over tasks of the Spearman correlation of the learned and true
-    energies.
+    energies; ``window``: mean over tasks, window starts and steps of the particle error of
+    learned steps from true states (:func:`~diffdesign_ros.learned.evaluate.window_errors`;
+    ``window`` = (start frames, learned steps)).
     """
     was_training = model.training
     model.eval()
     scores = []
-    for task, x, true_final, true_energy in val:
+    for task, x, frames, true_energy in val:
+        if metric == 'window':
+            scores.append(float(torch.stack([window_errors(model, task, x, frames, s, window[1])
+                                             for s in window[0]]).mean()))
+            continue
         final, _ = rollout_tensor(model, task, x)
         if metric == 'spearman':
             scores.append(1.0 - spearman(task_energy(task, final.double()).numpy(), true_energy))
         else:
-            scores.append(float(chamfer(final.numpy(), true_final).mean()))
+            scores.append(float(chamfer(final.numpy(), frames[:, -1].numpy()).mean()))
     model.train(was_training)
     return float(np.mean(scores))
 
@@ -372,14 +405,14 @@ def _save_checkpoint(path: Path, model: GNS, opt, step: int, cfg: TrainConfig,
     os.replace(tmp, path)
 
 
-def _validate(model: GNS, val_data: list, val: dict, step: int, metric: str,
+def _validate(model: GNS, val_data: list, val: dict, step: int, cfg: TrainConfig,
               source: str = 'trained') -> None:
     """Score a state; keep it in ``val['best_state_dict']`` if it is the best so far.
 
     ``source`` is ``'trained'`` (history in ``val['history']``) or ``'ema'`` (the weight
     average, ``val['history_ema']``); the best is taken over both.
     """
-    score = rollout_score(model, val_data, metric)
+    score = rollout_score(model, val_data, cfg.val_metric, _window_steps(cfg))
     val['history' if source == 'trained' else 'history_ema'].append([step, score])
     if val['best_step'] is None or score < val['best_score']:
         val.update(best_step=step, best_score=score, best_source=source,
@@ -411,11 +444,11 @@ def _step_loss(cfg: TrainConfig, model: GNS, t: _TaskTensors, gen: torch.Generat
 
 
 def _validate_all(model: GNS, averaged: AveragedModel | None, val_data: list, val: dict,
-                  step: int, metric: str) -> None:
+                  step: int, cfg: TrainConfig) -> None:
     """Score the trained state and, if kept, the weight average (see :func:`_validate`)."""
-    _validate(model, val_data, val, step, metric)
+    _validate(model, val_data, val, step, cfg)
     if averaged is not None:
-        _validate(averaged.module, val_data, val, step, metric, source='ema')
+        _validate(averaged.module, val_data, val, step, cfg, source='ema')
 
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
@@ -456,6 +489,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                'dir': str(Path(cfg.val_dir).resolve()) if cfg.val_dir else ''}
     if cfg.weight_ema:
         val_key['ema'] = cfg.weight_ema
+    if cfg.val_metric == 'window':
+        val_key['window'] = [list(cfg.val_window_starts), cfg.val_window_frames]
     val = {**val_key, 'history': [], 'history_ema': [], 'best_step': None, 'best_score': None,
            'best_source': None, 'best_state_dict': None}
     ckpt_path = Path(cfg.run_dir) / 'checkpoint.pt'
@@ -530,7 +565,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         done = step + 1
         out_of_time = cfg.minutes > 0 and (time.perf_counter() - t0) / 60 >= cfg.minutes
         if val_data is not None and done % cfg.val_every == 0:
-            _validate_all(model, averaged, val_data, val, done, cfg.val_metric)
+            _validate_all(model, averaged, val_data, val, done, cfg)
         if done % cfg.checkpoint_every == 0 or out_of_time:
             _save_checkpoint(ckpt_path, model, opt, done, cfg,
                              elapsed0 + time.perf_counter() - t0, val, averaged, ema,
@@ -540,7 +575,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     bar.close()
     done = step + 1 if end > start else start
     if val_data is not None and (not val['history'] or val['history'][-1][0] != done):
-        _validate_all(model, averaged, val_data, val, done, cfg.val_metric)  # the last too
+        _validate_all(model, averaged, val_data, val, done, cfg)  # the last too
     elapsed = elapsed0 + time.perf_counter() - t0
     _save_checkpoint(ckpt_path, model, opt, done, cfg, elapsed, val, averaged, ema, init_meta)
     # the loss EMA carries over a resume; None only where no step has ever been recorded
@@ -559,6 +594,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                     val_best_source=val['best_source'], val_history=val['history'])
         if averaged is not None:
             meta['val_history_ema'] = val['history_ema']
+        if cfg.val_metric == 'window':
+            meta['val_window'] = val_key['window']
     elif averaged is not None:
         model.load_state_dict(averaged.module.state_dict())
     model.eval()
