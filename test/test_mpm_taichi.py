@@ -172,6 +172,16 @@ def test_invalid_arguments_are_refused():
         tai.init_state(np.zeros((4, 2)))
     with pytest.raises(ValueError, match='batch'):
         TaichiMPMSolver(task.sim, 0, 4, task.particle_volume())
+    x, v = np.full((2, 4, 2), 0.5, np.float32), np.zeros((2, 4, 2), np.float32)
+    c, j = np.zeros((2, 4, 2, 2), np.float32), np.ones((2, 4), np.float32)
+    assert np.array_equal(tai.state_from_arrays(x, v, c, j).positions(), x)
+    bad_c = c.copy()
+    bad_c[1, 2, 0, 1] = np.nan
+    for args, match in [((x[:1], v, c, j), 'x must have shape'), ((x, v, bad_c, j), 'C contains'),
+                        ((x, v + np.inf, c, j), 'v contains'), ((x * 0, v, c, j), 'lie in'),
+                        ((x, v, c, j * 0), 'J .* > 0')]:
+        with pytest.raises(ValueError, match=match):
+            tai.state_from_arrays(*args)
 
 
 def test_stdout_stays_clean():

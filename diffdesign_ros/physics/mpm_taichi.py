@@ -708,13 +708,24 @@ class TaichiMPMSolver:
 
     def state_from_arrays(self, x: np.ndarray, v: np.ndarray, C: np.ndarray,
                           J: np.ndarray) -> TaichiMPMState:
-        """State from arrays ``x, v [B, N, 2]``, ``C [B, N, 2, 2]``, ``J [B, N]`` (copied)."""
+        """State from arrays ``x, v [B, N, 2]``, ``C [B, N, 2, 2]``, ``J [B, N]`` (copied).
+
+        Raises ValueError for a wrong shape, NaN or inf, positions outside the particle bounds
+        or a volume ratio ``J <= 0`` (the kernel would index the grid with garbage). A finite
+        but wild state (an APIC matrix of 1e4 where the water has 1e2) can still overflow to
+        NaN within a few substeps: states are meant to come from this solver, or near one.
+        """
         shape = (self.batch, self.n_particles)
         arrays = {'x': (x, (*shape, 2)), 'v': (v, (*shape, 2)), 'C': (C, (*shape, 2, 2)),
                   'J': (J, shape)}
         for name, (value, want) in arrays.items():
             if np.shape(value) != want:
                 raise ValueError(f'{name} must have shape {list(want)}, got {np.shape(value)}')
+            if not np.isfinite(value).all():
+                raise ValueError(f'{name} contains NaN or inf')
+        self.sim.initial_state_positions(x, *shape)  # the bounds check of every start
+        if not (np.asarray(J) > 0).all():
+            raise ValueError('J (volume ratio) must be > 0')
         return TaichiMPMState(data=_packed_state(x, v, C, J), batch=self.batch,
                               n_particles=self.n_particles)
 
