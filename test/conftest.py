@@ -1,5 +1,6 @@
 """Fixtures shared by the test modules, and a guard for the pytest process itself."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -17,3 +18,14 @@ rosenv.forbid_reexec(pytest, 'inside pytest (run ROS code in a child process)')
 def install_prefix() -> Path:
     """Build diffdesign_msgs (`make interfaces`, once per session); return its prefix."""
     return build_interfaces()
+
+
+@pytest.fixture(scope='session')
+def short_contain():
+    """Contain cut to 20 frames, two random designs and their ground-truth rollout (frames)."""
+    from diffdesign_ros.physics import GroundTruthSimulator, load_task  # noqa: PLC0415
+
+    task = load_task('contain')
+    task = replace(task, sim=replace(task.sim, frames=20))
+    designs = task.random_design(2, seed=4)  # its water meets the tool by frame 10
+    return task, designs, GroundTruthSimulator().rollout(task, designs, return_frames=True)

@@ -1,25 +1,19 @@
 """bench/gt_hidden_state.py: its estimate is exact where it should be, and a reset matters."""
 
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-from diffdesign_ros.physics import GroundTruthSimulator, load_task
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'bench'))
 import gt_hidden_state as ghs  # noqa: E402
 
 
 @pytest.fixture(scope='module')
-def short():
+def short(short_contain):
     """Contain cut to 20 frames, two random designs and their clean frames ``[B, F + 1, N, 2]``."""
-    task = load_task('contain')
-    task = replace(task, sim=replace(task.sim, frames=20))
-    designs = task.random_design(2, seed=4)
-    roll = GroundTruthSimulator().rollout(task, designs, return_frames=True)
+    task, designs, roll = short_contain
     return task, designs, np.transpose(roll.frames, (1, 0, 2, 3))
 
 

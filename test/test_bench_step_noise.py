@@ -1,26 +1,19 @@
 """bench/gt_step_noise.py: its perturbed ground truth is the ground truth plus the errors."""
 
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-from diffdesign_ros.physics import GroundTruthSimulator, load_task
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'bench'))
 import gt_step_noise as gsn  # noqa: E402
 
 
 @pytest.fixture(scope='module')
-def short():
+def short(short_contain):
     """Contain cut to 20 frames, two random designs and their clean rollout's frames."""
-    task = load_task('contain')
-    task = replace(task, sim=replace(task.sim, frames=20))
-    designs = task.random_design(2, seed=3)
-    roll = GroundTruthSimulator().rollout(task, designs, return_frames=True)
-    return task, designs, roll
+    return short_contain
 
 
 def test_no_errors_is_the_ground_truth_bit_for_bit(short):
