@@ -357,7 +357,7 @@ def _prepare_val(cfg: TrainConfig, names: list[str]) -> list[tuple]:
 
 @torch.no_grad()
 def rollout_score(model: GNS, val: list[tuple], metric: str = 'chamfer',
-                  window: tuple[list[int], int] = ([20, 60], 50)) -> float:
+                  window: tuple[tuple[int, ...] | list[int], int] = ((20, 60), 50)) -> float:
     """Score learned rollouts of the validation designs (lower is better).
 
     ``chamfer``: mean over tasks of the mean final Chamfer distance to the ground truth;
