@@ -34,13 +34,12 @@ import argparse
 import json
 
 import numpy as np
+from gt_step_noise import ground_truth_scene
 from tqdm import tqdm
 
 from diffdesign_ros.learned.dataset import load_split
 from diffdesign_ros.learned.evaluate import chamfer, spearman
 from diffdesign_ros.physics.energy import energy
-from diffdesign_ros.physics.kinematics import collider_segments
-from diffdesign_ros.physics.mpm_taichi import TaichiMPMSolver
 from diffdesign_ros.physics.tasks import available_tasks
 
 PARTS = 'vJ'
@@ -63,11 +62,7 @@ class _Forgetful:
     def __init__(self, task, designs: np.ndarray, reset: str):
         _check(reset)
         self.task, self.reset = task, reset
-        pos0 = task.initial_positions()
-        self.solver = TaichiMPMSolver(task.sim, designs.shape[0], pos0.shape[0],
-                                      task.particle_volume())
-        self.state = self.solver.init_state(pos0)
-        self.col = self.solver.colliders(collider_segments(task, designs))
+        self.solver, self.state, self.col = ground_truth_scene(task, designs)
         self.past = [self.state.positions()] * 3  # at rest before the start
         self.frame = 0
 

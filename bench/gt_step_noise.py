@@ -54,7 +54,7 @@ def noisy_rollout(task, designs: np.ndarray, sigma: float, mode: str = 'posvel',
     ground-truth rollout (bit-equal to the simulator's).
     """
     _check(sigma, mode)
-    solver, state, col = _start(task, designs)
+    solver, state, col = ground_truth_scene(task, designs)
     rng = np.random.default_rng(seed)
     first, last = frames[0], frames[1] or task.sim.frames
     for f in range(1, task.sim.frames + 1):
@@ -71,7 +71,7 @@ def _check(sigma: float, mode: str) -> None:
         raise ValueError(f'sigma must be >= 0, got {sigma}')
 
 
-def _start(task, designs: np.ndarray):
+def ground_truth_scene(task, designs: np.ndarray):
     """Solver, state at rest and colliders of ``designs`` ``[B, D]``."""
     pos0 = task.initial_positions()
     solver = TaichiMPMSolver(task.sim, designs.shape[0], pos0.shape[0], task.particle_volume())
@@ -97,7 +97,7 @@ def gt_window_errors(task, designs: np.ndarray, frames: np.ndarray, start: int, 
     """
     _check(sigma, mode)
     _check_window(frames, start, steps)
-    solver, state, col = _start(task, designs)
+    solver, state, col = ground_truth_scene(task, designs)
     for _ in range(start):  # frame by frame, as the simulator's rollout: bit-equal states
         solver.advance(state, col, task.sim.substeps_per_frame)
     rng = np.random.default_rng(seed)

@@ -357,15 +357,18 @@ def _prepare_val(cfg: TrainConfig, names: list[str]) -> list[tuple]:
 
 @torch.no_grad()
 def rollout_score(model: GNS, val: list[tuple], metric: str = 'chamfer',
-                  window: tuple[tuple[int, ...] | list[int], int] = ((20, 60), 50)) -> float:
+                  window: tuple[list[int], int] | None = None) -> float:
     """Score learned rollouts of the validation designs (lower is better).
 
     ``chamfer``: mean over tasks of the mean final Chamfer distance to the ground truth;
     ``spearman``: 1 - mean over tasks of the Spearman correlation of the learned and true
     energies; ``window``: mean over tasks, window starts and steps of the particle error of
     learned steps from true states (:func:`~diffdesign_ros.learned.evaluate.window_errors`;
-    ``window`` = (start frames, learned steps)).
+    ``window`` = (start frames, learned steps); default: TrainConfig's, on the model's step
+    grid).
     """
+    if window is None:
+        window = _window_steps(replace(TrainConfig(), model=model.cfg))
     was_training = model.training
     model.eval()
     scores = []
