@@ -1,0 +1,228 @@
+"""A trained diffusion prior over designs: weights, their checks, and sampling from it.
+
+A :class:`Prior` bundles the denoiser (EMA weights), the SDE, the design space it was trained
+on (dimension and bounds, so that designs are normalised by :class:`.normalize.DesignScaler`),
+the tasks it knows, and the range of goals c its training data covered. It samples with
+classifier-free guidance (Eq. 10) through the DDIM sampler (Eq. 7). Files are read with
+``torch.load(weights_only=True)``; a missing, corrupt or mismatched file is a
+:class:`PriorError` (a ValueError) naming the problem. Shipped weights live in
+``diffdesign_ros/diffusion/weights/prior_<task>.pt``.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from diffdesign_ros.diffusion.denoiser import Cond, MLPConfig, MLPDenoiser
+from diffdesign_ros.diffusion.guidance import classifier_free
+from diffdesign_ros.diffusion.normalize import DesignScaler, goal_features
+from diffdesign_ros.diffusion.sampling import ddim_sample
+from diffdesign_ros.diffusion.sde import VPSDE
+from diffdesign_ros.physics.tasks import Task
+
+FORMAT = 'diffdesign-prior-v1'
+WEIGHTS_DIR = Path(__file__).resolve().parent / 'weights'
+#: How far (in normalised goal units) a goal may lie outside the training goals' box.
+GOAL_MARGIN = 0.1
+
+
+class PriorError(ValueError):
+    """A prior file is missing, corrupt, or does not fit the task asked for."""
+
+
+def default_weights(task_name: str) -> Path:
+    """Path of the shipped prior of ``task_name`` (it may not exist)."""
+    return WEIGHTS_DIR / f'prior_{task_name}.pt'
+
+
+def resolve_weights(weights: str, task_name: str) -> str:
+    """``weights`` if given, else the shipped prior of the task; PriorError if it is missing."""
+    path = Path(weights) if weights else default_weights(task_name)
+    if not path.is_file():
+        raise PriorError(f'no diffusion prior at {path}' + (
+            '' if weights else f' (no shipped prior for task {task_name!r}: train one with '
+            '`diffdesign train prior` and pass its path as the "weights" option)'))
+    return str(path)
+
+
+@dataclass
+class Prior:
+    """A diffusion prior.
+
+    Attributes:
+        model: the denoiser (EMA weights, eval mode).
+        sde: its VP-SDE.
+        task_names: tasks it was trained on (its task embedding's rows).
+        lower: design lower bounds ``[D]`` it normalises with.
+        upper: design upper bounds ``[D]``.
+        goal_low: lowest normalised goal features seen in training ``[2]`` (NaN: no goals).
+        goal_high: highest ``[2]``.
+        meta: training settings and figures (JSON types).
+
+    """
+
+    model: MLPDenoiser
+    sde: VPSDE
+    task_names: list[str]
+    lower: np.ndarray
+    upper: np.ndarray
+    goal_low: np.ndarray
+    goal_high: np.ndarray
+    meta: dict
+
+    @property
+    def dim(self) -> int:
+        """Design parameters D."""
+        return self.model.cfg.dim
+
+    @property
+    def scaler(self) -> DesignScaler:
+        """The normalisation of designs."""
+        return DesignScaler(self.lower, self.upper)
+
+    # ------------------------------------------------------------------ checks
+    def check_task(self, task: Task) -> int:
+        """Return the task's index; PriorError if the prior cannot serve it.
+
+        Refused: a task it was not trained on, another design size or bounds, or a goal c
+        outside the training goals' range by more than :data:`GOAL_MARGIN` (normalised).
+        """
+        if task.name not in self.task_names:
+            raise PriorError(f'the prior was trained on {", ".join(self.task_names)}, not '
+                             f'{task.name!r}')
+        if task.design_dim != self.dim:
+            raise PriorError(f'the prior makes designs of {self.dim} parameters; task '
+                             f'{task.name!r} has {task.design_dim}')
+        if not (np.allclose(task.lower, self.lower) and np.allclose(task.upper, self.upper)):
+            raise PriorError(f'the design bounds of task {task.name!r} differ from the '
+                             "prior's")
+        feat, has_goal = goal_features(task)
+        if has_goal and np.isfinite(self.goal_low).all():
+            lo, hi = self.goal_low - GOAL_MARGIN, self.goal_high + GOAL_MARGIN
+            if (feat < lo).any() or (feat > hi).any():
+                raise PriorError(f'goal c = {task.goal} is outside the range the prior was '
+                                 f'trained on ({self.goal_range_text(task)})')
+        return self.task_names.index(task.name)
+
+    def goal_range_text(self, task: Task) -> str:
+        """Return the trained goal range in task units, for messages."""
+        (xl, xh), (yl, yh) = task.goal_range
+        lo = np.array([xl, yl]) + (self.goal_low + 1) / 2 * np.array([xh - xl, yh - yl])
+        hi = np.array([xl, yl]) + (self.goal_high + 1) / 2 * np.array([xh - xl, yh - yl])
+        return f'x in [{lo[0]:.3f}, {hi[0]:.3f}], y in [{lo[1]:.3f}, {hi[1]:.3f}]'
+
+    # ------------------------------------------------------------------ conditioning
+    def cond(self, task: Task, percentile: float, n: int) -> Cond:
+        """Return the condition of ``n`` samples for ``task`` at ``percentile`` (checked)."""
+        if not 0 <= percentile <= 1:
+            raise ValueError(f'percentile must be in [0, 1], got {percentile}')
+        index = self.check_task(task)
+        feat, has_goal = goal_features(task)
+        return Cond.repeat(index, feat, has_goal, percentile, n)
+
+    @torch.no_grad()
+    def sample_unit(self, task: Task, x1: np.ndarray, *, percentile: float = 0.0,
+                    cfg_scale: float = 2.0, steps: int = 32) -> np.ndarray:
+        """Decode base points ``x1 [n, D]`` to designs in ``[-1, 1]`` units (unclipped)."""
+        x1 = np.asarray(x1, np.float64)
+        if x1.ndim != 2 or x1.shape[1] != self.dim:
+            raise ValueError(f'base points must have shape [n, {self.dim}], got {x1.shape}')
+        cond = self.cond(task, percentile, len(x1))
+        model = classifier_free(self.model, cfg_scale)
+        x = torch.as_tensor(x1, dtype=torch.float32)
+        return ddim_sample(model, self.sde, x, cond, steps).double().numpy()
+
+    def sample(self, task: Task, n: int, *, percentile: float = 0.0, cfg_scale: float = 2.0,
+               steps: int = 32, seed: int = 0) -> np.ndarray:
+        """``n`` designs ``[n, D]`` for ``task``, within its bounds (no simulator call)."""
+        if isinstance(n, bool) or int(n) != n or not 1 <= int(n) <= 100_000:
+            raise ValueError(f'n must be an integer in [1, 100000], got {n!r}')
+        x1 = np.random.default_rng(seed).standard_normal((int(n), self.dim))
+        u = self.sample_unit(task, x1, percentile=percentile, cfg_scale=cfg_scale, steps=steps)
+        return self.scaler.from_unit(u)
+
+    # ------------------------------------------------------------------ files
+    def state(self) -> dict:
+        """Everything :meth:`load` needs, as tensors and plain types (``weights_only`` safe)."""
+        return {'format': FORMAT, 'model_config': asdict(self.model.cfg),
+                'sde': asdict(self.sde), 'task_names': list(self.task_names),
+                'lower': torch.as_tensor(self.lower), 'upper': torch.as_tensor(self.upper),
+                'goal_low': torch.as_tensor(self.goal_low),
+                'goal_high': torch.as_tensor(self.goal_high),
+                'state_dict': self.model.state_dict(), 'meta': self.meta}
+
+    def save(self, path: str | Path) -> Path:
+        """Write the prior atomically (temporary file, fsync, rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + '.tmp')
+        with open(tmp, 'wb') as fh:
+            torch.save(self.state(), fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def from_state(cls, blob, where: str = 'prior') -> Prior:
+        """Build a prior from :meth:`state`'s dict; PriorError naming what is wrong."""
+        if not isinstance(blob, dict) or blob.get('format') != FORMAT:
+            raise PriorError(f'{where}: not a diffdesign prior (format '
+                             f'{blob.get("format") if isinstance(blob, dict) else None!r})')
+        try:
+            cfg = MLPConfig(**blob['model_config'])
+            sde = VPSDE(**blob['sde'])
+            sde.validate()
+            model = MLPDenoiser(cfg)
+            model.load_state_dict(blob['state_dict'])
+            prior = cls(model.eval(), sde, list(blob['task_names']),
+                        blob['lower'].double().numpy(), blob['upper'].double().numpy(),
+                        blob['goal_low'].double().numpy(), blob['goal_high'].double().numpy(),
+                        dict(blob.get('meta', {})))
+        except (KeyError, TypeError, RuntimeError, ValueError, AttributeError) as exc:
+            raise PriorError(f'{where}: mismatched or incomplete prior ({exc})') from None
+        if prior.lower.shape != (cfg.dim,) or len(prior.task_names) != cfg.n_tasks:
+            raise PriorError(f'{where}: bounds or task list do not match the model')
+        for p in model.parameters():
+            p.requires_grad_(False)
+        return prior
+
+    @classmethod
+    def load(cls, path: str | Path) -> Prior:
+        """Read a prior file (``weights_only=True``); PriorError if missing or corrupt."""
+        path = Path(path)
+        if not path.is_file():
+            raise PriorError(f'no diffusion prior at {path}')
+        try:
+            blob = torch.load(path, map_location='cpu', weights_only=True)
+        except Exception as exc:  # noqa: BLE001 - unpickling errors have many types
+            raise PriorError(f'{path}: cannot read the prior ({type(exc).__name__}: '
+                             f'{str(exc)[:200]})') from None
+        return cls.from_state(blob, str(path))
+
+
+_cache: dict[tuple, Prior] = {}
+_lock = threading.Lock()
+
+
+def load_prior(weights: str, task_name: str) -> Prior:
+    """Return the prior of ``weights`` (default: the task's shipped one), cached.
+
+    The cache key includes the file's size and modification time, so a file replaced on disk
+    (a retrained prior written atomically) is read again.
+    """
+    path = Path(resolve_weights(weights, task_name)).resolve()
+    st = path.stat()
+    key = (str(path), st.st_mtime_ns, st.st_size)
+    with _lock:
+        if key not in _cache:
+            if len(_cache) >= 8:
+                _cache.clear()
+            _cache[key] = Prior.load(path)
+        return _cache[key]

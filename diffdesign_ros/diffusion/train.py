@@ -1,0 +1,253 @@
+"""Training the diffusion prior on a dataset of optimisation runs (DSM, Eq. 5).
+
+Each example of a :class:`~diffdesign_ros.bags.dataset.Dataset` is a design with its task, goal
+c and cost percentile. Training minimises the eps-prediction loss at ``t ~ U(t_min, 1)`` with
+condition dropout (the null condition with probability ``p_uncond``, for classifier-free
+guidance), Adam with a cosine learning-rate decay, gradient clipping and an exponential moving
+average of the weights, which is what the prior file holds. Validation: the goals c of
+``val_goals`` randomly chosen (task, c) groups are held out of training and their DSM loss
+(fixed noise) is reported, so the figure is on goals the model never saw.
+
+Resumable: ``<run_dir>/checkpoint.pt`` holds model, EMA, optimiser, step and generator states;
+``resume=True`` continues from it (refused if the settings or the data differ).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from diffdesign_ros.bags.dataset import Dataset
+from diffdesign_ros.diffusion.denoiser import Cond, MLPConfig, MLPDenoiser
+from diffdesign_ros.diffusion.normalize import DesignScaler, goal_features
+from diffdesign_ros.diffusion.prior import Prior
+from diffdesign_ros.diffusion.sde import VPSDE, dsm_loss
+from diffdesign_ros.physics.tasks import load_task
+
+
+@dataclass(frozen=True)
+class PriorTrainConfig:
+    """Settings of a training run.
+
+    Attributes:
+        steps: optimiser steps.
+        batch: examples per step.
+        lr: initial learning rate (cosine decay to ``lr_final``).
+        lr_final: final learning rate.
+        ema: decay of the weights' moving average.
+        p_uncond: probability of the null condition (classifier-free guidance dropout).
+        grad_clip: clip of the gradient norm.
+        hidden: width of the MLP.
+        layers: residual blocks of the MLP.
+        embed: width of the embeddings.
+        val_goals: (task, c) groups held out for validation (0: none).
+        val_every: steps between validations and checkpoints.
+        seed: seed of initialisation, batches, noise and the validation split.
+
+    """
+
+    steps: int = 20000
+    batch: int = 256
+    lr: float = 1e-3
+    lr_final: float = 1e-5
+    ema: float = 0.999
+    p_uncond: float = 0.15
+    grad_clip: float = 1.0
+    hidden: int = 256
+    layers: int = 3
+    embed: int = 64
+    val_goals: int = 4
+    val_every: int = 1000
+    seed: int = 0
+
+    def validate(self) -> None:
+        """Raise ValueError for settings a run cannot use."""
+        for name in ('steps', 'batch', 'hidden', 'layers', 'embed', 'val_every'):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f'{name} must be >= 1, got {getattr(self, name)}')
+        if not 0 < self.lr_final <= self.lr:
+            raise ValueError('need 0 < lr_final <= lr')
+        if not 0 <= self.ema < 1 or not 0 <= self.p_uncond < 1:
+            raise ValueError('ema and p_uncond must be in [0, 1)')
+        if self.val_goals < 0:
+            raise ValueError(f'val_goals must be >= 0, got {self.val_goals}')
+
+
+@dataclass
+class Examples:
+    """Training examples as tensors.
+
+    Attributes:
+        x: designs in ``[-1, 1]`` units ``[M, D]``.
+        cond: their conditions (``null`` all False).
+        group: ``[M]`` index of the (task, c) group of each example.
+
+    """
+
+    x: torch.Tensor
+    cond: Cond
+    group: np.ndarray
+
+    def take(self, idx) -> Examples:
+        """Return the examples at ``idx``."""
+        idx = torch.as_tensor(idx, dtype=torch.int64)
+        c = self.cond
+        return Examples(self.x[idx], Cond(c.task[idx], c.goal[idx], c.has_goal[idx],
+                                          c.percentile[idx], c.null[idx]),
+                        self.group[idx.numpy()])
+
+
+def examples_from(ds: Dataset) -> tuple[Examples, DesignScaler, np.ndarray]:
+    """Normalise a dataset; return the examples, the design scaler and goal features ``[M, 2]``.
+
+    All tasks of one prior share one design space (same D and bounds): ValueError otherwise.
+    """
+    tasks = [load_task(name) for name in ds.task_names]
+    scaler = DesignScaler.of(tasks[0])
+    for t in tasks[1:]:
+        if t.design_dim != tasks[0].design_dim or not (
+                np.allclose(t.lower, scaler.lower) and np.allclose(t.upper, scaler.upper)):
+            raise ValueError(f'tasks {tasks[0].name!r} and {t.name!r} have different design '
+                             'spaces; train one prior per design space')
+    if ds.designs.shape[1] != tasks[0].design_dim:
+        raise ValueError(f'dataset designs have {ds.designs.shape[1]} parameters, task '
+                         f'{tasks[0].name!r} has {tasks[0].design_dim}')
+    feats = np.zeros((len(ds.designs), 2))
+    has = np.zeros(len(ds.designs))
+    for ti, t in enumerate(tasks):
+        rows = np.flatnonzero(ds.task_index == ti)
+        if t.goal_range is None:
+            continue
+        for r in rows:  # goal features per example (c differs per run)
+            f, h = goal_features(t.with_goal(tuple(ds.goals[r])))
+            feats[r], has[r] = f, h
+    keys = [f'{t}@{g[0]:.9g},{g[1]:.9g}' for t, g in zip(ds.task_index, ds.goals, strict=True)]
+    _, group = np.unique(np.asarray(keys), return_inverse=True)
+    cond = Cond(torch.as_tensor(ds.task_index, dtype=torch.int64),
+                torch.as_tensor(feats, dtype=torch.float32),
+                torch.as_tensor(has, dtype=torch.float32),
+                torch.as_tensor(ds.percentiles, dtype=torch.float32),
+                torch.zeros(len(ds.designs), dtype=torch.bool))
+    x = torch.as_tensor(scaler.to_unit(ds.designs), dtype=torch.float32)
+    return Examples(x, cond, group), scaler, feats
+
+
+def split_groups(group: np.ndarray, n_val: int, seed: int) -> np.ndarray:
+    """Boolean ``[M]``: True for examples of ``n_val`` groups drawn under ``seed``."""
+    groups = np.unique(group)
+    if n_val >= len(groups):
+        raise ValueError(f'val_goals={n_val} leaves no training goals ({len(groups)} in all)')
+    val = np.random.default_rng(seed).choice(groups, size=n_val, replace=False)
+    return np.isin(group, val)
+
+
+def _loss(model, sde: VPSDE, ex: Examples, gen: torch.Generator, p_uncond: float):
+    n = len(ex.x)
+    t = sde.t_min + (1 - sde.t_min) * torch.rand(n, generator=gen)
+    eps = torch.randn(ex.x.shape, generator=gen)
+    null = torch.rand(n, generator=gen) < p_uncond
+    return dsm_loss(model(sde.noise(ex.x, t, eps), t, ex.cond.with_null(null)), eps)
+
+
+@torch.no_grad()
+def validation_loss(model, sde: VPSDE, ex: Examples, seed: int = 12345,
+                    repeats: int = 4) -> float:
+    """Conditional DSM loss on ``ex`` with fixed noise (the same draws at every validation)."""
+    gen = torch.Generator().manual_seed(seed)
+    return float(np.mean([_loss(model, sde, ex, gen, 0.0).item() for _ in range(repeats)]))
+
+
+def _data_hash(ex: Examples) -> str:
+    h = hashlib.sha256(ex.x.numpy().tobytes())
+    h.update(ex.cond.percentile.numpy().tobytes())
+    h.update(ex.cond.goal.numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def train_prior(ds: Dataset, cfg: PriorTrainConfig, run_dir: str | Path, *,
+                resume: bool = False, progress: bool = True, sde: VPSDE | None = None) -> Prior:
+    """Train a prior on ``ds``; checkpoints in ``run_dir``; returns the EMA prior."""
+    cfg.validate()
+    sde = sde or VPSDE()
+    sde.validate()
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ex, scaler, feats = examples_from(ds)
+    is_val = split_groups(ex.group, cfg.val_goals, cfg.seed) if cfg.val_goals else \
+        np.zeros(len(ex.x), bool)
+    train_ex, val_ex = ex.take(np.flatnonzero(~is_val)), ex.take(np.flatnonzero(is_val))
+    torch.manual_seed(cfg.seed)
+    mcfg = MLPConfig(dim=ex.x.shape[1], n_tasks=len(ds.task_names), hidden=cfg.hidden,
+                     layers=cfg.layers, embed=cfg.embed)
+    model, ema = MLPDenoiser(mcfg), MLPDenoiser(mcfg)
+    ema.load_state_dict(model.state_dict())
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    step, history = 0, []
+    ident = {'config': asdict(cfg), 'sde': asdict(sde), 'data': _data_hash(ex)}
+    ckpt = run_dir / 'checkpoint.pt'
+    if resume:
+        if not ckpt.is_file():
+            raise ValueError(f'--resume: no checkpoint in {run_dir}')
+        blob = torch.load(ckpt, map_location='cpu', weights_only=True)
+        stored = json.loads(blob['ident'])
+        if stored != json.loads(json.dumps(ident)):
+            diff = sorted(k for k in ident if stored.get(k) != json.loads(json.dumps(ident))[k])
+            raise ValueError(f'{ckpt} was made with other settings or data ({", ".join(diff)})')
+        model.load_state_dict(blob['model'])
+        ema.load_state_dict(blob['ema'])
+        opt.load_state_dict(blob['opt'])
+        gen.set_state(blob['gen'])
+        step, history = int(blob['step']), json.loads(blob['history'])
+    bar = None
+    if progress:
+        from tqdm import tqdm  # noqa: PLC0415
+
+        bar = tqdm(total=cfg.steps, initial=step, desc='train prior', unit='step')
+    n_train = len(train_ex.x)
+    while step < cfg.steps:
+        frac = step / max(1, cfg.steps - 1)
+        lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * frac))
+        for group in opt.param_groups:
+            group['lr'] = lr
+        idx = torch.randint(n_train, (cfg.batch,), generator=gen)
+        loss = _loss(model, sde, train_ex.take(idx), gen, cfg.p_uncond)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+        with torch.no_grad():
+            for pe, pm in zip(ema.parameters(), model.parameters(), strict=True):
+                pe.mul_(cfg.ema).add_(pm, alpha=1 - cfg.ema)
+        step += 1
+        if bar is not None:
+            bar.update(1)
+        if step % cfg.val_every == 0 or step == cfg.steps:
+            entry = {'step': step, 'train_loss': float(loss.item())}
+            if len(val_ex.x):
+                entry['val_loss_ema'] = validation_loss(ema, sde, val_ex)
+            history.append(entry)
+            if bar is not None:
+                bar.set_postfix({k: f'{v:.4f}' for k, v in entry.items() if k != 'step'})
+            torch.save({'ident': json.dumps(ident), 'model': model.state_dict(),
+                        'ema': ema.state_dict(), 'opt': opt.state_dict(), 'gen': gen.get_state(),
+                        'step': step, 'history': json.dumps(history)}, run_dir / 'ckpt.tmp')
+            (run_dir / 'ckpt.tmp').replace(ckpt)
+    if bar is not None:
+        bar.close()
+    has_goal = ex.cond.has_goal.numpy() > 0
+    lo = feats[has_goal].min(0) if has_goal.any() else np.full(2, np.nan)
+    hi = feats[has_goal].max(0) if has_goal.any() else np.full(2, np.nan)
+    val_groups = sorted({str(k) for k in np.unique(ex.group[is_val])})
+    meta = {'train': asdict(cfg), 'examples': int(n_train), 'val_examples': int(len(val_ex.x)),
+            'val_groups': val_groups, 'history': history, 'data': ident['data'],
+            'runs': len(ds.runs)}
+    for p in ema.parameters():
+        p.requires_grad_(False)
+    return Prior(ema.eval(), sde, list(ds.task_names), scaler.lower, scaler.upper, lo, hi, meta)

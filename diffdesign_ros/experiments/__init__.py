@@ -1,0 +1,1 @@
+"""Experiments over the methods: the design-efficiency study and its records and reports."""

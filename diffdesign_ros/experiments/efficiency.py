@@ -1,0 +1,283 @@
+"""Design efficiency: best ground-truth energy against simulator calls, per method.
+
+The paper's headline figure: on held-out goals c of Contain (with and without the tool shift),
+each method runs once per goal from its own start (baselines from random designs, diffusion
+from its prior) on the ground truth, in process, through the same run loop as the design
+server. Every batch is tracked, so the curve is the best energy so far after every batch.
+
+Held-out goals are drawn with seed 4242 from the in-distribution range (the training
+campaign draws its c with seed 0, so they never coincide). Resumable: each finished run is a
+record ``<out>/runs/<run id>.json`` holding the settings it was measured under; the same
+command reuses it, a record made under other settings is an error, and a killed study loses
+only the run in progress. Runs are claimed while they run (:mod:`..optim.claims`), so two
+processes on one ``out`` split the work.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from diffdesign_ros.optim.claims import claim, claim_path
+from diffdesign_ros.optim.run import RunSpec, run_optimization
+from diffdesign_ros.physics.tasks import load_task
+
+#: Seed of the held-out goals (the training campaign uses seed 0).
+HELDOUT_SEED = 4242
+
+
+def heldout_goals(task_name: str, n: int, seed: int = HELDOUT_SEED) -> list[tuple[float, float]]:
+    """``n`` goals c drawn uniformly from the task's in-distribution range under ``seed``."""
+    task = load_task(task_name)
+    (xl, xh), (yl, yh) = task.goal_range
+    rng = np.random.default_rng(seed)
+    return [(float(x), float(y)) for x, y in rng.uniform([xl, yl], [xh, yh], size=(n, 2))]
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """What to run.
+
+    Attributes:
+        variants: task names.
+        methods: method labels; a label is a method name, or ``label=method`` in ``specs``.
+        budgets: simulator calls per run, by label.
+        options: method options by label.
+        specs: method name by label, for labels that are not method names (e.g. a second
+            setting of one method).
+        n_goals: held-out goals per variant.
+        seed: seed of the held-out goals.
+
+    """
+
+    variants: tuple[str, ...] = ('contain', 'contain_shift')
+    methods: tuple[str, ...] = ('cem', 'random')
+    budgets: dict = field(default_factory=lambda: {'cem': 1000, 'random': 1000})
+    options: dict = field(default_factory=lambda: {'cem': {'population': 16, 'init': 'random'},
+                                                   'random': {'batch': 16}})
+    specs: dict = field(default_factory=dict)
+    n_goals: int = 8
+    seed: int = HELDOUT_SEED
+
+    def method_of(self, label: str) -> str:
+        """Return the optimiser behind a label."""
+        return self.specs.get(label, label)
+
+    def validate(self) -> None:
+        """Raise ValueError for an unusable configuration."""
+        if self.n_goals < 1 or not self.variants or not self.methods:
+            raise ValueError('a study needs variants, methods and n_goals >= 1')
+        for m in self.methods:
+            if int(self.budgets.get(m, 0)) < 1:
+                raise ValueError(f'method {m!r} has no budget (budgets: {self.budgets})')
+
+
+def run_id_of(variant: str, label: str, gi: int) -> str:
+    """Deterministic id of one run (its record's name)."""
+    return f'{variant}-{label}-c{gi:02d}'
+
+
+def _file_hash(path: str) -> str:
+    return 'sha256:' + hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def run_settings(cfg: StudyConfig, variant: str, label: str, goal) -> dict:
+    """Everything a run's figures depend on (JSON types only), stored with its record.
+
+    A diffusion run's prior is named by the hash of its weights file.
+    """
+    opts = dict(cfg.options.get(label, {}))
+    method = cfg.method_of(label)
+    settings = {'variant': variant, 'label': label, 'method': method, 'goal': list(goal),
+                'budget': int(cfg.budgets[label]), 'options': opts}
+    if method.startswith('diffusion'):
+        from diffdesign_ros.diffusion.prior import resolve_weights  # noqa: PLC0415
+
+        settings['prior'] = _file_hash(resolve_weights(opts.get('weights', ''), variant))
+    return json.loads(json.dumps(settings))
+
+
+class _Curve:
+    """Run observer: best energy so far after every batch, against calls."""
+
+    def __init__(self) -> None:
+        self.calls, self.best = [], []
+        self.best_design = None
+        self._pending, self._best = None, np.inf
+
+    def on_candidates(self, b) -> None:
+        self._pending = b.designs
+
+    def on_energies(self, b) -> None:
+        i = int(np.argmin(b.energies))
+        if b.energies[i] < self._best:
+            self._best, self.best_design = float(b.energies[i]), self._pending[i].tolist()
+        self.calls.append((self.calls[-1] if self.calls else 0) + int(b.simulator_calls))
+        self.best.append(self._best)
+
+    def on_iteration(self, p) -> None:
+        pass
+
+    def on_result(self, r) -> None:
+        pass
+
+
+def _run_one(cfg: StudyConfig, settings: dict, gi: int, simulator) -> dict:
+    task = load_task(settings['variant'], goal=tuple(settings['goal']))
+    spec = RunSpec(task=task.name, goal=task.goal, backend='ground_truth',
+                   method=settings['method'], budget=settings['budget'], seed=gi,
+                   options=settings['options'])
+    curve = _Curve()
+
+    def evaluate(x, _i):
+        return simulator.energy(task, x), len(x)
+
+    start = time.perf_counter()
+    result = run_optimization(spec, task, evaluate, observers=(curve,))
+    if result.status != 'succeeded':
+        raise RuntimeError(f'run failed: {result.status}: {result.message}')
+    return {'calls': curve.calls, 'best': curve.best, 'best_design': curve.best_design,
+            'seconds': time.perf_counter() - start}
+
+
+def _load(path: Path, settings: dict) -> dict | None:
+    if not path.is_file():
+        return None
+    try:
+        blob = json.loads(path.read_text())
+        stored, run = blob['settings'], blob['run']
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f'{path}: not a study record ({exc}); remove it') from None
+    if stored != settings:
+        diff = sorted(k for k in set(stored) | set(settings) if stored.get(k) != settings.get(k))
+        raise ValueError(f'{path} was measured with other settings (differ: {", ".join(diff)});'
+                         ' use another --out or remove the old record')
+    return run
+
+
+def run_study(cfg: StudyConfig, out: str | Path, *, simulator=None, progress: bool = True,
+              report_only: bool = False) -> dict:
+    """Run (or, with ``report_only``, only collect) every (variant, method, goal) run.
+
+    Returns ``{'runs': [...], 'missing': [...], 'busy': [...]}``; each run holds its settings,
+    the calls after every batch and the best energy so far there.
+    """
+    cfg.validate()
+    runs_dir = Path(out) / 'runs'
+    jobs = [(v, m, gi, g) for v in cfg.variants
+            for gi, g in enumerate(heldout_goals(v, cfg.n_goals, cfg.seed)) for m in cfg.methods]
+    if simulator is None and not report_only:
+        from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
+
+        simulator = GroundTruthSimulator()
+    it = jobs
+    if progress:
+        from tqdm import tqdm  # noqa: PLC0415
+
+        it = tqdm(jobs, desc='study', unit='run')
+    runs, missing, busy = [], [], []
+    for variant, label, gi, goal in it:
+        run_id = run_id_of(variant, label, gi)
+        settings = run_settings(cfg, variant, label, goal)
+        path = runs_dir / f'{run_id}.json'
+        run = _load(path, settings)
+        if run is None and report_only:
+            missing.append(run_id)
+            continue
+        if run is None:
+            with claim(claim_path(runs_dir, run_id)) as owner:
+                if owner is not None:
+                    busy.append(run_id)
+                    continue
+                run = _load(path, settings) or _run_one(cfg, settings, gi, simulator)
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_suffix('.tmp')
+                tmp.write_text(json.dumps({'settings': settings, 'run': run}, indent=1))
+                tmp.replace(path)
+        runs.append({**settings, 'goal_index': gi, **run})
+        if progress:
+            it.set_postfix(run=run_id, best=f'{run["best"][-1]:.3f}')
+    return {'runs': runs, 'missing': missing, 'busy': busy}
+
+
+def best_at(run: dict, calls: int) -> float:
+    """Best energy of a run after at most ``calls`` calls (NaN before its first batch)."""
+    k = int(np.searchsorted(np.asarray(run['calls']), calls, side='right')) - 1
+    return float(run['best'][k]) if k >= 0 else float('nan')
+
+
+def summarise(runs: list[dict], checkpoints: tuple[int, ...]) -> dict:
+    """Mean and std over goals of the best energy at each checkpoint, per (variant, label)."""
+    out = {}
+    for key in sorted({(r['variant'], r['label']) for r in runs}):
+        sel = [r for r in runs if (r['variant'], r['label']) == key]
+        budget = max(r['budget'] for r in sel)
+        cps = [c for c in checkpoints if c <= budget]
+        vals = np.array([[best_at(r, c) for c in cps] for r in sel])
+        out['/'.join(key)] = {'n': len(sel), 'checkpoints': cps,
+                              'mean': np.nanmean(vals, 0).tolist(),
+                              'std': np.nanstd(vals, 0).tolist(), 'budget': budget}
+    return out
+
+
+def calls_to_reach(runs: list[dict], level: float) -> dict:
+    """Per (variant, label): calls each run needed to reach ``level`` (None: never)."""
+    out = {}
+    for r in runs:
+        hit = [c for c, b in zip(r['calls'], r['best'], strict=True) if b <= level]
+        out.setdefault(f'{r["variant"]}/{r["label"]}', []).append(hit[0] if hit else None)
+    return out
+
+
+def plot(runs: list[dict], path: str | Path, checkpoints: tuple[int, ...]) -> Path:
+    """PNG: one panel per variant, best energy vs calls (log x), mean +- std over goals."""
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    summary = summarise(runs, checkpoints)
+    variants = sorted({r['variant'] for r in runs})
+    fig, axes = plt.subplots(1, len(variants), figsize=(6.2 * len(variants), 4.3), squeeze=False)
+    for ax, v in zip(axes[0], variants, strict=True):
+        for key, s in summary.items():
+            if not key.startswith(v + '/'):
+                continue
+            x, m, sd = np.asarray(s['checkpoints']), np.asarray(s['mean']), np.asarray(s['std'])
+            line, = ax.plot(x, m, marker='.', label=f'{key.split("/", 1)[1]} (n={s["n"]})')
+            ax.fill_between(x, m - sd, m + sd, color=line.get_color(), alpha=0.12)
+        ax.set_xscale('log')
+        ax.set_title(f'{v}: held-out goals, ground-truth energy', fontsize=10)
+        ax.set_xlabel('simulator calls')
+        ax.set_ylabel('best energy so far (lower is better)')
+        ax.grid(alpha=0.3, which='both')
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def table(runs: list[dict], at: tuple[int, ...]) -> str:
+    """Markdown: best ground-truth energy at ``at`` calls, mean +- std over goals."""
+    summary = summarise(runs, at)
+    lines = ['| task | method | n | ' + ' | '.join(f'{c} calls' for c in at) + ' |',
+             '| --- | --- | ---: |' + ' ---: |' * len(at)]
+    for key, s in summary.items():
+        v, m = key.split('/', 1)
+        cells = []
+        for c in at:
+            if c in s['checkpoints']:
+                k = s['checkpoints'].index(c)
+                cells.append(f'{s["mean"][k]:.3f} +- {s["std"][k]:.3f}')
+            else:
+                cells.append('-')
+        lines.append(f'| {v} | {m} | {s["n"]} | ' + ' | '.join(cells) + ' |')
+    return '\n'.join(lines)
