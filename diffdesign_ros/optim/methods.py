@@ -9,7 +9,9 @@ Every method is a pair of pure functions over an explicit state (optax style):
 Energies are costs (lower is better). One rollout of one design is one simulator call, so a
 batch of B candidates spends B calls of the budget (see :mod:`diffdesign_ros.optim.run`); a
 method with ``needs_gradient`` (Adam) gets ``dE/dx`` too, one gradient evaluation counting as
-one call. Diffusion sampling plugs into :data:`METHODS` the same way.
+one call; energy-guided diffusion asks for gradients on some asks only (``wants_gradient``).
+An empty ask ends the run (a method that has nothing more to propose). The diffusion methods
+(:mod:`diffdesign_ros.optim.diffusion_method`) are registered the same way.
 """
 
 from __future__ import annotations
@@ -253,6 +255,21 @@ class Method:
     tell: Callable[..., Any]
     description: str = ''
     needs_gradient: bool = False
+    #: ``wants_gradient(state) -> bool`` after an ask, for methods that need gradients on some
+    #: asks only (energy-guided diffusion); None: ``needs_gradient`` decides every ask.
+    wants_gradient: Callable[[Any], bool] | None = None
+    #: ``gradient_needed(options) -> bool``: whether a run with these options asks for any.
+    gradient_needed: Callable[[Any], bool] | None = None
+
+    def uses_gradient(self, options) -> bool:
+        """Whether a run with ``options`` (the parsed dataclass) needs an evaluate_grad."""
+        return self.needs_gradient or bool(self.gradient_needed and self.gradient_needed(options))
+
+    def asks_gradient(self, state) -> bool:
+        """Whether the batch just asked for needs gradients."""
+        if self.wants_gradient is not None:
+            return bool(self.wants_gradient(state))
+        return self.needs_gradient
 
 
 METHODS: dict[str, Method] = {
@@ -264,6 +281,23 @@ METHODS: dict[str, Method] = {
                    'Adam on dE/dx through the differentiable learned simulator',
                    needs_gradient=True),
 }
+
+
+def _register_diffusion() -> None:
+    from diffdesign_ros.optim import diffusion_method as dm  # noqa: PLC0415
+
+    common = dict(wants_gradient=dm.diffusion_wants_gradient, gradient_needed=dm.gradient_needed)
+    METHODS['diffusion'] = Method(
+        'diffusion', dm.DiffusionOptions, dm.diffusion_init, dm.diffusion_ask, dm.diffusion_tell,
+        'samples of the diffusion prior, classifier-free guidance (optional energy guidance)',
+        **common)
+    METHODS['diffusion_ps'] = Method(
+        'diffusion_ps', dm.DiffusionPSOptions, dm.diffusion_ps_init, dm.diffusion_ask,
+        dm.diffusion_tell, 'diffusion prior with particle sampling of its base distribution '
+        '(Algorithm 1)', **common)
+
+
+_register_diffusion()
 
 
 def get_method(name: str) -> Method:

@@ -228,17 +228,18 @@ def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate | None, *,
                      max_budget: int = DEFAULT_MAX_BUDGET) -> RunResult:
     """Run ``spec.method`` on ``task`` until the budget is spent, a stop or a failure.
 
-    Methods with ``needs_gradient`` (Adam) are evaluated with ``evaluate_grad``, others with
-    ``evaluate``. Raises ValueError *before anything runs* for an unknown method, bad options,
-    a budget outside ``[1, max_budget]`` or a missing evaluate function. Failures during the
-    run (``EvaluationError``) end it with status ``'simulation_failed'``; ``should_stop()``
-    (checked before each iteration) ends it with ``'canceled'``. Either way the result holds
-    the best design so far, and observers get ``on_result``.
+    Batches a method asks gradients for (Adam; energy-guided diffusion) are evaluated with
+    ``evaluate_grad``, others with ``evaluate``; a method that asks for an empty batch ends the
+    run (status ``'succeeded'``). Raises ValueError *before anything runs* for an unknown
+    method, bad options, a budget outside ``[1, max_budget]`` or a missing evaluate function.
+    Failures during the run (``EvaluationError``) end it with status ``'simulation_failed'``;
+    ``should_stop()`` (checked before each iteration) ends it with ``'canceled'``. Either way
+    the result holds the best design so far, and observers get ``on_result``.
     """
     method = get_method(spec.method)
     options = parse_options(method, spec.options)
     budget = validate_budget(spec.budget, max_budget)
-    if method.needs_gradient and evaluate_grad is None:
+    if method.uses_gradient(options) and evaluate_grad is None:
         raise ValueError(f'method {method.name!r} needs gradients: the learned backend')
     if not method.needs_gradient and evaluate is None:
         raise ValueError('no evaluate function given')
@@ -253,13 +254,16 @@ def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate | None, *,
             status, message = CANCELED, f'canceled after {iteration} iteration(s)'
             break
         designs = np.asarray(method.ask(state, budget - calls), dtype=np.float64)
+        if len(designs) == 0:  # the method has nothing more to propose
+            message = f'method finished after {iteration} iteration(s)'
+            break
         cand = Candidates(run_id, iteration, designs, time.time_ns())
         for obs in observers:
             obs.on_candidates(cand)
         start = time.perf_counter()
         grads, grad_calls = None, 0
         try:
-            if method.needs_gradient:
+            if method.asks_gradient(state):
                 energies, grads, used = evaluate_grad(designs, iteration)
                 grads = _check_grads(grads, designs.shape)
                 grad_calls = int(used)

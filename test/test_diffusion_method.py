@@ -1,0 +1,109 @@
+"""The diffusion methods through the run loop: budgets, particle sampling, energy guidance."""
+
+import numpy as np
+import pytest
+
+from diffdesign_ros.diffusion.prior import PriorError
+from diffdesign_ros.optim.methods import get_method, parse_options
+from diffdesign_ros.optim.run import RunSpec, run_optimization
+from diffdesign_ros.physics.tasks import load_task
+
+
+class _Log:
+    def __init__(self):
+        self.batches, self.grads = [], []
+
+    def on_candidates(self, b):
+        self.batches.append(b.designs)
+
+    def on_energies(self, b):
+        self.grads.append(b.gradient_calls)
+
+    def on_iteration(self, p):
+        pass
+
+    def on_result(self, r):
+        pass
+
+
+def _energy(task):
+    """An analytic energy with a minimum inside the bounds (u = 0.6 on every parameter)."""
+    target = task.lower + 0.8 * (task.upper - task.lower)
+
+    def energy(x):
+        return ((np.asarray(x) - target) ** 2).sum(1)
+
+    def grad(x):
+        return 2 * (np.asarray(x) - target)
+
+    return energy, grad
+
+
+def _run(method, budget, options, weights, seed=0):
+    task = load_task('contain')
+    energy, grad = _energy(task)
+    log = _Log()
+    spec = RunSpec(task='contain', method=method, budget=budget, seed=seed,
+                   options={'weights': str(weights), **options})
+    result = run_optimization(
+        spec, task, lambda x, _i: (energy(x), len(x)),
+        evaluate_grad=lambda x, _i: (energy(x), grad(x), len(x)), observers=(log,))
+    return result, log
+
+
+def test_diffusion_spends_exactly_its_budget_with_valid_designs(two_mode_prior_file):
+    result, log = _run('diffusion', 40, {'batch': 16, 'steps': 8}, two_mode_prior_file)
+    assert result.status == 'succeeded' and result.calls_used == 40
+    assert [len(b) for b in log.batches] == [16, 16, 8]
+    task = load_task('contain')
+    for b in log.batches:
+        task.validate_designs(b)
+    assert not np.array_equal(log.batches[0], log.batches[1])  # fresh base points each batch
+    again, log2 = _run('diffusion', 40, {'batch': 16, 'steps': 8}, two_mode_prior_file)
+    assert all(np.array_equal(a, b) for a, b in zip(log.batches, log2.batches, strict=True))
+
+
+def test_particle_sampling_rounds_resample_the_archive(two_mode_prior_file):
+    opts = {'particles': 8, 'steps': 8, 'sigma': 0.2, 'tau': 0.05}
+    result, log = _run('diffusion_ps', 48, opts, two_mode_prior_file)
+    assert result.calls_used == 48 and len(log.batches) == 6
+    energy, _ = _energy(load_task('contain'))
+    first, later = energy(log.batches[0]).min(), min(energy(b).min() for b in log.batches[1:])
+    assert later < first  # rounds near the archive's good particles find better designs
+    done, log_k = _run('diffusion_ps', 100, {**opts, 'rounds': 2}, two_mode_prior_file)
+    assert done.calls_used == 16 and len(log_k.batches) == 2  # K rounds, then the run ends
+
+
+def test_energy_guidance_asks_gradients_at_every_step_and_costs_n_steps_plus_one(
+        two_mode_prior_file):
+    opts = {'batch': 4, 'steps': 5, 'guidance': 'linear-norm', 'guidance_scale': 0.5}
+    result, log = _run('diffusion', 24, opts, two_mode_prior_file)
+    assert result.calls_used == 24 and result.gradient_calls == 20
+    assert log.grads == [4, 4, 4, 4, 4, 0]  # 5 guided steps, then the final designs
+    plain, plain_log = _run('diffusion', 4, {'batch': 4, 'steps': 5}, two_mode_prior_file)
+    energy, _ = _energy(load_task('contain'))
+    assert energy(log.batches[-1]).mean() < energy(plain_log.batches[-1]).mean()
+
+
+def test_bad_options_and_priors_are_refused_before_the_run(two_mode_prior_file, tmp_path):
+    m = get_method('diffusion_ps')
+    for bad in ({'guidance': 'quadratic'}, {'cfg_scale': -1.0}, {'percentile': 2.0},
+                {'particles': 0}, {'guidance': 'cvx', 'guidance_scale': 2.0}, {'steps': 0}):
+        with pytest.raises(ValueError):
+            parse_options(m, bad)
+    with pytest.raises(PriorError, match='no diffusion prior'):
+        _run('diffusion', 8, {}, tmp_path / 'none.pt')
+    task = load_task('contain_shift')
+    spec = RunSpec(task='contain_shift', method='diffusion', budget=8,
+                   options={'weights': str(two_mode_prior_file)})
+    with pytest.raises(PriorError, match='trained on contain'):
+        run_optimization(spec, task, lambda x, _i: (np.zeros(len(x)), len(x)))
+    far = RunSpec(task='contain', goal=(0.64, 0.16), method='diffusion', budget=8,
+                  options={'weights': str(two_mode_prior_file)})
+    with pytest.raises(PriorError, match='outside the range'):
+        run_optimization(far, load_task('contain', goal=(0.64, 0.16)),
+                         lambda x, _i: (np.zeros(len(x)), len(x)))
+    guided = RunSpec(task='contain', method='diffusion', budget=8,
+                     options={'weights': str(two_mode_prior_file), 'guidance': 'linear'})
+    with pytest.raises(ValueError, match='needs gradients'):
+        run_optimization(guided, load_task('contain'), lambda x, _i: (np.zeros(len(x)), len(x)))
