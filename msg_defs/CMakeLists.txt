@@ -73,6 +73,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/EnergyBatch.msg"
   "srv/Simulate.srv"
   "srv/Evaluate.srv"
+  "srv/SampleDesigns.srv"
   "action/Optimize.action"
   DEPENDENCIES std_msgs
 )

@@ -46,6 +46,10 @@ ERROR_CODES = {
     'action/Optimize_Result': {
         'NONE': 0, 'UNKNOWN_TASK': 1, 'UNKNOWN_METHOD': 2, 'INVALID_BUDGET': 3,
         'INVALID_OPTIONS': 4, 'SIMULATION_FAILED': 5, 'CANCELED': 6, 'INTERNAL': 7,
+        'INVALID_PRIOR': 8,
+    },
+    'srv/SampleDesigns_Response': {
+        'NONE': 0, 'UNKNOWN_TASK': 1, 'INVALID_REQUEST': 2, 'INVALID_PRIOR': 3,
     },
 }
 
@@ -74,6 +78,13 @@ SAMPLES = {
     'srv/Evaluate_Response': {
         'error_code': 2, 'error_msg': 'bad design', 'energies': [0.5, 0.75],
         'gradients': [1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 'simulator_calls': 2,
+    },
+    'srv/SampleDesigns_Request': {
+        'task': _TASK, 'n': 16, 'percentile': 0.25, 'cfg_scale': 2.5, 'steps': 8, 'seed': 3,
+        'weights': '/tmp/prior_contain.pt',
+    },
+    'srv/SampleDesigns_Response': {
+        'error_code': 3, 'error_msg': 'no prior', 'designs': _DESIGNS, 'seconds': 0.015625,
     },
     'action/Optimize_Goal': {
         'task': _TASK, 'method': 'cem', 'budget': 64, 'seed': 7,
@@ -118,7 +129,7 @@ def test_every_interface_is_generated_and_every_field_documented():
     files = _interface_files()
     assert {p.name for p in files} == {
         'TaskSpec.msg', 'DesignBatch.msg', 'EnergyBatch.msg', 'Simulate.srv', 'Evaluate.srv',
-        'Optimize.action'}
+        'SampleDesigns.srv', 'Optimize.action'}
     for path in files:
         rel = path.relative_to(MSG_DEFS).as_posix()
         assert f'"{rel}"' in cmake, f'{rel} missing from rosidl_generate_interfaces()'
@@ -319,7 +330,7 @@ def test_rosbags_type_hashes_equal_rclpy(rclpy_probe, typestore, install_prefix)
         for entry in json.loads(path.read_text())['type_hashes']:
             built[entry['type_name']] = entry['hash_string']
     names = sorted(n for n in typestore.fielddefs if n.startswith(f'{PKG}/'))
-    assert len(names) == 3 + 2 * 4 + (3 + 2 * 4 + 2), names  # msgs, srvs, action family
+    assert len(names) == 3 + 3 * 4 + (3 + 2 * 4 + 2), names  # msgs, srvs, action family
     for name in names:
         ours = typestore.hash_rihs01(name)
         assert ours == ts_hashes[name], name
