@@ -330,8 +330,54 @@ def build_parser() -> argparse.ArgumentParser:
     _add_ros_parsers(sub)
     from diffdesign_ros.learned.commands import add_parsers as add_gns_parsers  # noqa: PLC0415
 
-    add_gns_parsers(sub)  # data gns, train gns, eval gns
+    add_gns_parsers(sub)  # data gns, train gns / prior, eval gns
+    from diffdesign_ros.diffusion.commands import add_sample_parser  # noqa: PLC0415
+
+    add_sample_parser(sub)
+    _add_study_parser(sub)
     return parser
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    """Run (or report) a study: best ground-truth energy against simulator calls."""
+    from diffdesign_ros.experiments import efficiency as ef  # noqa: PLC0415
+
+    cfg = ef.study_config(args.methods, args.budget, args.options, args.variants, args.goals)
+    out = Path(args.out)
+    result = ef.run_study(cfg, out, progress=not args.quiet, report_only=args.report)
+    if result['missing']:
+        print(f'{len(result["missing"])} run(s) not finished yet, left out: '
+              + ', '.join(result['missing']))
+    if result['busy']:
+        print(f'{len(result["busy"])} run(s) in progress in another process: '
+              + ', '.join(result['busy']))
+    paths = ef.save(result['runs'], out)
+    print(paths['md'].read_text(), end='')
+    for kind, path in paths.items():
+        print(f'wrote {kind}: {path}')
+    return 0
+
+
+def _add_study_parser(sub) -> None:
+    p = sub.add_parser('study', help='studies of the methods on held-out goals (ground truth)',
+                       description='efficiency: every method on held-out Contain goals c (with '
+                       'and without shift; seed 4242, never training goals), on the ground '
+                       'truth, best energy against simulator calls: <out>/efficiency.{json,md,'
+                       'png}. Each finished run is kept in <out>/runs/ and reused, so a killed '
+                       'study resumes; --report runs nothing.')
+    p.add_argument('what', choices=['efficiency'])
+    p.add_argument('--methods', nargs='+', default=['cem', 'random', 'diffusion', 'diffusion_ps'],
+                   help='methods (LABEL=METHOD for a second setting of one method)')
+    p.add_argument('--budget', nargs='+', metavar='LABEL=CALLS',
+                   help='calls per run by label (default: cem, random, adam 1000; others 64)')
+    p.add_argument('--options', help='options by label as JSON, e.g. '
+                   '\'{"diffusion_ps": {"particles": 16}}\'')
+    p.add_argument('--variants', nargs='+', default=['contain', 'contain_shift'])
+    p.add_argument('--goals', type=int, default=8, help='held-out goals per variant')
+    p.add_argument('--out', default='out/efficiency')
+    p.add_argument('--report', action='store_true', help='run nothing; report finished runs')
+    p.add_argument('--quiet', action='store_true')
+    p.set_defaults(func=cmd_study)
 
 
 def _add_ros_parsers(sub) -> None:

@@ -27,7 +27,7 @@ class _Log:
 
 
 def _energy(task):
-    """An analytic energy with a minimum inside the bounds (u = 0.6 on every parameter)."""
+    """Return an analytic energy and its gradient, minimum at u = 0.6 on every parameter."""
     target = task.lower + 0.8 * (task.upper - task.lower)
 
     def energy(x):

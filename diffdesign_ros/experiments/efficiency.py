@@ -243,8 +243,11 @@ def plot(runs: list[dict], path: str | Path, checkpoints: tuple[int, ...]) -> Pa
 
     summary = summarise(runs, checkpoints)
     variants = sorted({r['variant'] for r in runs})
-    fig, axes = plt.subplots(1, len(variants), figsize=(6.2 * len(variants), 4.3), squeeze=False)
-    for ax, v in zip(axes[0], variants, strict=True):
+    fig, axes = plt.subplots(1, max(1, len(variants)), figsize=(6.2 * max(1, len(variants)), 4.3),
+                             squeeze=False)
+    if not variants:
+        axes[0][0].text(0.5, 0.5, 'no finished run yet', ha='center')
+    for ax, v in zip(axes[0][:len(variants)], variants, strict=True):
         for key, s in summary.items():
             if not key.startswith(v + '/'):
                 continue
@@ -281,3 +284,86 @@ def table(runs: list[dict], at: tuple[int, ...]) -> str:
                 cells.append('-')
         lines.append(f'| {v} | {m} | {s["n"]} | ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines)
+
+
+#: Options of the methods unless given: baselines from random designs, diffusion defaults.
+DEFAULT_OPTIONS = {'cem': {'population': 16, 'init': 'random'}, 'random': {'batch': 16},
+                   'adam': {'batch': 8, 'lr': 0.03, 'init': 'random'}}
+DEFAULT_BUDGET = 64
+#: Baselines run to 1000 calls unless told otherwise (the paper's comparison).
+BASELINE_BUDGETS = {'cem': 1000, 'random': 1000, 'adam': 1000}
+CHECKPOINTS = (16, 32, 48, 64, 100, 250, 500, 1000)
+
+
+def study_config(methods: list[str], budgets: list[str] | None, options: str | None,
+                 variants: list[str], n_goals: int) -> StudyConfig:
+    """Build a config from command-line items (``LABEL=METHOD``, ``LABEL=CALLS``, JSON)."""
+    labels, specs = [], {}
+    for item in methods:
+        label, _, method = item.partition('=')
+        labels.append(label)
+        if method:
+            specs[label] = method
+    budget = {label: BASELINE_BUDGETS.get(specs.get(label, label), DEFAULT_BUDGET)
+              for label in labels}
+    for item in budgets or ():
+        label, sep, calls = item.partition('=')
+        if not sep or label not in budget or not calls.isdigit():
+            raise ValueError(f'--budget: expected LABEL=CALLS for a label of --methods, '
+                             f'got {item!r}')
+        budget[label] = int(calls)
+    given = json.loads(options) if options else {}
+    if not isinstance(given, dict) or set(given) - set(labels):
+        raise ValueError('--options must be a JSON object of options by label of --methods')
+    opts = {label: dict(given.get(label, DEFAULT_OPTIONS.get(specs.get(label, label), {})))
+            for label in labels}
+    cfg = StudyConfig(variants=tuple(variants), methods=tuple(labels), budgets=budget,
+                      options=opts, specs=specs, n_goals=n_goals)
+    cfg.validate()
+    return cfg
+
+
+def reference_levels(runs: list[dict], baselines=('cem', 'random')) -> dict:
+    """Per (variant, goal): the better baseline's final best energy (its full budget)."""
+    levels = {}
+    for r in runs:
+        if r['label'] in baselines:
+            key = (r['variant'], r['goal_index'])
+            levels[key] = min(levels.get(key, np.inf), r['best'][-1])
+    return levels
+
+
+def calls_to_reference(runs: list[dict], levels: dict) -> dict:
+    """Per (variant, label): calls each run needed to reach its goal's reference level."""
+    out = {}
+    for r in runs:
+        level = levels.get((r['variant'], r['goal_index']))
+        if level is None:
+            continue
+        hit = [c for c, b in zip(r['calls'], r['best'], strict=True) if b <= level + 1e-12]
+        out.setdefault(f'{r["variant"]}/{r["label"]}', []).append(hit[0] if hit else None)
+    return out
+
+
+def save(runs: list[dict], out: str | Path) -> dict[str, Path]:
+    """Write ``efficiency.json``, ``.md`` (tables) and ``.png`` (curves) into ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    levels = reference_levels(runs)
+    reach = calls_to_reference(runs, levels)
+    lines = [table(runs, CHECKPOINTS), '',
+             'Calls to reach the better of CEM and random search after their full budget, '
+             'per goal (- = not reached within the run\'s budget):', '',
+             '| task | method | reached | calls (per goal) |', '| --- | --- | ---: | --- |']
+    for key, calls in sorted(reach.items()):
+        v, m = key.split('/', 1)
+        got = [c for c in calls if c is not None]
+        lines.append(f'| {v} | {m} | {len(got)}/{len(calls)} | '
+                     + ' '.join('-' if c is None else str(c) for c in calls) + ' |')
+    (out / 'efficiency.md').write_text('\n'.join(lines) + '\n')
+    blob = {'summary': summarise(runs, CHECKPOINTS), 'calls_to_reference': reach,
+            'reference_levels': {f'{v}/c{g:02d}': e for (v, g), e in levels.items()},
+            'runs': runs}
+    (out / 'efficiency.json').write_text(json.dumps(blob, indent=1))
+    return {'json': out / 'efficiency.json', 'md': out / 'efficiency.md',
+            'png': plot(runs, out / 'efficiency.png', CHECKPOINTS)}

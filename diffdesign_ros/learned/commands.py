@@ -90,7 +90,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def add_parsers(sub) -> None:
-    """Add ``data``, ``train`` and ``eval`` (each with the target ``gns``) to ``sub``."""
+    """Add ``data``, ``train`` and ``eval`` (target ``gns``; ``train prior`` too) to ``sub``."""
     p = sub.add_parser('data', help='generate training data (gns: ground-truth rollouts)')
     p.add_argument('what', choices=['gns'])
     p.add_argument('--out', default='out/gns_data', help='output folder (default out/gns_data)')
@@ -103,8 +103,10 @@ def add_parsers(sub) -> None:
     p.add_argument('--quiet', action='store_true')
     p.set_defaults(func=cmd_data)
 
-    p = sub.add_parser('train', help='train a model (gns: the learned simulator)')
-    p.add_argument('what', choices=['gns'])
+    train = sub.add_parser('train', help='train a model (gns: the learned simulator; prior: '
+                           'the diffusion prior)')
+    tsub = train.add_subparsers(dest='what', required=True)
+    p = tsub.add_parser('gns', help='train the learned simulator')
     p.add_argument('--data-dir', default='out/gns_data')
     p.add_argument('--run-dir', default='out/gns_train', help='checkpoint folder')
     p.add_argument('--weights', help='output weights file (default: the shipped file)')
@@ -195,6 +197,9 @@ def add_parsers(sub) -> None:
                    'best, else the average')
     p.add_argument('--quiet', action='store_true')
     p.set_defaults(func=cmd_train)
+    from diffdesign_ros.diffusion.commands import add_train_parser  # noqa: PLC0415
+
+    add_train_parser(tsub)
 
     p = sub.add_parser('eval', help='evaluate a model (gns: on held-out designs)')
     p.add_argument('what', choices=['gns'])

@@ -1,0 +1,130 @@
+"""Argparse wiring of ``diffdesign train prior`` and ``diffdesign sample``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def cmd_train_prior(args: argparse.Namespace) -> int:
+    """Train a diffusion prior on a dataset (``dataset build``'s .npz) or on run bags."""
+    import torch  # noqa: PLC0415
+
+    from diffdesign_ros.bags.dataset import Dataset, DatasetFilter, build_dataset  # noqa: PLC0415
+    from diffdesign_ros.diffusion.train import PriorTrainConfig, train_prior  # noqa: PLC0415
+
+    if bool(args.data) == bool(args.bags):
+        raise ValueError('give --data (a dataset .npz) or --bags (run bag directories)')
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.data:
+        ds = Dataset.load(args.data)
+    else:
+        ds = build_dataset([Path(b) for b in args.bags],
+                           DatasetFilter(max_percentile=args.max_percentile))
+    cfg = PriorTrainConfig(steps=args.steps, batch=args.batch, lr=args.lr,
+                           lr_final=args.lr_final, ema=args.ema, p_uncond=args.p_uncond,
+                           hidden=args.hidden, layers=args.layers, embed=args.embed,
+                           val_goals=args.val_goals, val_every=args.val_every, seed=args.seed)
+    prior = train_prior(ds, cfg, args.run_dir, resume=args.resume, progress=not args.quiet)
+    path = prior.save(args.out)
+    last = prior.meta['history'][-1] if prior.meta['history'] else {}
+    print(json.dumps({'weights': str(path), 'bytes': path.stat().st_size,
+                      'tasks': prior.task_names, 'examples': prior.meta['examples'],
+                      'val_examples': prior.meta['val_examples'], **last}))
+    return 0
+
+
+def _parse_goal(goal):
+    return tuple(goal) if goal else None
+
+
+def cmd_sample(args: argparse.Namespace) -> int:
+    """Sample designs from the prior (no simulator call unless --png / --simulate)."""
+    from diffdesign_ros.diffusion.prior import load_prior  # noqa: PLC0415
+    from diffdesign_ros.physics.tasks import load_task  # noqa: PLC0415
+
+    task = load_task(args.task, goal=_parse_goal(args.goal))
+    prior = load_prior(args.weights or '', task.name)
+    designs = prior.sample(task, args.n, percentile=args.percentile, cfg_scale=args.cfg_scale,
+                           steps=args.steps, seed=args.seed)
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        np.save(out, designs)
+        print('wrote', out)
+    else:
+        np.savetxt(sys.stdout, designs, fmt='%.8g')
+    if args.png or args.simulate:
+        from diffdesign_ros.physics.energy import energy  # noqa: PLC0415
+        from diffdesign_ros.physics.render import save_png  # noqa: PLC0415
+        from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
+
+        roll = GroundTruthSimulator().rollout(task, designs, progress=not args.quiet)
+        e = energy(task, roll.final_positions)
+        for b, val in enumerate(e):
+            print(f'design {b}: ground-truth energy {val:.5f}')
+        best = int(np.argmin(e))
+        if args.png:
+            print('wrote', save_png(args.png, task, roll.final_positions[best],
+                                    roll.segments[best], roll.n_tool_segments,
+                                    f'{task.name} prior sample {best} E={e[best]:.3f}'))
+    return 0
+
+
+def add_train_parser(tsub) -> None:
+    """Add ``prior`` to the ``train`` subcommands."""
+    p = tsub.add_parser('prior', help='train the diffusion prior over designs',
+                        description='Train the diffusion prior (VP-SDE, eps-prediction DSM '
+                        'loss, classifier-free condition dropout, EMA weights) on a dataset '
+                        'from `diffdesign dataset build` or directly on run bags. Progress bar, '
+                        'checkpoints in --run-dir, --resume continues a stopped run.')
+    p.add_argument('--data', help='dataset .npz (dataset build)')
+    p.add_argument('--bags', nargs='+', help='run bag directories (read as dataset build does)')
+    p.add_argument('--max-percentile', type=float, help='with --bags: keep cost percentiles '
+                   '<= this (0 = best)')
+    p.add_argument('--out', required=True, help='output prior file (.pt)')
+    p.add_argument('--run-dir', default='out/prior_train', help='checkpoint folder')
+    p.add_argument('--resume', action='store_true', help='continue from --run-dir')
+    p.add_argument('--steps', type=int, default=10000)
+    p.add_argument('--batch', type=int, default=256)
+    p.add_argument('--lr', type=float, default=1e-3)
+    p.add_argument('--lr-final', type=float, default=1e-5)
+    p.add_argument('--ema', type=float, default=0.999, help='EMA decay of the weights')
+    p.add_argument('--p-uncond', type=float, default=0.15,
+                   help='condition dropout (classifier-free guidance)')
+    p.add_argument('--hidden', type=int, default=128)
+    p.add_argument('--layers', type=int, default=3)
+    p.add_argument('--embed', type=int, default=64)
+    p.add_argument('--val-goals', type=int, default=4,
+                   help='goals c (with all their designs) held out for validation')
+    p.add_argument('--val-every', type=int, default=1000)
+    p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--threads', type=int, default=1, help='torch threads (0: torch default)')
+    p.add_argument('--quiet', action='store_true')
+    p.set_defaults(func=cmd_train_prior)
+
+
+def add_sample_parser(sub) -> None:
+    """Add ``sample`` to the top-level commands."""
+    p = sub.add_parser('sample', help='sample designs from the diffusion prior',
+                       description='Sample designs from the diffusion prior with '
+                       'classifier-free guidance; no simulator call unless --png or '
+                       '--simulate (then the ground truth rolls them out and prints energies).')
+    p.add_argument('--task', required=True)
+    p.add_argument('--goal', type=float, nargs=2, metavar=('X', 'Y'), help="the task's goal c")
+    p.add_argument('--n', type=int, default=16, help='designs to sample')
+    p.add_argument('--percentile', type=float, default=0.0, help='cost percentile (0 = best)')
+    p.add_argument('--cfg-scale', type=float, default=2.0, help='classifier-free guidance scale')
+    p.add_argument('--steps', type=int, default=32, help='DDIM steps')
+    p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--weights', help="prior file (default: the task's shipped prior)")
+    p.add_argument('--out', help='write the designs to this .npy (default: text on stdout)')
+    p.add_argument('--png', help='roll the designs out, render the best to this PNG')
+    p.add_argument('--simulate', action='store_true', help='roll out and print energies')
+    p.add_argument('--quiet', action='store_true')
+    p.set_defaults(func=cmd_sample)

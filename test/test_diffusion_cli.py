@@ -1,0 +1,62 @@
+"""``diffdesign train prior``, ``diffdesign sample`` and ``diffdesign study``: files and errors."""
+
+import json
+
+import numpy as np
+from conftest import two_mode_dataset
+
+from diffdesign_ros.cli import main
+from diffdesign_ros.diffusion.prior import Prior
+from diffdesign_ros.physics.tasks import load_task
+
+
+def test_train_prior_writes_a_loadable_prior_and_resumes(tmp_path, capsys):
+    task = load_task('contain')
+    data = two_mode_dataset(task, n=200).save(tmp_path / 'd.npz')
+    args = ['train', 'prior', '--data', str(data), '--out', str(tmp_path / 'p.pt'),
+            '--run-dir', str(tmp_path / 'run'), '--steps', '40', '--batch', '32', '--hidden',
+            '16', '--layers', '1', '--embed', '8', '--val-goals', '1', '--val-every', '20',
+            '--quiet']
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out['tasks'] == ['contain'] and out['val_examples'] > 0 and 'val_loss_ema' in out
+    prior = Prior.load(tmp_path / 'p.pt')
+    assert prior.meta['history'][-1]['step'] == 40
+    # resuming a finished run trains nothing and writes the same weights
+    assert main(args[:-1] + ['--resume', '--quiet', '--out', str(tmp_path / 'q.pt')]) == 0
+    again = Prior.load(tmp_path / 'q.pt')
+    assert np.array_equal(again.sample(task, 4, seed=0), prior.sample(task, 4, seed=0))
+    # other settings on --resume are refused
+    changed = [a if a != '40' else '60' for a in args] + ['--resume']
+    assert main(changed) == 2
+    assert 'other settings' in capsys.readouterr().err
+
+
+def test_sample_writes_valid_designs_and_bad_input_exits_2(two_mode_prior_file, tmp_path,
+                                                           capsys):
+    out = tmp_path / 's.npy'
+    assert main(['sample', '--task', 'contain', '--n', '5', '--weights',
+                 str(two_mode_prior_file), '--out', str(out), '--steps', '8']) == 0
+    designs = np.load(out)
+    capsys.readouterr()
+    assert designs.shape == (5, 16)
+    load_task('contain').validate_designs(designs)
+    assert main(['sample', '--task', 'contain', '--n', '3', '--weights',
+                 str(two_mode_prior_file), '--steps', '8']) == 0
+    text = capsys.readouterr().out.strip().splitlines()
+    assert len(text) == 3 and len(text[-1].split()) == 16
+    for bad, words in ((['--n', '0'], 'n must be'), (['--percentile', '3'], 'percentile'),
+                       (['--task', 'contain_shift'], 'trained on'),
+                       (['--weights', str(tmp_path / 'none.pt')], 'no diffusion prior')):
+        argv = ['sample', '--task', 'contain', '--weights', str(two_mode_prior_file)] + bad
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert words in err and len(err.strip().splitlines()) == 1
+
+
+def test_study_report_of_an_empty_folder_and_bad_items(tmp_path, capsys):
+    assert main(['study', 'efficiency', '--methods', 'random', '--goals', '1', '--variants',
+                 'contain', '--out', str(tmp_path), '--report', '--quiet']) == 0
+    assert 'not finished yet' in capsys.readouterr().out
+    assert main(['study', 'efficiency', '--methods', 'random', '--budget', 'cem=5', '--out',
+                 str(tmp_path), '--report']) == 2
