@@ -105,6 +105,7 @@ def mode_goals(payload: dict) -> dict:
                              seed=g.get('seed', 0), options_json=g.get('options_json', ''))
         goal.task.name = g.get('task', 'contain')
         goal.task.goal = [float(x) for x in g.get('goal', [])]
+        goal.task.backend = g.get('backend', '')
         futures.append(client.send_goal_async(goal))
     wait_for(lambda: all(f.done() for f in futures), 60, 'goal responses')
     handles = [f.result() for f in futures]
@@ -145,6 +146,38 @@ def mode_evaluate(payload: dict) -> dict:
                     'energies': list(resp.energies), 'simulator_calls': resp.simulator_calls})
     spin.close()
     return {'responses': out}
+
+
+def mode_sample(payload: dict) -> dict:
+    """Call sample_designs with every request of the payload, then once through the client."""
+    from diffdesign_msgs.srv import SampleDesigns
+
+    from diffdesign_ros.nodes.client import sample_designs
+
+    spin = Spinner('test_sample')
+    client = spin.node.create_client(SampleDesigns, 'sample_designs')
+    if not client.wait_for_service(timeout_sec=90):
+        raise TimeoutError('no sample_designs service')
+    time.sleep(1.0)  # let the server match this client's response reader
+    out = []
+    for r in payload['requests']:
+        req = SampleDesigns.Request(
+            n=r.get('n', 16), percentile=float(r.get('percentile', 0.0)),
+            cfg_scale=float(r.get('cfg_scale', 2.0)), steps=r.get('steps', 0),
+            seed=r.get('seed', 0), weights=r.get('weights', ''))
+        req.task.name = r.get('task', 'contain')
+        req.task.goal = [float(x) for x in r.get('goal', [])]
+        future = client.call_async(req)
+        wait_for(future.done, 120, 'sample_designs response')
+        resp = future.result()
+        out.append({'error_code': resp.error_code, 'error_msg': resp.error_msg,
+                    'designs': _plain(resp.designs), 'seconds': resp.seconds})
+    spin.close()
+    via = None
+    if payload.get('via_client'):
+        got = sample_designs(**payload['via_client'], server_timeout=90)
+        via = {**got, 'designs': got['designs'].tolist()}
+    return {'responses': out, 'via_client': via}
 
 
 def mode_simulate(payload: dict) -> dict:
@@ -259,7 +292,7 @@ if __name__ == '__main__':
     rclpy.init(args=ros_args_with_defaults(payload['argv']) if mode == 'params' else None)
     try:
         modes = {'optimize': mode_optimize, 'goals': mode_goals, 'evaluate': mode_evaluate,
-                 'simulate': mode_simulate, 'listen': mode_listen,
+                 'simulate': mode_simulate, 'listen': mode_listen, 'sample': mode_sample,
                  'topic_evaluate': mode_topic_evaluate, 'params': mode_params}
         result = modes[mode](payload)
     finally:

@@ -1,7 +1,8 @@
-"""Client side: send an ``optimize`` goal from Python or the command line, show progress.
+"""Client side: send an ``optimize`` goal or a ``sample_designs`` request to the design server.
 
 ``diffdesign optimize --task contain --method cem --budget 256`` uses :func:`optimize`.
 Ctrl-C cancels the goal (the server records the partial result) and waits for its result.
+:func:`sample_designs` asks the design server for designs from the diffusion prior.
 """
 
 from __future__ import annotations
@@ -10,7 +11,9 @@ import json
 import threading
 import time
 
-from diffdesign_ros.nodes.common import fill
+import numpy as np
+
+from diffdesign_ros.nodes.common import designs_array, fill
 from diffdesign_ros.nodes.rosenv import ensure_ros_environment
 
 DISCOVERY_GRACE_S = 1.0  # s spun between seeing the action server and sending a goal
@@ -122,6 +125,73 @@ def optimize(task: str, method: str = 'cem', budget: int = 256, *, seed: int = 0
     finally:
         if bar is not None:
             bar.close()
+        executor.remove_node(node)
+        node.destroy_node()
+        if own_context:
+            rclpy.try_shutdown()
+
+
+def sample_designs(task: str, n: int = 16, *, goal: tuple[float, ...] | None = None,
+                   percentile: float = 0.0, cfg_scale: float = 2.0, steps: int = 0,
+                   seed: int = 0, weights: str = '', service: str = 'sample_designs',
+                   server_timeout: float = 60.0, call_timeout: float = 120.0) -> dict:
+    """Ask the design server for ``n`` designs from the diffusion prior; return a dict.
+
+    Args:
+        task: task name; goal: its goal c (None = the task's default).
+        n: designs to sample; percentile: cost percentile conditioned on, in [0, 1].
+        cfg_scale: classifier-free guidance scale; steps: DDIM steps (0 = the server's 32).
+        seed: seed of the base points; weights: prior file on the server's host
+            ('' = the task's shipped prior).
+        service: service name of the design server.
+        server_timeout: seconds to wait for the service to appear.
+        call_timeout: seconds to wait for the response.
+
+    The dict holds ``error_code``, ``error_msg``, ``designs`` (float64 ``[n, D]``; ``[0, 0]``
+    on error), ``seconds`` (the server's compute time) and ``round_trip_seconds`` (request
+    to response at the client). Raises ClientError if no server answers.
+    """
+    ensure_ros_environment()
+    import rclpy  # noqa: PLC0415
+    from diffdesign_msgs.srv import SampleDesigns  # noqa: PLC0415
+    from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415
+
+    own_context = not rclpy.ok()
+    if own_context:
+        rclpy.init()
+    node = rclpy.create_node(f'diffdesign_sampler_{int(time.time() * 1000) % 10**9}')
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        client = node.create_client(SampleDesigns, service)
+        deadline = time.monotonic() + server_timeout
+        while not client.service_is_ready():
+            if time.monotonic() > deadline:
+                raise ClientError(f'no design server on service {service!r} after '
+                                  f'{server_timeout:.0f} s (is `diffdesign up` running, with '
+                                  'the same ROS_DOMAIN_ID?)')
+            executor.spin_once(timeout_sec=0.1)
+        # as for goals: let the server match this client's response reader first
+        _spin_until(executor, lambda: False, deadline=time.monotonic() + DISCOVERY_GRACE_S)
+        req = SampleDesigns.Request(n=int(n), percentile=float(percentile),
+                                    cfg_scale=float(cfg_scale), steps=int(steps),
+                                    seed=int(seed), weights=str(weights))
+        fill(req.task, {'name': task, 'goal': [float(g) for g in goal or ()]})
+        start = time.perf_counter()
+        future = client.call_async(req)
+        _spin_until(executor, future.done, deadline=time.monotonic() + call_timeout)
+        round_trip = time.perf_counter() - start
+        if not future.done() or future.result() is None:
+            client.remove_pending_request(future)
+            raise ClientError(f'the design server did not answer {service!r} within '
+                              f'{call_timeout:.0f} s')
+        resp = future.result()
+        designs = (designs_array(resp.designs) if resp.error_code == SampleDesigns.Response.NONE
+                   else np.zeros((0, 0)))
+        return {'error_code': int(resp.error_code), 'error_msg': resp.error_msg,
+                'designs': designs, 'seconds': float(resp.seconds),
+                'round_trip_seconds': round_trip}
+    finally:
         executor.remove_node(node)
         node.destroy_node()
         if own_context:

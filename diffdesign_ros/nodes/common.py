@@ -47,6 +47,16 @@ def fill(msg, fields: dict):
     return msg
 
 
+#: Longest error message a node puts into a response or result (characters).
+MAX_ERROR_CHARS = 500
+
+
+def bounded(text: str, limit: int = MAX_ERROR_CHARS) -> str:
+    """Cut ``text`` to at most ``limit`` characters (an ellipsis marks a cut)."""
+    text = str(text)
+    return text if len(text) <= limit else text[:limit - 3] + '...'
+
+
 class ServiceCallError(RuntimeError):
     """A service was not available, timed out or returned nothing."""
 

@@ -1,37 +1,58 @@
-"""design_server node: the ``optimize`` action, every run recorded to a rosbag2 MCAP bag.
+"""design_server node: the ``optimize`` action (one bag per run) and ``sample_designs``.
 
 Action ``optimize`` (diffdesign_msgs/action/Optimize): a goal names a task, a method of
-:data:`diffdesign_ros.optim.METHODS` (``cem``, ``random``, ``adam``), a simulator-call budget,
-a seed and method options (JSON). Each iteration asks the evaluator's ``evaluate`` service for
-the energies (Adam: and gradients) of the method's candidates, publishes feedback, and
-publishes and records the batches on ``~/candidates`` / ``~/energies`` (plus ``~/goal``,
-``~/task``, ``~/result``).
+:data:`diffdesign_ros.optim.METHODS` (``cem``, ``random``, ``adam``, ``diffusion``,
+``diffusion_ps``), a simulator-call budget, a seed and method options (JSON). Each iteration
+asks the evaluator's ``evaluate`` service for the energies (Adam, energy-guided diffusion: and
+gradients) of the method's candidates, publishes feedback, and publishes and records the
+batches on ``~/candidates`` / ``~/energies`` (plus ``~/goal``, ``~/task``, ``~/result``).
 Invalid goals are accepted and then aborted with an error code and message (nav2 style), so
-the caller always learns why. Cancel takes effect before the next iteration; the partial
-result is recorded. Goals run concurrently (MultiThreadedExecutor, reentrant group).
+the caller always learns why; a goal refused before it runs (bad options, a missing or
+mismatched diffusion prior: ``INVALID_PRIOR``) leaves no bag. Cancel takes effect before the
+next iteration; the partial result is recorded. Goals run concurrently (MultiThreadedExecutor,
+reentrant group).
+
+Service ``sample_designs`` (diffdesign_msgs/srv/SampleDesigns): ``n`` designs from the task's
+diffusion prior (:meth:`diffdesign_ros.diffusion.prior.Prior.sample`), no simulator call.
 """
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import time
 from pathlib import Path
 
-from diffdesign_ros.nodes.common import ServiceCallError, call_service, declare, fill, run_node
+from diffdesign_ros.nodes.common import (
+    ServiceCallError,
+    bounded,
+    call_service,
+    declare,
+    fill,
+    run_node,
+)
+
+#: Largest ``n`` a SampleDesigns request may ask for.
+MAX_SAMPLES = 4096
+#: Most DDIM steps a SampleDesigns request may ask for.
+MAX_STEPS = 1000
+#: DDIM steps of a SampleDesigns request that leaves ``steps`` at 0.
+DEFAULT_STEPS = 32
 
 
 def build_node():
     """Create the rclpy design_server node."""
     from diffdesign_msgs.action import Optimize  # noqa: PLC0415
     from diffdesign_msgs.msg import DesignBatch, EnergyBatch, TaskSpec  # noqa: PLC0415
-    from diffdesign_msgs.srv import Evaluate  # noqa: PLC0415
+    from diffdesign_msgs.srv import Evaluate, SampleDesigns  # noqa: PLC0415
     from rclpy.action import ActionServer, CancelResponse, GoalResponse  # noqa: PLC0415
     from rclpy.callback_groups import ReentrantCallbackGroup  # noqa: PLC0415
     from rclpy.node import Node  # noqa: PLC0415
     from rclpy.qos import DurabilityPolicy, QoSProfile  # noqa: PLC0415
 
     from diffdesign_ros.bags import recorder as rec  # noqa: PLC0415
+    from diffdesign_ros.diffusion.prior import PriorError, load_prior  # noqa: PLC0415
     from diffdesign_ros.optim.methods import get_method, parse_options  # noqa: PLC0415
     from diffdesign_ros.optim.run import (  # noqa: PLC0415
         CANCELED,
@@ -47,6 +68,14 @@ def build_node():
     from diffdesign_ros.physics.tasks import available_tasks  # noqa: PLC0415
 
     R = Optimize.Result
+    S = SampleDesigns.Response
+
+    class _Refused(Exception):
+        """A SampleDesigns request that gets an error code."""
+
+        def __init__(self, code: int, message: str) -> None:
+            super().__init__(message)
+            self.code = code
 
     class _Publisher:
         """Run observer: publishes the batches and feedback of one goal."""
@@ -104,6 +133,8 @@ def build_node():
             ActionServer(self, Optimize, 'optimize', self.execute, callback_group=group,
                          goal_callback=lambda _g: GoalResponse.ACCEPT,
                          cancel_callback=lambda _g: CancelResponse.ACCEPT)
+            self.create_service(SampleDesigns, 'sample_designs', self.sample_designs,
+                                callback_group=group)
             self.get_logger().info(f'design_server ready; bags in {self.bag_dir.resolve()}')
 
         # ----------------------------------------------------------- lifecycle
@@ -146,6 +177,7 @@ def build_node():
 
         # ----------------------------------------------------------- the action
         def _reject(self, goal_handle, code: int, message: str):
+            message = bounded(message)
             self.get_logger().warn(f'goal rejected: {message}')
             goal_handle.abort()
             return R(error_code=code, error_msg=message)
@@ -171,12 +203,24 @@ def build_node():
                 return self._reject(goal_handle, R.INVALID_BUDGET, str(exc))
             try:
                 options = parse_options_json(g.options_json)
-                parse_options(method, options)
+                parsed = parse_options(method, options)
             except ValueError as exc:
                 return self._reject(goal_handle, R.INVALID_OPTIONS, str(exc))
-            # Gradient methods (Adam) need the differentiable backend: the default for them.
+            # Refuse what the method's init refuses (a missing or mismatched diffusion prior,
+            # a goal outside its range) before the run has a bag. The run loop inits again;
+            # the prior is cached.
+            try:
+                method.init(task, parsed, int(g.seed))
+            except PriorError as exc:
+                return self._reject(goal_handle, R.INVALID_PRIOR, str(exc))
+            except ValueError as exc:
+                return self._reject(goal_handle, R.INVALID_OPTIONS, str(exc))
+            except Exception as exc:  # noqa: BLE001 - the goal gets a result, the node lives
+                return self._reject(goal_handle, R.INTERNAL, f'{type(exc).__name__}: {exc}')
+            # Runs that ask for gradients (Adam, energy-guided diffusion) need the
+            # differentiable backend: the default for them.
             backend = g.task.backend or self.default_backend or (
-                'learned' if method.needs_gradient else '')
+                'learned' if method.uses_gradient(parsed) else '')
             spec = RunSpec(task=task.name, goal=task.goal if len(g.task.goal) else None,
                            backend=backend, method=g.method,
                            budget=int(g.budget), seed=int(g.seed), options=options)
@@ -185,8 +229,10 @@ def build_node():
                 self._active.add(run_id)
             try:
                 return self._run(goal_handle, spec, task, run_id)
+            except PriorError as exc:  # the prior file changed between the check and the run
+                return self._reject(goal_handle, R.INVALID_PRIOR, str(exc))
             except Exception as exc:  # noqa: BLE001 - the goal gets a result, the node lives
-                self.get_logger().error(f'run {run_id} failed: {exc}')
+                self.get_logger().error(bounded(f'run {run_id} failed: {exc}'))
                 return self._reject(goal_handle, R.INTERNAL, f'{type(exc).__name__}: {exc}')
             finally:
                 with self._active_lock:
@@ -224,6 +270,62 @@ def build_node():
             else:
                 goal_handle.succeed()
             return out
+
+        # ----------------------------------------------------------- sample_designs
+        def sample_designs(self, req, resp):
+            """Answer a SampleDesigns request: designs from the prior, or an error code."""
+            start = time.perf_counter()
+            try:
+                designs = self._sample(req)
+            except _Refused as exc:
+                resp.error_code, resp.error_msg = exc.code, bounded(str(exc))
+                self.get_logger().warn(f'sample_designs refused: {resp.error_msg}')
+            except Exception as exc:  # noqa: BLE001 - the caller gets a code, the node lives
+                resp.error_code = S.INVALID_PRIOR
+                resp.error_msg = bounded(f'sampling failed: {type(exc).__name__}: {exc}')
+                self.get_logger().error(resp.error_msg)
+            else:
+                n, d = designs.shape
+                fill(resp.designs, {'run_id': '', 'iteration': 0, 'batch_size': n, 'dim': d,
+                                    'data': designs.reshape(-1)})
+                resp.designs.header.stamp = self.get_clock().now().to_msg()
+                resp.designs.task = req.task
+                resp.error_code, resp.error_msg = S.NONE, ''
+            resp.seconds = time.perf_counter() - start
+            return resp
+
+        def _sample(self, req):
+            """Check the request, load the prior, sample; raises _Refused with a code."""
+            name = req.task.name
+            if name not in available_tasks():
+                raise _Refused(S.UNKNOWN_TASK, f'unknown task {name!r}; known: '
+                               f'{", ".join(available_tasks())}')
+            try:
+                task = resolve_task(name, tuple(req.task.goal))
+            except ValueError as exc:
+                raise _Refused(S.UNKNOWN_TASK, str(exc)) from None
+            n, steps = int(req.n), int(req.steps) or DEFAULT_STEPS
+            percentile, cfg_scale = float(req.percentile), float(req.cfg_scale)
+            if not 1 <= n <= MAX_SAMPLES:
+                raise _Refused(S.INVALID_REQUEST, f'n must be in [1, {MAX_SAMPLES}], got {n}')
+            if not 0.0 <= percentile <= 1.0:
+                raise _Refused(S.INVALID_REQUEST,
+                               f'percentile must be in [0, 1], got {percentile}')
+            if not (math.isfinite(cfg_scale) and cfg_scale >= 0.0):
+                raise _Refused(S.INVALID_REQUEST,
+                               f'cfg_scale must be finite and >= 0, got {cfg_scale}')
+            if steps > MAX_STEPS:
+                raise _Refused(S.INVALID_REQUEST,
+                               f'steps must be in [0, {MAX_STEPS}] (0 = {DEFAULT_STEPS}), '
+                               f'got {steps}')
+            try:
+                prior = load_prior(req.weights, task.name)
+                return prior.sample(task, n, percentile=percentile, cfg_scale=cfg_scale,
+                                    steps=steps, seed=int(req.seed))
+            except PriorError as exc:
+                raise _Refused(S.INVALID_PRIOR, str(exc)) from None
+            except ValueError as exc:
+                raise _Refused(S.INVALID_REQUEST, str(exc)) from None
 
     return _Node()
 

@@ -1,0 +1,164 @@
+"""The diffusion methods and SampleDesigns through the node graph over real DDS.
+
+The three nodes run as separate processes on this test run's own ROS_DOMAIN_ID (the
+:class:`test_nodes.Graph` helper); clients are child processes (test/ros_child.py). The prior
+is the small two-mode Contain prior of the session fixture, passed as a file. Ground-truth
+rollouts are kept few (about 5 per second here).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from rosutil import run_domain
+from test_nodes import Graph, run_child
+
+from diffdesign_ros.bags import read_run
+from diffdesign_ros.bags.dataset import build_dataset
+
+# Optimize.Result and SampleDesigns.Response error codes (msg_defs/), checked in
+# test_interfaces.
+R_NONE, R_INVALID_PRIOR = 0, 8
+S_NONE, S_UNKNOWN_TASK, S_INVALID_REQUEST, S_INVALID_PRIOR = 0, 1, 2, 3
+
+
+@pytest.fixture(scope='module')
+def graph(install_prefix, tmp_path_factory):
+    """Bring the three nodes up for the module (ground truth; evaluator calls simulator)."""
+    g = Graph(tmp_path_factory.mktemp('graph_diffusion'), run_domain(2),
+              simulator=['-p', 'publish_states:=false'])
+    g.graph.start()
+    yield g
+    codes = g.graph.stop()
+    assert all(c == 0 for c in codes.values()), f'unclean exit {codes}\n{g.logs()}'
+
+
+def _goal(method: str, budget: int, weights, **options) -> dict:
+    return {'task': 'contain', 'method': method, 'budget': budget, 'seed': 1,
+            'backend': 'ground_truth',
+            'options_json': json.dumps({'weights': str(weights), **options})}
+
+
+def _bags(graph) -> set[str]:
+    return {p.name for p in graph.bags.iterdir()} if graph.bags.is_dir() else set()
+
+
+def test_diffusion_goals_spend_their_budget_and_are_recorded(graph, two_mode_prior_file):
+    """diffusion_ps (4 rounds of 8 particles), diffusion (batches 16, 16, 8), guided diffusion."""
+    from diffdesign_ros.physics.tasks import load_task
+
+    task = load_task('contain')
+    guided = _goal('diffusion', 6, two_mode_prior_file, batch=2, steps=2, guidance='linear')
+    del guided['backend']  # energy guidance asks gradients: the learned backend by default
+    goals = [_goal('diffusion_ps', 32, two_mode_prior_file, particles=8, steps=8),
+             _goal('diffusion', 40, two_mode_prior_file, batch=16, steps=8), guided]
+    ps, plain, guided = run_child('goals', {'goals': goals}, graph.env)['results']
+    for res in (ps, plain, guided):
+        assert res['error_code'] == R_NONE and not res['aborted'], (res, graph.logs())
+        assert res['bag_path']
+        x = np.asarray(res['best_design'])
+        assert x.shape == (task.design_dim,) and np.isfinite(res['best_energy'])
+        assert (x >= task.lower).all() and (x <= task.upper).all()
+
+    assert ps['calls_used'] == 32 and ps['iterations'] == 4
+    log = read_run(ps['bag_path'])
+    assert log.complete and log.method == 'diffusion_ps' and log.backend == 'ground_truth'
+    assert [it.simulator_calls for it in log.iterations] == [8, 8, 8, 8]
+    data = build_dataset([ps['bag_path']])
+    assert data.designs.shape == (32, task.design_dim) and data.energies.shape == (32,)
+    assert data.task_names == ['contain']
+    assert min(data.energies) == ps['best_energy']
+
+    assert plain['calls_used'] == 40 and plain['iterations'] == 3
+    log = read_run(plain['bag_path'])
+    assert log.complete and log.method == 'diffusion'
+    assert [it.simulator_calls for it in log.iterations] == [16, 16, 8]
+    assert [len(it.designs) for it in log.iterations] == [16, 16, 8]
+    assert sum(it.simulator_calls for it in log.iterations) == 40
+    assert ps['gradient_calls'] == plain['gradient_calls'] == 0
+
+    # 2 designs: x-hat with gradients at each of 2 steps, then the final designs
+    assert guided['calls_used'] == 6 and guided['gradient_calls'] == 4
+    log = read_run(guided['bag_path'])
+    assert log.backend == 'learned'
+    assert [(it.simulator_calls, it.gradient_calls) for it in log.iterations] == [
+        (2, 2), (2, 2), (2, 0)]
+
+
+def test_bad_priors_are_refused_without_a_bag(graph, two_mode_prior_file, tmp_path):
+    missing = tmp_path / 'no_such_prior.pt'
+    goals = [
+        _goal('diffusion', 8, missing),                                   # no file
+        {**_goal('diffusion_ps', 8, two_mode_prior_file), 'task': 'contain_shift'},
+        {**_goal('diffusion', 8, two_mode_prior_file), 'goal': [0.36, 0.16]},  # c out of range
+        _goal('diffusion', 4, two_mode_prior_file, batch=4, steps=4),     # still serving
+    ]
+    before = _bags(graph)
+    res = run_child('goals', {'goals': goals}, graph.env)['results']
+    assert [r['error_code'] for r in res] == [R_INVALID_PRIOR] * 3 + [R_NONE], (res, graph.logs())
+    assert all(r['aborted'] and r['bag_path'] == '' for r in res[:3])
+    assert 'no diffusion prior' in res[0]['error_msg'] and str(missing) in res[0]['error_msg']
+    assert "'contain_shift'" in res[1]['error_msg']
+    assert 'outside the range' in res[2]['error_msg']
+    assert all(0 < len(r['error_msg']) <= 500 for r in res[:3])
+    assert res[3]['calls_used'] == 4
+    # only the served goal left a bag
+    assert _bags(graph) - before == {res[3]['bag_path'].rsplit('/', 1)[-1]}
+
+
+def test_sample_designs_equals_the_prior_in_process(graph, two_mode_prior_file, tmp_path):
+    from diffdesign_ros.diffusion.prior import Prior
+    from diffdesign_ros.physics.tasks import load_task
+
+    task = load_task('contain')
+    args = {'percentile': 0.1, 'cfg_scale': 1.5, 'steps': 8, 'seed': 7}
+    good = {'task': 'contain', 'n': 12, 'weights': str(two_mode_prior_file), **args}
+    reqs = [
+        good,
+        good,                                                   # same seed: same designs
+        {**good, 'seed': 8},
+        {**good, 'steps': 0, 'n': 2},                           # default steps (32)
+        {**good, 'n': 0},
+        {**good, 'n': 5000},
+        {**good, 'percentile': 2.0},
+        {**good, 'cfg_scale': float('nan')},
+        {**good, 'cfg_scale': -1.0},
+        {**good, 'steps': 1001},
+        {**good, 'task': 'no_such_task'},
+        {**good, 'goal': [5.0, 5.0]},                           # not a goal of the task
+        {**good, 'weights': str(tmp_path / 'missing.pt')},
+        {**good, 'task': 'contain_shift'},                      # prior of another task
+        {**good, 'goal': [0.36, 0.16]},                         # outside the prior's range
+        good,                                                   # still serving
+    ]
+    via = {'task': 'contain', 'n': 3, 'weights': str(two_mode_prior_file), **args}
+    out = run_child('sample', {'requests': reqs, 'via_client': via}, graph.env)
+    got = out['responses']
+    assert [r['error_code'] for r in got] == [S_NONE] * 4 + [S_INVALID_REQUEST] * 6 + [
+        S_UNKNOWN_TASK] * 2 + [S_INVALID_PRIOR] * 3 + [S_NONE], (got, graph.logs())
+    assert all(0 < len(r['error_msg']) <= 500 for r in got[4:-1])
+    assert all(r['error_msg'] == '' for r in got[:4] + got[-1:])
+
+    def designs(r) -> np.ndarray:
+        d = r['designs']
+        assert d['task']['name'] == 'contain' and d['dim'] == task.design_dim
+        return np.reshape(d['data'], (d['batch_size'], d['dim']))
+
+    prior = Prior.load(two_mode_prior_file)
+    want = prior.sample(task, 12, **args)
+    first = designs(got[0])
+    assert first.shape == (12, task.design_dim)
+    np.testing.assert_allclose(first, want, atol=1e-9)
+    np.testing.assert_array_equal(designs(got[1]), first)       # repeats exactly
+    np.testing.assert_array_equal(designs(got[-1]), first)
+    assert not np.allclose(designs(got[2]), first)
+    np.testing.assert_allclose(designs(got[3]), prior.sample(task, 2, **{**args, 'steps': 32}),
+                               atol=1e-9)
+    assert all(r['seconds'] > 0 for r in got)
+    assert 'no diffusion prior' in got[12]['error_msg']
+    # the Python client function
+    via_out = out['via_client']
+    assert via_out['error_code'] == S_NONE and via_out['round_trip_seconds'] > 0
+    np.testing.assert_allclose(via_out['designs'], prior.sample(task, 3, **args), atol=1e-9)
