@@ -10,8 +10,10 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*']),
-    # Shipped learned-simulator weights (diffdesign train gns; README "Learned simulator").
-    package_data={'diffdesign_ros.learned': ['weights/*.pt']},
+    # Shipped weights: the learned simulator (diffdesign train gns) and the diffusion priors
+    # (bench/reproduce_prior.sh).
+    package_data={'diffdesign_ros.learned': ['weights/*.pt'],
+                  'diffdesign_ros.diffusion': ['weights/*.pt']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),

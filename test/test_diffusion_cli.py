@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 from conftest import two_mode_dataset
 
 from diffdesign_ros.cli import main
@@ -60,3 +61,30 @@ def test_study_report_of_an_empty_folder_and_bad_items(tmp_path, capsys):
     assert 'not finished yet' in capsys.readouterr().out
     assert main(['study', 'efficiency', '--methods', 'random', '--budget', 'cem=5', '--out',
                  str(tmp_path), '--report']) == 2
+
+
+class _CountingSim:
+    """An analytic ground truth stand-in that counts its calls."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def energy(self, task, designs):
+        self.calls += len(designs)
+        return -np.exp(-((designs - task.upper * 0.5) ** 2).sum(1))
+
+
+def test_study_records_resume_and_refuse_other_settings(tmp_path):
+    from diffdesign_ros.experiments import efficiency as ef
+
+    cfg = ef.study_config(['random'], ['random=40'], None, ['contain'], 1)
+    sim = _CountingSim()
+    first = ef.run_study(cfg, tmp_path, simulator=sim, progress=False)
+    assert sim.calls == 40 and first['runs'][0]['calls'] == [16, 32, 40]
+    again = ef.run_study(cfg, tmp_path, simulator=sim, progress=False)
+    assert sim.calls == 40 and again['runs'] == first['runs']  # reused, nothing rerun
+    other = ef.StudyConfig(**{**cfg.__dict__, 'budgets': {'random': 48}})
+    with pytest.raises(ValueError, match='other settings'):
+        ef.run_study(other, tmp_path, simulator=sim, progress=False)
+    paths = ef.save(first['runs'], tmp_path / 'report')
+    assert paths['png'].stat().st_size > 0 and 'random' in paths['md'].read_text()
