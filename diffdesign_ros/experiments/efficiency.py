@@ -106,7 +106,7 @@ class _Curve:
     """Run observer: best energy so far after every batch, against calls."""
 
     def __init__(self) -> None:
-        self.calls, self.best = [], []
+        self.calls, self.best, self.energies = [], [], []
         self.best_design = None
         self._pending, self._best = None, np.inf
 
@@ -119,6 +119,7 @@ class _Curve:
             self._best, self.best_design = float(b.energies[i]), self._pending[i].tolist()
         self.calls.append((self.calls[-1] if self.calls else 0) + int(b.simulator_calls))
         self.best.append(self._best)
+        self.energies.extend(float(e) for e in b.energies)
 
     def on_iteration(self, p) -> None:
         pass
@@ -142,7 +143,7 @@ def _run_one(cfg: StudyConfig, settings: dict, gi: int, simulator) -> dict:
     if result.status != 'succeeded':
         raise RuntimeError(f'run failed: {result.status}: {result.message}')
     return {'calls': curve.calls, 'best': curve.best, 'best_design': curve.best_design,
-            'seconds': time.perf_counter() - start}
+            'energies': curve.energies, 'seconds': time.perf_counter() - start}
 
 
 def _load(path: Path, settings: dict) -> dict | None:
