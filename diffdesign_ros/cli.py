@@ -108,6 +108,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from diffdesign_ros.benchmarks.dds import main as bench_dds  # noqa: PLC0415
 
         return bench_dds(['--json'] if args.json else [])
+    if args.what == 'sample':
+        from diffdesign_ros.benchmarks.sample import main as bench_sample  # noqa: PLC0415
+
+        if not args.weights:
+            from diffdesign_ros.diffusion.prior import resolve_weights  # noqa: PLC0415
+
+            args.weights = resolve_weights('', 'contain')
+        argv = ['--weights', args.weights] + (['--threads', str(args.threads)]
+                                              if args.threads else [])
+        return bench_sample(argv + (['--json'] if args.json else []))
     if args.what == 'gns':
         from diffdesign_ros.learned.commands import cmd_bench as bench_gns  # noqa: PLC0415
 
@@ -319,10 +329,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser('bench', help='benchmarks (see BENCHMARKS.md)')
-    p.add_argument('what', choices=['sim', 'gns', 'dds'],
+    p.add_argument('what', choices=['sim', 'gns', 'dds', 'sample'],
                    help='sim: ground-truth simulator vs NumPy; gns: learned simulator vs '
-                   'ground truth; dds: evaluate over DDS vs in process')
-    p.add_argument('--weights', help='gns: weights file (default: the shipped file)')
+                   'ground truth; dds: evaluate over DDS vs in process; sample: '
+                   'SampleDesigns (16 designs) over DDS vs the prior in process')
+    p.add_argument('--weights', help='gns / sample: weights file (default: the shipped one; '
+                   "sample: Contain's prior)")
     p.add_argument('--threads', type=int,
                    help="gns: torch threads (default: torch's, one per core, as the nodes run)")
     p.add_argument('--json', action='store_true', help='print one JSON object')

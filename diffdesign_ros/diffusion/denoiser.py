@@ -148,9 +148,24 @@ class MLPDenoiser(nn.Module):
         self.out = nn.Linear(h, cfg.dim)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
+        self._cond_cache: tuple = (None, None, None)  # (cond, dtype, embedding), inference only
 
     def cond_embedding(self, cond: Cond, dtype) -> torch.Tensor:
-        """Condition embedding ``[B, embed]`` (the null vector on ``null`` rows)."""
+        """Condition embedding ``[B, embed]`` (the null vector on ``null`` rows).
+
+        Without autograd (sampling) the embedding of the last condition object is reused: a
+        sampler passes the same condition at every step.
+        """
+        if not torch.is_grad_enabled():
+            last, last_dtype, emb = self._cond_cache
+            if last is cond and last_dtype == dtype:
+                return emb
+            emb = self._cond_embedding(cond, dtype)
+            self._cond_cache = (cond, dtype, emb)
+            return emb
+        return self._cond_embedding(cond, dtype)
+
+    def _cond_embedding(self, cond: Cond, dtype) -> torch.Tensor:
         goal = torch.cat([cond.goal.to(dtype) * cond.has_goal.to(dtype)[:, None],
                           cond.has_goal.to(dtype)[:, None]], dim=-1)
         c = (self.task(cond.task) + self.goal(goal)

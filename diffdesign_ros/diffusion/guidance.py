@@ -33,11 +33,14 @@ def classifier_free(model: Denoiser, scale: float) -> Denoiser:
     if scale == 0:
         return model
 
+    doubled: list = [None, None]  # (cond, its [cond; null] batch): built once per sampling run
+
     def guided(x_t: torch.Tensor, t: torch.Tensor, cond: Cond) -> torch.Tensor:
         n = len(x_t)
         t = torch.as_tensor(t, dtype=x_t.dtype).reshape(-1).expand(n)
-        both = model(torch.cat([x_t, x_t]), torch.cat([t, t]),
-                     Cond.cat(cond.with_null(False), cond.with_null(True)))
+        if doubled[0] is not cond:
+            doubled[:] = [cond, Cond.cat(cond.with_null(False), cond.with_null(True))]
+        both = model(torch.cat([x_t, x_t]), torch.cat([t, t]), doubled[1])
         eps_c, eps_u = both[:n], both[n:]
         return (1 + scale) * eps_c - scale * eps_u
 
