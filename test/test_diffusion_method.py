@@ -107,3 +107,11 @@ def test_bad_options_and_priors_are_refused_before_the_run(two_mode_prior_file, 
                      options={'weights': str(two_mode_prior_file), 'guidance': 'linear'})
     with pytest.raises(ValueError, match='needs gradients'):
         run_optimization(guided, load_task('contain'), lambda x, _i: (np.zeros(len(x)), len(x)))
+
+
+def test_options_json_nested_too_deeply_is_a_clear_error():
+    from diffdesign_ros.optim.run import parse_options_json
+
+    with pytest.raises(ValueError, match='nested too deeply'):
+        parse_options_json('[' * 100000 + ']' * 100000)
+    assert parse_options_json('{"batch": 4}') == {'batch': 4}

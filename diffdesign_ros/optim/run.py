@@ -68,6 +68,8 @@ def parse_options_json(text: str) -> dict:
         value = json.loads(text)
     except json.JSONDecodeError as exc:
         raise ValueError(f'options_json is not valid JSON: {exc}') from None
+    except RecursionError:
+        raise ValueError('options_json is nested too deeply') from None
     if not isinstance(value, dict):
         raise ValueError(f'options_json must be a JSON object, got {type(value).__name__}')
     return value
