@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -21,6 +22,44 @@ DISCOVERY_GRACE_S = 1.0  # s spun between seeing the action server and sending a
 
 class ClientError(RuntimeError):
     """The action server could not be reached or did not answer in time."""
+
+
+@contextmanager
+def _client_node(prefix: str):
+    """Yield ``(node, executor)`` of a short-lived client node; its own rclpy context if none."""
+    import rclpy  # noqa: PLC0415
+    from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415
+
+    own_context = not rclpy.ok()
+    if own_context:
+        rclpy.init()
+    node = rclpy.create_node(f'{prefix}_{int(time.time() * 1000) % 10**9}')
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        yield node, executor
+    finally:
+        executor.remove_node(node)
+        node.destroy_node()
+        if own_context:
+            rclpy.try_shutdown()
+
+
+def _wait_for_server(executor, is_ready, what: str, server_timeout: float) -> None:
+    """Spin until ``is_ready()`` (ClientError after ``server_timeout``), then a grace period.
+
+    Seeing the server does not mean the server has matched this client's reply reader yet; a
+    request sent at once can be accepted (and run) while its response is dropped ('failed to
+    send response (timeout)' in the server's log, seen in CI). The grace period gives
+    discovery the other way a moment before sending.
+    """
+    deadline = time.monotonic() + server_timeout
+    while not is_ready():
+        if time.monotonic() > deadline:
+            raise ClientError(f'no design server on {what} after {server_timeout:.0f} s (is '
+                              '`diffdesign up` running, with the same ROS_DOMAIN_ID?)')
+        executor.spin_once(timeout_sec=0.1)
+    _spin_until(executor, lambda: False, deadline=time.monotonic() + DISCOVERY_GRACE_S)
 
 
 def optimize(task: str, method: str = 'cem', budget: int = 256, *, seed: int = 0,
@@ -45,90 +84,69 @@ def optimize(task: str, method: str = 'cem', budget: int = 256, *, seed: int = 0
     ClientError if no server answers.
     """
     ensure_ros_environment()
-    import rclpy  # noqa: PLC0415
     from action_msgs.msg import GoalStatus  # noqa: PLC0415
     from diffdesign_msgs.action import Optimize  # noqa: PLC0415
     from rclpy.action import ActionClient  # noqa: PLC0415
-    from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415
 
-    own_context = not rclpy.ok()
-    if own_context:
-        rclpy.init()
-    node = rclpy.create_node(f'diffdesign_client_{int(time.time() * 1000) % 10**9}')
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
     bar = None
-    try:
-        client = ActionClient(node, Optimize, action)
-        deadline = time.monotonic() + server_timeout
-        while not client.server_is_ready():
-            if time.monotonic() > deadline:
-                raise ClientError(f'no design server on action {action!r} after '
-                                  f'{server_timeout:.0f} s (is `diffdesign up` running, with '
-                                  'the same ROS_DOMAIN_ID?)')
-            executor.spin_once(timeout_sec=0.1)
-        # Seeing the server does not mean the server has matched this client's reply reader
-        # yet; a goal sent at once can be accepted (and run) while its response is dropped
-        # ('failed to send response (timeout)' in the server's log, seen in CI). Give
-        # discovery the other way a moment before sending.
-        _spin_until(executor, lambda: False, deadline=time.monotonic() + DISCOVERY_GRACE_S)
-        msg = Optimize.Goal(method=method, budget=int(budget), seed=int(seed),
-                            options_json=json.dumps(options) if options else '')
-        fill(msg.task, {'name': task, 'goal': list(goal or ()), 'backend': backend})
-        feedback: list[dict] = []
-        if progress:
-            from tqdm import tqdm  # noqa: PLC0415
-
-            bar = tqdm(total=int(budget), desc=f'{method} on {task}', unit='call')
-
-        def feedback_callback(fb_msg) -> None:
-            fb = fb_msg.feedback
-            feedback.append({'iteration': fb.iteration, 'calls_used': fb.calls_used,
-                             'best_energy': fb.best_energy, 'mean_energy': fb.mean_energy})
-            if on_feedback is not None:
-                on_feedback(feedback[-1])
-            if bar is not None:
-                bar.update(fb.calls_used - bar.n)
-                bar.set_postfix(best=f'{fb.best_energy:.4f}', it=fb.iteration)
-
-        send = client.send_goal_async(msg, feedback_callback=feedback_callback)
-        _spin_until(executor, send.done, deadline=time.monotonic() + server_timeout)
-        if not send.done():
-            raise ClientError('the design server did not answer the goal request')
-        handle = send.result()
-        if not handle.accepted:
-            raise ClientError('goal rejected by the design server')
-        result_future = handle.get_result_async()
-        canceled = threading.Event()
+    with _client_node('diffdesign_client') as (node, executor):
         try:
-            while not result_future.done():
-                executor.spin_once(timeout_sec=0.1)
-                if cancel_after is not None and len(feedback) >= cancel_after and \
-                        not canceled.is_set():
-                    canceled.set()
-                    handle.cancel_goal_async()
-        except KeyboardInterrupt:
-            print('\ncanceling the goal (the partial result is recorded) ...', flush=True)
-            handle.cancel_goal_async()
-            _spin_until(executor, result_future.done, deadline=time.monotonic() + 600)
-        wrapped = result_future.result()
-        res = wrapped.result
-        status = {GoalStatus.STATUS_SUCCEEDED: 'succeeded', GoalStatus.STATUS_ABORTED:
-                  'aborted', GoalStatus.STATUS_CANCELED: 'canceled'}.get(wrapped.status,
-                                                                         str(wrapped.status))
-        return {'status': status, 'error_code': int(res.error_code),
-                'error_msg': res.error_msg, 'best_design': list(res.best_design),
-                'best_energy': float(res.best_energy), 'calls_used': int(res.calls_used),
-                'gradient_calls': int(res.gradient_calls),
-                'iterations': int(res.iterations), 'bag_path': res.bag_path,
-                'feedback': feedback}
-    finally:
-        if bar is not None:
-            bar.close()
-        executor.remove_node(node)
-        node.destroy_node()
-        if own_context:
-            rclpy.try_shutdown()
+            client = ActionClient(node, Optimize, action)
+            _wait_for_server(executor, client.server_is_ready, f'action {action!r}',
+                             server_timeout)
+            msg = Optimize.Goal(method=method, budget=int(budget), seed=int(seed),
+                                options_json=json.dumps(options) if options else '')
+            fill(msg.task, {'name': task, 'goal': list(goal or ()), 'backend': backend})
+            feedback: list[dict] = []
+            if progress:
+                from tqdm import tqdm  # noqa: PLC0415
+
+                bar = tqdm(total=int(budget), desc=f'{method} on {task}', unit='call')
+
+            def feedback_callback(fb_msg) -> None:
+                fb = fb_msg.feedback
+                feedback.append({'iteration': fb.iteration, 'calls_used': fb.calls_used,
+                                 'best_energy': fb.best_energy, 'mean_energy': fb.mean_energy})
+                if on_feedback is not None:
+                    on_feedback(feedback[-1])
+                if bar is not None:
+                    bar.update(fb.calls_used - bar.n)
+                    bar.set_postfix(best=f'{fb.best_energy:.4f}', it=fb.iteration)
+
+            send = client.send_goal_async(msg, feedback_callback=feedback_callback)
+            _spin_until(executor, send.done, deadline=time.monotonic() + server_timeout)
+            if not send.done():
+                raise ClientError('the design server did not answer the goal request')
+            handle = send.result()
+            if not handle.accepted:
+                raise ClientError('goal rejected by the design server')
+            result_future = handle.get_result_async()
+            canceled = threading.Event()
+            try:
+                while not result_future.done():
+                    executor.spin_once(timeout_sec=0.1)
+                    if cancel_after is not None and len(feedback) >= cancel_after and \
+                            not canceled.is_set():
+                        canceled.set()
+                        handle.cancel_goal_async()
+            except KeyboardInterrupt:
+                print('\ncanceling the goal (the partial result is recorded) ...', flush=True)
+                handle.cancel_goal_async()
+                _spin_until(executor, result_future.done, deadline=time.monotonic() + 600)
+            wrapped = result_future.result()
+            res = wrapped.result
+            status = {GoalStatus.STATUS_SUCCEEDED: 'succeeded', GoalStatus.STATUS_ABORTED:
+                      'aborted', GoalStatus.STATUS_CANCELED: 'canceled'}.get(wrapped.status,
+                                                                             str(wrapped.status))
+            return {'status': status, 'error_code': int(res.error_code),
+                    'error_msg': res.error_msg, 'best_design': list(res.best_design),
+                    'best_energy': float(res.best_energy), 'calls_used': int(res.calls_used),
+                    'gradient_calls': int(res.gradient_calls),
+                    'iterations': int(res.iterations), 'bag_path': res.bag_path,
+                    'feedback': feedback}
+        finally:
+            if bar is not None:
+                bar.close()
 
 
 def sample_designs(task: str, n: int = 16, *, goal: tuple[float, ...] | None = None,
@@ -152,27 +170,12 @@ def sample_designs(task: str, n: int = 16, *, goal: tuple[float, ...] | None = N
     to response at the client). Raises ClientError if no server answers.
     """
     ensure_ros_environment()
-    import rclpy  # noqa: PLC0415
     from diffdesign_msgs.srv import SampleDesigns  # noqa: PLC0415
-    from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415
 
-    own_context = not rclpy.ok()
-    if own_context:
-        rclpy.init()
-    node = rclpy.create_node(f'diffdesign_sampler_{int(time.time() * 1000) % 10**9}')
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    try:
+    with _client_node('diffdesign_sampler') as (node, executor):
         client = node.create_client(SampleDesigns, service)
-        deadline = time.monotonic() + server_timeout
-        while not client.service_is_ready():
-            if time.monotonic() > deadline:
-                raise ClientError(f'no design server on service {service!r} after '
-                                  f'{server_timeout:.0f} s (is `diffdesign up` running, with '
-                                  'the same ROS_DOMAIN_ID?)')
-            executor.spin_once(timeout_sec=0.1)
-        # as for goals: let the server match this client's response reader first
-        _spin_until(executor, lambda: False, deadline=time.monotonic() + DISCOVERY_GRACE_S)
+        _wait_for_server(executor, client.service_is_ready, f'service {service!r}',
+                         server_timeout)
         req = SampleDesigns.Request(n=int(n), percentile=float(percentile),
                                     cfg_scale=float(cfg_scale), steps=int(steps),
                                     seed=int(seed), weights=str(weights))
@@ -191,11 +194,6 @@ def sample_designs(task: str, n: int = 16, *, goal: tuple[float, ...] | None = N
         return {'error_code': int(resp.error_code), 'error_msg': resp.error_msg,
                 'designs': designs, 'seconds': float(resp.seconds),
                 'round_trip_seconds': round_trip}
-    finally:
-        executor.remove_node(node)
-        node.destroy_node()
-        if own_context:
-            rclpy.try_shutdown()
 
 
 def _spin_until(executor, done, deadline: float) -> None:
