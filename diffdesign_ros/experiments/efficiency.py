@@ -244,6 +244,8 @@ def plot(runs: list[dict], path: str | Path, checkpoints: tuple[int, ...]) -> Pa
 
     summary = summarise(runs, checkpoints)
     variants = sorted({r['variant'] for r in runs})
+    labels = sorted({r['label'] for r in runs})
+    colours = {m: plt.get_cmap('tab10')(i % 10) for i, m in enumerate(labels)}  # one per method
     fig, axes = plt.subplots(1, max(1, len(variants)), figsize=(6.2 * max(1, len(variants)), 4.3),
                              squeeze=False)
     if not variants:
@@ -253,8 +255,9 @@ def plot(runs: list[dict], path: str | Path, checkpoints: tuple[int, ...]) -> Pa
             if not key.startswith(v + '/'):
                 continue
             x, m, sd = np.asarray(s['checkpoints']), np.asarray(s['mean']), np.asarray(s['std'])
-            line, = ax.plot(x, m, marker='.', label=f'{key.split("/", 1)[1]} (n={s["n"]})')
-            ax.fill_between(x, m - sd, m + sd, color=line.get_color(), alpha=0.12)
+            label = key.split('/', 1)[1]
+            ax.plot(x, m, marker='.', color=colours[label], label=f'{label} (n={s["n"]})')
+            ax.fill_between(x, m - sd, m + sd, color=colours[label], alpha=0.12)
         ax.set_xscale('log')
         ax.set_title(f'{v}: held-out goals, ground-truth energy', fontsize=10)
         ax.set_xlabel('simulator calls')
