@@ -356,8 +356,8 @@ def save(runs: list[dict], out: str | Path) -> dict[str, Path]:
     levels = reference_levels(runs)
     reach = calls_to_reference(runs, levels)
     lines = [table(runs, CHECKPOINTS), '',
-             'Calls to reach the better of CEM and random search after their full budget, '
-             'per goal (- = not reached within the run\'s budget):', '',
+             'Calls to reach the better of CEM and random search after their full budget, per',
+             'goal (- = not reached within the run\'s budget):', '',
              '| task | method | reached | calls (per goal) |', '| --- | --- | ---: | --- |']
     for key, calls in sorted(reach.items()):
         v, m = key.split('/', 1)
