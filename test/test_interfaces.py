@@ -81,7 +81,7 @@ SAMPLES = {
     },
     'srv/SampleDesigns_Request': {
         'task': _TASK, 'n': 16, 'percentile': 0.25, 'cfg_scale': 2.5, 'steps': 8, 'seed': 3,
-        'weights': '/tmp/prior_contain.pt',
+        'weights': 'weights/prior_contain.pt',
     },
     'srv/SampleDesigns_Response': {
         'error_code': 3, 'error_msg': 'no prior', 'designs': _DESIGNS, 'seconds': 0.015625,
