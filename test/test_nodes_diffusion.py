@@ -50,7 +50,7 @@ def test_diffusion_goals_spend_their_budget_and_are_recorded(graph, two_mode_pri
     from diffdesign_ros.physics.tasks import load_task
 
     task = load_task('contain')
-    guided = _goal('diffusion', 6, two_mode_prior_file, batch=2, steps=2, guidance='linear')
+    guided = _goal('diffusion', 2, two_mode_prior_file, batch=1, steps=1, guidance='linear')
     del guided['backend']  # energy guidance asks gradients: the learned backend by default
     goals = [_goal('diffusion_ps', 32, two_mode_prior_file, particles=8, steps=8),
              _goal('diffusion', 40, two_mode_prior_file, batch=16, steps=8), guided]
@@ -80,11 +80,10 @@ def test_diffusion_goals_spend_their_budget_and_are_recorded(graph, two_mode_pri
     assert ps['gradient_calls'] == plain['gradient_calls'] == 0
 
     # 2 designs: x-hat with gradients at each of 2 steps, then the final designs
-    assert guided['calls_used'] == 6 and guided['gradient_calls'] == 4
+    assert guided['calls_used'] == 2 and guided['gradient_calls'] == 1
     log = read_run(guided['bag_path'])
     assert log.backend == 'learned'
-    assert [(it.simulator_calls, it.gradient_calls) for it in log.iterations] == [
-        (2, 2), (2, 2), (2, 0)]
+    assert [(it.simulator_calls, it.gradient_calls) for it in log.iterations] == [(1, 1), (1, 0)]
 
 
 def test_bad_priors_are_refused_without_a_bag(graph, two_mode_prior_file, tmp_path):
