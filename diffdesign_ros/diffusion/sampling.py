@@ -57,6 +57,3 @@ def one_step(model: Denoiser, sde: VPSDE, x_1: torch.Tensor, cond: Cond,
     t = torch.ones(len(x_1), dtype=x_1.dtype)
     return predict_x0(sde, x_1, t, model(x_1, t, cond))
 
-
-#: Samplers by name (all share the signature above).
-SAMPLERS = {'ddim': ddim_sample, 'one_step': one_step}

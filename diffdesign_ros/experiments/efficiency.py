@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from diffdesign_ros.optim.baselines import _load_record, _save_record
+from diffdesign_ros.optim.baselines import heldout_goals as baseline_goals
 from diffdesign_ros.optim.claims import claim, claim_path
 from diffdesign_ros.optim.run import RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
@@ -32,11 +34,8 @@ HELDOUT_SEED = 4242
 
 
 def heldout_goals(task_name: str, n: int, seed: int = HELDOUT_SEED) -> list[tuple[float, float]]:
-    """``n`` goals c drawn uniformly from the task's in-distribution range under ``seed``."""
-    task = load_task(task_name)
-    (xl, xh), (yl, yh) = task.goal_range
-    rng = np.random.default_rng(seed)
-    return [(float(x), float(y)) for x, y in rng.uniform([xl, yl], [xh, yh], size=(n, 2))]
+    """Return the baselines' held-out goals (:func:`..optim.baselines.heldout_goals`)."""
+    return baseline_goals(task_name, n, seed)
 
 
 @dataclass(frozen=True)
@@ -146,21 +145,6 @@ def _run_one(cfg: StudyConfig, settings: dict, gi: int, simulator) -> dict:
             'energies': curve.energies, 'seconds': time.perf_counter() - start}
 
 
-def _load(path: Path, settings: dict) -> dict | None:
-    if not path.is_file():
-        return None
-    try:
-        blob = json.loads(path.read_text())
-        stored, run = blob['settings'], blob['run']
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise ValueError(f'{path}: not a study record ({exc}); remove it') from None
-    if stored != settings:
-        diff = sorted(k for k in set(stored) | set(settings) if stored.get(k) != settings.get(k))
-        raise ValueError(f'{path} was measured with other settings (differ: {", ".join(diff)});'
-                         ' use another --out or remove the old record')
-    return run
-
-
 def run_study(cfg: StudyConfig, out: str | Path, *, simulator=None, progress: bool = True,
               report_only: bool = False) -> dict:
     """Run (or, with ``report_only``, only collect) every (variant, method, goal) run.
@@ -186,7 +170,7 @@ def run_study(cfg: StudyConfig, out: str | Path, *, simulator=None, progress: bo
         run_id = run_id_of(variant, label, gi)
         settings = run_settings(cfg, variant, label, goal)
         path = runs_dir / f'{run_id}.json'
-        run = _load(path, settings)
+        run = _load_record(path, settings)
         if run is None and report_only:
             missing.append(run_id)
             continue
@@ -195,11 +179,8 @@ def run_study(cfg: StudyConfig, out: str | Path, *, simulator=None, progress: bo
                 if owner is not None:
                     busy.append(run_id)
                     continue
-                run = _load(path, settings) or _run_one(cfg, settings, gi, simulator)
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix('.tmp')
-                tmp.write_text(json.dumps({'settings': settings, 'run': run}, indent=1))
-                tmp.replace(path)
+                run = _load_record(path, settings) or _run_one(cfg, settings, gi, simulator)
+                _save_record(path, settings, run)
         runs.append({**settings, 'goal_index': gi, **run})
         if progress:
             it.set_postfix(run=run_id, best=f'{run["best"][-1]:.3f}')
@@ -223,15 +204,6 @@ def summarise(runs: list[dict], checkpoints: tuple[int, ...]) -> dict:
         out['/'.join(key)] = {'n': len(sel), 'checkpoints': cps,
                               'mean': np.nanmean(vals, 0).tolist(),
                               'std': np.nanstd(vals, 0).tolist(), 'budget': budget}
-    return out
-
-
-def calls_to_reach(runs: list[dict], level: float) -> dict:
-    """Per (variant, label): calls each run needed to reach ``level`` (None: never)."""
-    out = {}
-    for r in runs:
-        hit = [c for c, b in zip(r['calls'], r['best'], strict=True) if b <= level]
-        out.setdefault(f'{r["variant"]}/{r["label"]}', []).append(hit[0] if hit else None)
     return out
 
 
