@@ -61,23 +61,50 @@ class ServiceCallError(RuntimeError):
     """A service was not available, timed out or returned nothing."""
 
 
-def call_service(client, request, timeout: float):
-    """Call ``client`` and wait for the response, from an executor callback.
+class ServiceGone(ServiceCallError):
+    """The server left the graph while the call was pending (killed, crashed, unplugged)."""
 
-    Waiting on a threading.Event works because the node spins in a MultiThreadedExecutor
-    and the client is in a reentrant group: another thread processes the response. Raises
-    ServiceCallError if the service does not appear within ``min(timeout, 10)`` s, does not
-    answer within ``timeout`` s, or fails.
+
+class ServiceCallCanceled(ServiceCallError):
+    """The caller gave the call up (``should_stop()`` became true)."""
+
+
+#: Seconds between the checks of a pending call (server still there? caller still waiting?).
+POLL_S = 0.1
+
+
+def call_service(client, request, timeout: float, *, should_stop=None,
+                 wait_for_server: float = 10.0):
+    """Call ``client`` and wait for the response, from a thread that is no executor thread.
+
+    The node spins in its executor meanwhile and delivers the response. While the call is
+    pending, every :data:`POLL_S` s: ``should_stop()`` (if given) true raises
+    ServiceCallCanceled; a server that left the graph raises ServiceGone (DDS notices a
+    killed process within the participant lease of ``config/fastdds.xml``); past ``timeout``
+    s raises ServiceCallError. A server not seen within ``min(timeout, wait_for_server)``
+    s raises ServiceCallError. The abandoned request is dropped from the client's table.
     """
-    if not client.wait_for_service(timeout_sec=min(timeout, 10.0)):
+    if not client.service_is_ready() and not client.wait_for_service(
+            timeout_sec=max(0.0, min(timeout, wait_for_server))):
         raise ServiceCallError(f'service {client.srv_name} is not available')
     done = threading.Event()
     future = client.call_async(request)
     future.add_done_callback(lambda _f: done.set())
-    if not done.wait(timeout):
-        future.cancel()
-        client.remove_pending_request(future)
-        raise ServiceCallError(f'{client.srv_name} timed out after {timeout:.0f} s')
+    deadline = time.monotonic() + timeout
+    while not done.wait(POLL_S):
+        if future.done():
+            break
+        error = None
+        if should_stop is not None and should_stop():
+            error = ServiceCallCanceled(f'{client.srv_name}: call canceled')
+        elif not client.service_is_ready():
+            error = ServiceGone(f'{client.srv_name} disappeared while the call was pending')
+        elif time.monotonic() > deadline:
+            error = ServiceCallError(f'{client.srv_name} timed out after {timeout:.0f} s')
+        if error is not None:
+            future.cancel()
+            client.remove_pending_request(future)
+            raise error
     resp = future.result()
     if resp is None:
         raise ServiceCallError(f'{client.srv_name} call failed')
@@ -100,20 +127,43 @@ def task_goal(task_msg) -> tuple[float, ...] | None:
     return tuple(float(g) for g in task_msg.goal) if len(task_msg.goal) else None
 
 
-def default_params_file() -> Path | None:
-    """Find the shipped ``config/nodes.yaml`` (source tree or share/diffdesign_ros/config)."""
+def shipped_config(name: str) -> Path | None:
+    """Find ``config/<name>`` (source tree, share/diffdesign_ros/config or the ament index)."""
     here = Path(__file__).resolve()
-    for candidate in (here.parents[2] / 'config' / 'nodes.yaml',
-                      Path(sys.prefix) / 'share' / 'diffdesign_ros' / 'config' / 'nodes.yaml'):
+    for candidate in (here.parents[2] / 'config' / name,
+                      Path(sys.prefix) / 'share' / 'diffdesign_ros' / 'config' / name):
         if candidate.is_file():
             return candidate
     try:
         from ament_index_python.packages import get_package_share_directory  # noqa: PLC0415
 
-        candidate = Path(get_package_share_directory('diffdesign_ros')) / 'config' / 'nodes.yaml'
+        candidate = Path(get_package_share_directory('diffdesign_ros')) / 'config' / name
         return candidate if candidate.is_file() else None
     except Exception:  # noqa: BLE001 - no ament index: no default file
         return None
+
+
+def default_params_file() -> Path | None:
+    """Find the shipped ``config/nodes.yaml``."""
+    return shipped_config('nodes.yaml')
+
+
+#: Environment variables Fast DDS reads its XML profiles from (new name, old name).
+DDS_PROFILE_VARS = ('FASTDDS_DEFAULT_PROFILES_FILE', 'FASTRTPS_DEFAULT_PROFILES_FILE')
+
+
+def use_shipped_dds_profile(env=None) -> Path | None:
+    """Point Fast DDS at ``config/fastdds.xml`` unless the user set a profile; return it.
+
+    Must run before rclpy creates the process's DDS participant (before ``rclpy.init``).
+    """
+    env = os.environ if env is None else env
+    if any(env.get(k) for k in DDS_PROFILE_VARS):
+        return None
+    path = shipped_config('fastdds.xml')
+    if path is not None:
+        env[DDS_PROFILE_VARS[0]] = str(path)
+    return path
 
 
 def ros_args_with_defaults(argv: list[str], path: Path | None = None) -> list[str]:
@@ -162,6 +212,7 @@ def run_node(make_node, argv: list[str] | None = None, threads: int = 8,
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor  # noqa: PLC0415
 
     _die_with_parent()
+    use_shipped_dds_profile()
     args = ros_args_with_defaults(list(sys.argv if argv is None else argv))
     rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     executor = MultiThreadedExecutor(num_threads=threads)

@@ -7,10 +7,32 @@ asks the evaluator's ``evaluate`` service for the energies (Adam, energy-guided 
 gradients) of the method's candidates, publishes feedback, and publishes and records the
 batches on ``~/candidates`` / ``~/energies`` (plus ``~/goal``, ``~/task``, ``~/result``).
 Invalid goals are accepted and then aborted with an error code and message (nav2 style), so
-the caller always learns why; a goal refused before it runs (bad options, a missing or
-mismatched diffusion prior: ``INVALID_PRIOR``) leaves no bag. Cancel takes effect before the
-next iteration; the partial result is recorded. Goals run concurrently (MultiThreadedExecutor,
-reentrant group).
+the caller always learns why; a goal refused before it runs leaves no bag. Checks, in order,
+before anything runs (the first that fails answers):
+
+=============================================  ===================
+check                                          error code
+=============================================  ===================
+``max_concurrent_goals`` runs already going    ``BUSY``
+node shutting down                             ``INTERNAL``
+``task.name`` a known task                     ``UNKNOWN_TASK``
+``task.goal`` the task's size, in its range    ``UNKNOWN_TASK``
+``task.backend`` empty or a known backend      ``UNKNOWN_TASK``
+``method`` a known method                      ``UNKNOWN_METHOD``
+``1 <= budget <= max_budget``                  ``INVALID_BUDGET``
+``options_json`` a JSON object of the method's
+options, valid values (any depth, any size)    ``INVALID_OPTIONS``
+the method's batch ``<= max_batch``            ``INVALID_OPTIONS``
+the method's init (e.g. its ``init`` option)   ``INVALID_OPTIONS``
+the diffusion prior loads and fits the task    ``INVALID_PRIOR``
+=============================================  ===================
+
+Messages are at most 500 characters. Each accepted goal runs in a thread of its own, never in
+an executor thread: the executor stays free to deliver evaluator responses, feedback and new
+goals, so concurrent goals cannot starve it. Cancel takes effect within the iteration in
+flight: a pending evaluation is abandoned, the partial result is recorded. An evaluator that
+disappears mid-call is asked again once it is back (within ``unavailable_timeout``), else the
+run ends ``SIMULATION_FAILED`` with every completed iteration in the bag.
 
 Service ``sample_designs`` (diffdesign_msgs/srv/SampleDesigns): ``n`` designs from the task's
 diffusion prior (:meth:`diffdesign_ros.diffusion.prior.Prior.sample`), no simulator call.
@@ -25,7 +47,9 @@ import time
 from pathlib import Path
 
 from diffdesign_ros.nodes.common import (
+    ServiceCallCanceled,
     ServiceCallError,
+    ServiceGone,
     bounded,
     call_service,
     declare,
@@ -50,13 +74,16 @@ def build_node():
     from rclpy.callback_groups import ReentrantCallbackGroup  # noqa: PLC0415
     from rclpy.node import Node  # noqa: PLC0415
     from rclpy.qos import DurabilityPolicy, QoSProfile  # noqa: PLC0415
+    from rclpy.task import Future  # noqa: PLC0415
 
+    from diffdesign_ros.backends import BACKENDS  # noqa: PLC0415
     from diffdesign_ros.bags import recorder as rec  # noqa: PLC0415
     from diffdesign_ros.diffusion.prior import PriorError, load_prior  # noqa: PLC0415
     from diffdesign_ros.optim.methods import get_method, parse_options  # noqa: PLC0415
     from diffdesign_ros.optim.run import (  # noqa: PLC0415
         CANCELED,
         SIMULATION_FAILED,
+        EvaluationCanceled,
         EvaluationError,
         RunSpec,
         new_run_id,
@@ -71,7 +98,7 @@ def build_node():
     S = SampleDesigns.Response
 
     class _Refused(Exception):
-        """A SampleDesigns request that gets an error code."""
+        """A goal or SampleDesigns request that gets an error code."""
 
         def __init__(self, code: int, message: str) -> None:
             super().__init__(message)
@@ -116,6 +143,17 @@ def build_node():
             self.default_backend = declare(self, 'default_backend', '',
                                            'backend for goals that leave it empty '
                                            "('' = the evaluator's default)")
+            self.max_goals = declare(self, 'max_concurrent_goals', 64,
+                                     'goals run at once; more are answered BUSY at once',
+                                     int_range=(1, 4096))
+            self.max_batch = declare(self, 'max_batch', 256,
+                                     "largest batch a method may ask for (the evaluator's "
+                                     'max_batch)', int_range=(1, 4096))
+            self.unavailable = declare(self, 'unavailable_timeout', 5.0,
+                                       'seconds to wait for an evaluator that disappeared '
+                                       'before the run fails', float_range=(0.1, 3600.0))
+            if self.default_backend and self.default_backend not in BACKENDS:
+                raise ValueError(f'default_backend must be empty or one of {BACKENDS}')
             group = ReentrantCallbackGroup()
             self.evaluate = self.create_client(Evaluate, self.service_name,
                                                callback_group=group)
@@ -129,6 +167,7 @@ def build_node():
             }
             self._active: set[str] = set()
             self._active_lock = threading.Lock()
+            self._slots = threading.BoundedSemaphore(self.max_goals)
             self._stopping = threading.Event()
             ActionServer(self, Optimize, 'optimize', self.execute, callback_group=group,
                          goal_callback=lambda _g: GoalResponse.ACCEPT,
@@ -146,9 +185,26 @@ def build_node():
                 return bool(self._active)
 
         # ----------------------------------------------------------- evaluation
-        def _evaluate(self, spec):
+        def _evaluate(self, spec, should_stop):
             task_msg = TaskSpec(name=spec.task, goal=list(spec.goal or ()),
                                 backend=spec.backend)
+
+            def ask(req):
+                """Return the evaluator's response; ask again once if the evaluator came back."""
+                for attempt in (1, 2):
+                    try:
+                        return call_service(self.evaluate, req, self.timeout,
+                                            should_stop=should_stop,
+                                            wait_for_server=self.unavailable)
+                    except ServiceCallCanceled as exc:
+                        raise EvaluationCanceled(str(exc)) from None
+                    except ServiceGone as exc:
+                        if attempt == 2:
+                            raise EvaluationError(str(exc)) from None
+                        self.get_logger().warn(f'{exc}; asking again when it is back')
+                    except ServiceCallError as exc:
+                        raise EvaluationError(str(exc)) from None
+                raise AssertionError('unreachable')
 
             def call(designs, iteration, want_gradient: bool):
                 b, d = designs.shape
@@ -156,10 +212,7 @@ def build_node():
                 fill(req.designs, {'run_id': '', 'iteration': iteration, 'batch_size': b,
                                    'dim': d, 'data': designs.reshape(-1)})
                 req.designs.task = task_msg
-                try:
-                    resp = call_service(self.evaluate, req, self.timeout)
-                except ServiceCallError as exc:
-                    raise EvaluationError(str(exc)) from None
+                resp = ask(req)
                 if resp.error_code != Evaluate.Response.NONE:
                     raise EvaluationError(f'evaluator error {resp.error_code}: '
                                           f'{resp.error_msg}')
@@ -176,47 +229,78 @@ def build_node():
             return evaluate, evaluate_grad
 
         # ----------------------------------------------------------- the action
-        def _reject(self, goal_handle, code: int, message: str):
+        async def execute(self, goal_handle):
+            """Run the goal in a thread of its own; set its final state here, in the executor."""
+            if not self._slots.acquire(blocking=False):
+                out = self._refuse(R.BUSY, f'{self.max_goals} goals are running '
+                                   '(max_concurrent_goals); send it again later')
+                goal_handle.abort()
+                return out
+            future = Future(executor=self.executor)
+            executor = self.executor
+
+            def work() -> None:
+                try:
+                    outcome = self._execute(goal_handle)
+                except Exception as exc:  # noqa: BLE001 - the goal gets a result, the node lives
+                    outcome = (self._refuse(R.INTERNAL, f'{type(exc).__name__}: {exc}'), 'abort')
+                finally:
+                    self._slots.release()
+                future.set_result(outcome)
+                if executor is not None:
+                    executor.wake()
+
+            threading.Thread(target=work, name='optimize-goal', daemon=True).start()
+            out, state = await future
+            {'succeed': goal_handle.succeed, 'canceled': goal_handle.canceled,
+             'abort': goal_handle.abort}[state]()
+            return out
+
+        def _refuse(self, code: int, message: str):
             message = bounded(message)
             self.get_logger().warn(f'goal rejected: {message}')
-            goal_handle.abort()
             return R(error_code=code, error_msg=message)
 
-        def execute(self, goal_handle):
-            g = goal_handle.request
+        def _check(self, g):
+            """Check a goal (the table of the module docstring); ``(spec, task, method)``."""
             if self._stopping.is_set():
-                return self._reject(goal_handle, R.INTERNAL, 'design_server is shutting down')
+                raise _Refused(R.INTERNAL, 'design_server is shutting down')
             if g.task.name not in available_tasks():
-                return self._reject(goal_handle, R.UNKNOWN_TASK, f'unknown task '
-                                    f'{g.task.name!r}; known: {", ".join(available_tasks())}')
+                raise _Refused(R.UNKNOWN_TASK, f'unknown task {g.task.name!r}; known: '
+                               f'{", ".join(available_tasks())}')
             try:
                 task = resolve_task(g.task.name, tuple(g.task.goal))
             except ValueError as exc:
-                return self._reject(goal_handle, R.UNKNOWN_TASK, str(exc))
+                raise _Refused(R.UNKNOWN_TASK, str(exc)) from None
+            if g.task.backend and g.task.backend not in BACKENDS:
+                raise _Refused(R.UNKNOWN_TASK, f'unknown backend {g.task.backend!r}; known: '
+                               f'{", ".join(BACKENDS)}')
             try:
                 method = get_method(g.method)
             except ValueError as exc:
-                return self._reject(goal_handle, R.UNKNOWN_METHOD, str(exc))
+                raise _Refused(R.UNKNOWN_METHOD, str(exc)) from None
             try:
                 validate_budget(g.budget, self.max_budget)
             except ValueError as exc:
-                return self._reject(goal_handle, R.INVALID_BUDGET, str(exc))
+                raise _Refused(R.INVALID_BUDGET, str(exc)) from None
             try:
                 options = parse_options_json(g.options_json)
                 parsed = parse_options(method, options)
             except ValueError as exc:
-                return self._reject(goal_handle, R.INVALID_OPTIONS, str(exc))
+                raise _Refused(R.INVALID_OPTIONS, str(exc)) from None
+            if method.batch_size(parsed) > self.max_batch:
+                raise _Refused(R.INVALID_OPTIONS, f'{g.method} asks batches of '
+                               f'{method.batch_size(parsed)} designs; max_batch is '
+                               f'{self.max_batch}')
             # Refuse what the method's init refuses (a missing or mismatched diffusion prior,
             # a goal outside its range) before the run has a bag. The run loop inits again;
             # the prior is cached.
             try:
                 method.init(task, parsed, int(g.seed))
             except PriorError as exc:
-                return self._reject(goal_handle, R.INVALID_PRIOR, str(exc))
+                raise _Refused(R.INVALID_PRIOR, str(exc)) from None
             except ValueError as exc:
-                return self._reject(goal_handle, R.INVALID_OPTIONS, str(exc))
-            except Exception as exc:  # noqa: BLE001 - the goal gets a result, the node lives
-                return self._reject(goal_handle, R.INTERNAL, f'{type(exc).__name__}: {exc}')
+                raise _Refused(R.INVALID_OPTIONS, str(exc)) from None
             # Runs that ask for gradients (Adam, energy-guided diffusion) need the
             # differentiable backend: the default for them.
             backend = g.task.backend or self.default_backend or (
@@ -224,16 +308,24 @@ def build_node():
             spec = RunSpec(task=task.name, goal=task.goal if len(g.task.goal) else None,
                            backend=backend, method=g.method,
                            budget=int(g.budget), seed=int(g.seed), options=options)
+            return spec, task
+
+        def _execute(self, goal_handle):
+            """Check and run a goal (in its thread); ``(result, final state)``."""
+            try:
+                spec, task = self._check(goal_handle.request)
+            except _Refused as exc:
+                return self._refuse(exc.code, str(exc)), 'abort'
             run_id = new_run_id(spec.method, spec.task)
             with self._active_lock:
                 self._active.add(run_id)
             try:
                 return self._run(goal_handle, spec, task, run_id)
             except PriorError as exc:  # the prior file changed between the check and the run
-                return self._reject(goal_handle, R.INVALID_PRIOR, str(exc))
+                return self._refuse(R.INVALID_PRIOR, str(exc)), 'abort'
             except Exception as exc:  # noqa: BLE001 - the goal gets a result, the node lives
                 self.get_logger().error(bounded(f'run {run_id} failed: {exc}'))
-                return self._reject(goal_handle, R.INTERNAL, f'{type(exc).__name__}: {exc}')
+                return self._refuse(R.INTERNAL, f'{type(exc).__name__}: {exc}'), 'abort'
             finally:
                 with self._active_lock:
                     self._active.discard(run_id)
@@ -251,25 +343,26 @@ def build_node():
             self.get_logger().info(f'run {run_id}: {spec.method} on {spec.task}, budget '
                                    f'{spec.budget}, seed {spec.seed}')
             start = time.monotonic()
-            evaluate, evaluate_grad = self._evaluate(spec)
+
+            def should_stop() -> bool:
+                return goal_handle.is_cancel_requested or self._stopping.is_set()
+
+            evaluate, evaluate_grad = self._evaluate(spec, should_stop)
             result = run_optimization(
                 spec, task, evaluate, evaluate_grad=evaluate_grad, observers=tuple(observers),
-                run_id=run_id,
-                should_stop=lambda: goal_handle.is_cancel_requested or self._stopping.is_set(),
-                max_budget=self.max_budget)
+                run_id=run_id, should_stop=should_stop, max_budget=self.max_budget)
             out = fill(R(), rec.result_fields(result, bag_path))
+            out.error_msg = bounded(out.error_msg)
             self.pubs['result'].publish(out)
             self.get_logger().info(
                 f'run {run_id}: {result.status} after {result.iterations} iteration(s), '
                 f'{result.calls_used} calls, best energy {result.best_energy:.5f}, '
                 f'{time.monotonic() - start:.1f} s; bag {bag_path or "(not recorded)"}')
             if result.status == CANCELED and goal_handle.is_cancel_requested:
-                goal_handle.canceled()
-            elif result.status in (CANCELED, SIMULATION_FAILED):
-                goal_handle.abort()
-            else:
-                goal_handle.succeed()
-            return out
+                return out, 'canceled'
+            if result.status in (CANCELED, SIMULATION_FAILED):
+                return out, 'abort'
+            return out, 'succeed'
 
         # ----------------------------------------------------------- sample_designs
         def sample_designs(self, req, resp):

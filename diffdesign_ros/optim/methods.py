@@ -260,6 +260,12 @@ class Method:
     wants_gradient: Callable[[Any], bool] | None = None
     #: ``gradient_needed(options) -> bool``: whether a run with these options asks for any.
     gradient_needed: Callable[[Any], bool] | None = None
+    #: Name of the options field that sets the largest batch the method asks for.
+    batch_field: str = 'batch'
+
+    def batch_size(self, options) -> int:
+        """Largest batch of designs a run with ``options`` (the parsed dataclass) asks for."""
+        return int(getattr(options, self.batch_field))
 
     def uses_gradient(self, options) -> bool:
         """Whether a run with ``options`` (the parsed dataclass) needs an evaluate_grad."""
@@ -274,7 +280,8 @@ class Method:
 
 METHODS: dict[str, Method] = {
     'cem': Method('cem', CEMOptions, cem_init, cem_ask, cem_tell,
-                  'cross-entropy method, diagonal Gaussian over the design'),
+                  'cross-entropy method, diagonal Gaussian over the design',
+                  batch_field='population'),
     'random': Method('random', RandomOptions, random_init, random_ask, random_tell,
                      'uniform random search within the bounds'),
     'adam': Method('adam', AdamOptions, adam_init, adam_ask, adam_tell,
@@ -294,7 +301,7 @@ def _register_diffusion() -> None:
     METHODS['diffusion_ps'] = Method(
         'diffusion_ps', dm.DiffusionPSOptions, dm.diffusion_ps_init, dm.diffusion_ask,
         dm.diffusion_tell, 'diffusion prior with particle sampling of its base distribution '
-        '(Algorithm 1)', **common)
+        '(Algorithm 1)', batch_field='particles', **common)
 
 
 _register_diffusion()

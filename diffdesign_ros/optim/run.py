@@ -32,6 +32,10 @@ class EvaluationError(RuntimeError):
     """The energies of a batch could not be computed (simulator failed or unreachable)."""
 
 
+class EvaluationCanceled(EvaluationError):
+    """The caller gave up the evaluation in flight (a cancelled goal): the run ends canceled."""
+
+
 @dataclass(frozen=True)
 class RunSpec:
     """What to optimise: the content of an ``Optimize`` goal.
@@ -235,7 +239,8 @@ def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate | None, *,
     run (status ``'succeeded'``). Raises ValueError *before anything runs* for an unknown
     method, bad options, a budget outside ``[1, max_budget]`` or a missing evaluate function.
     Failures during the run (``EvaluationError``) end it with status ``'simulation_failed'``;
-    ``should_stop()`` (checked before each iteration) ends it with ``'canceled'``. Either way
+    ``should_stop()`` (checked before each iteration) and an evaluate that raises
+    ``EvaluationCanceled`` end it with ``'canceled'``. Either way
     the result holds the best design so far, and observers get ``on_result``.
     """
     method = get_method(spec.method)
@@ -272,6 +277,10 @@ def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate | None, *,
             else:
                 energies, used = evaluate(designs, iteration)
             energies = _check_energies(energies, len(designs))
+        except EvaluationCanceled:
+            status, message = CANCELED, (f'canceled after {iteration} iteration(s), during '
+                                         'an evaluation')
+            break
         except EvaluationError as exc:
             status, message = SIMULATION_FAILED, f'iteration {iteration}: {exc}'
             break
