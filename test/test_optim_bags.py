@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -165,6 +166,15 @@ def _record(path: Path, spec: RunSpec, evaluate=quadratic):
     return res, log
 
 
+def _bag_file(bag: Path) -> Path:
+    """Return the one MCAP file metadata.yaml lists (a closed bag has exactly one)."""
+    import yaml
+
+    info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    (name,) = info['relative_file_paths']
+    return bag / name
+
+
 def test_bag_round_trip_equals_the_run(tmp_path):
     spec = RunSpec(task='contain', goal=(0.5, 0.2), method='cem', budget=40, seed=2,
                    options={'population': 8})
@@ -182,8 +192,11 @@ def test_bag_round_trip_equals_the_run(tmp_path):
         assert it.stamp_ns == c.stamp_ns and it.compute_seconds == e.compute_seconds
     assert run.result['best_energy'] == res.best_energy
     np.testing.assert_array_equal(run.result['best_design'], res.best_design)
-    # a clean close compacts the per-iteration files into one
-    assert sorted(p.name for p in (tmp_path / 'bag').iterdir()) == ['bag.mcap', 'metadata.yaml']
+    # a clean close compacts the per-iteration files into one, named as rosbag2 names split
+    # files (<bag>_<index>.mcap, the pattern `ros2 bag reindex` looks for)
+    mcap = _bag_file(tmp_path / 'bag')
+    assert re.fullmatch(r'bag_\d+\.mcap', mcap.name)
+    assert sorted(p.name for p in (tmp_path / 'bag').iterdir()) == [mcap.name, 'metadata.yaml']
 
 
 def test_bag_of_an_older_interface_reads_with_its_own_schema(tmp_path, monkeypatch):
@@ -226,7 +239,7 @@ def test_bag_is_read_by_a_second_reader_with_rclpy_hashes(tmp_path):
     spec = RunSpec(task='contain', method='random', budget=12, options={'batch': 4})
     _record(tmp_path / 'bag', spec)
     run = read_run(tmp_path / 'bag')
-    with open(tmp_path / 'bag' / 'bag.mcap', 'rb') as f:
+    with open(_bag_file(tmp_path / 'bag'), 'rb') as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         decoded = [(s.name, c.topic, m) for s, c, _, m in reader.iter_decoded_messages()]
     batches = [m for name, _, m in decoded if name == DESIGNS_TYPE]
@@ -279,7 +292,7 @@ def test_sigkill_leaves_every_completed_iteration(tmp_path):
 def test_truncated_and_foreign_bags_give_clear_errors(tmp_path):
     spec = RunSpec(task='contain', method='random', budget=8, options={'batch': 4})
     _record(tmp_path / 'bag', spec)
-    mcap = tmp_path / 'bag' / 'bag.mcap'
+    mcap = _bag_file(tmp_path / 'bag')
     mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
     with pytest.raises(BagError, match='unreadable bag'):
         read_run(tmp_path / 'bag')
