@@ -1,8 +1,10 @@
 # Parameters of the three nodes (ros__parameters layout; `ros2 run ... --ros-args
 # --params-file config/nodes.yaml`). The executables load this file when they are started
 # without a --params-file of their own. Every parameter is declared with a description:
-# `ros2 param describe /design_server bag_dir` shows it.
-simulator:
+# `ros2 param describe /design_server bag_dir` shows it. The simulator's key matches it in
+# any namespace: the members of a pool (`diffdesign up --simulators N`) run as
+# /simulator_<k>/simulator and share these values.
+/**/simulator:
   ros__parameters:
     engine: taichi                # ground-truth MLS-MPM engine: taichi | warp
     default_backend: ground_truth # backend when a request leaves task.backend empty
@@ -19,9 +21,11 @@ evaluator:
     default_backend: ground_truth
     engine: taichi                # used in in_process mode
     learned_weights: ''
-    simulate_service: simulate
-    simulate_timeout: 600.0       # s per simulate call
-    max_batch: 256
+    simulators: ['*']             # fnmatch patterns of the pool's Simulate services
+    simulate_timeout: 600.0       # s per shard; a shard past it is re-run on another simulator
+    unavailable_timeout: 5.0      # s a batch waits with no simulator up before it fails
+    max_batch: 256                # largest batch per evaluate request
+    shard_size: 64                # most designs per simulate call
 
 design_server:
   ros__parameters:
@@ -31,3 +35,6 @@ design_server:
     evaluate_timeout: 600.0       # s per evaluate call
     max_budget: 100000            # goals asking for more simulator calls are rejected
     default_backend: ''           # '' = the evaluator's default
+    max_concurrent_goals: 64      # goals over this many running get BUSY at once
+    max_batch: 256                # largest batch a method may ask (the evaluator's max_batch)
+    unavailable_timeout: 5.0      # s to wait for an evaluator that disappeared mid-call

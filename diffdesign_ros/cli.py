@@ -129,7 +129,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     """Bring the simulator, evaluator and design_server up until Ctrl-C."""
     from diffdesign_ros.nodes.launcher import NodeGraph, run_until_interrupted  # noqa: PLC0415
 
-    return run_until_interrupted(NodeGraph(args.params_file, log_dir=args.log_dir))
+    return run_until_interrupted(NodeGraph(args.params_file, log_dir=args.log_dir,
+                                           simulators=args.simulators))
 
 
 def cmd_optimize(args: argparse.Namespace) -> int:
@@ -150,7 +151,8 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     if args.up:
         from diffdesign_ros.nodes.launcher import NodeGraph  # noqa: PLC0415
 
-        with NodeGraph(args.params_file, log_dir=args.log_dir, echo=args.verbose):
+        with NodeGraph(args.params_file, log_dir=args.log_dir, echo=args.verbose,
+                       simulators=args.simulators):
             result = optimize(args.task, args.method, args.budget, **kwargs)
     else:
         result = optimize(args.task, args.method, args.budget, **kwargs)
@@ -392,12 +394,26 @@ def _add_study_parser(sub) -> None:
     p.set_defaults(func=cmd_study)
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f'must be >= 1, got {value}')
+    return value
+
+
+def _add_simulators_arg(p) -> None:
+    p.add_argument('--simulators', type=_positive_int, default=1, metavar='N',
+                   help='simulator processes the evaluator spreads its batches over '
+                   '(default 1; each rolls out on one core, so up to one per core helps)')
+
+
 def _add_ros_parsers(sub) -> None:
     p = sub.add_parser('up', help='bring the three ROS 2 nodes up until Ctrl-C',
                        description='Start simulator, evaluator and design_server as separate '
                        'processes (DDS between them) and stop them cleanly on Ctrl-C.')
     p.add_argument('--params-file', help='node parameters (default: config/nodes.yaml)')
     p.add_argument('--log-dir', help='also write each node\'s output to LOG_DIR/<node>.log')
+    _add_simulators_arg(p)
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser('optimize', help='run an optimisation through the design server',
@@ -416,6 +432,7 @@ def _add_ros_parsers(sub) -> None:
     p.add_argument('--params-file', help='node parameters with --up')
     p.add_argument('--log-dir', help='node logs with --up')
     p.add_argument('--verbose', action='store_true', help='show node output with --up')
+    _add_simulators_arg(p)
     p.add_argument('--server-timeout', type=float, default=90.0,
                    help='seconds to wait for the design server (default 90)')
     p.add_argument('--png', help='render the best design (ground truth) to a PNG')

@@ -48,15 +48,15 @@ def run_child(mode: str, payload: dict, env: dict, timeout: float = 600) -> dict
 class Graph:
     """A NodeGraph with its environment, bag folder and logs under a tmp dir."""
 
-    def __init__(self, tmp: Path, domain: int, **ros_args) -> None:
+    def __init__(self, tmp: Path, domain: int, simulators: int = 1, **ros_args) -> None:
         """Configure (not start) the graph; ``ros_args``: extra --ros-args per node."""
         self.tmp = tmp
         self.env = dds_env(tmp, domain)
         self.bags = tmp / 'bags'
-        extra = {'design_server': ['-p', f'bag_dir:={self.bags}'],
-                 **{k: v for k, v in ros_args.items()}}
+        ds = ['-p', f'bag_dir:={self.bags}', *ros_args.pop('design_server', [])]
+        extra = {'design_server': ds, **ros_args}
         self.graph = NodeGraph(log_dir=tmp / 'logs', echo=False, env=self.env, cwd=tmp,
-                               extra_ros_args=extra)
+                               extra_ros_args=extra, simulators=simulators)
 
     def logs(self) -> str:
         """Return the tails of the node logs (for assertion messages)."""

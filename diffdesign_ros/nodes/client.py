@@ -18,6 +18,7 @@ from diffdesign_ros.nodes.common import designs_array, fill
 from diffdesign_ros.nodes.rosenv import ensure_ros_environment
 
 DISCOVERY_GRACE_S = 1.0  # s spun between seeing the action server and sending a goal
+GOAL_RESEND_S = 5.0  # s without an answer to a goal request before it is sent again
 
 
 class ClientError(RuntimeError):
@@ -103,7 +104,11 @@ def optimize(task: str, method: str = 'cem', budget: int = 256, *, seed: int = 0
 
                 bar = tqdm(total=int(budget), desc=f'{method} on {task}', unit='call')
 
+            handle = None
+
             def feedback_callback(fb_msg) -> None:
+                if handle is None or bytes(fb_msg.goal_id.uuid) != bytes(handle.goal_id.uuid):
+                    return  # feedback of a goal request this client gave up on
                 fb = fb_msg.feedback
                 feedback.append({'iteration': fb.iteration, 'calls_used': fb.calls_used,
                                  'best_energy': fb.best_energy, 'mean_energy': fb.mean_energy})
@@ -113,11 +118,7 @@ def optimize(task: str, method: str = 'cem', budget: int = 256, *, seed: int = 0
                     bar.update(fb.calls_used - bar.n)
                     bar.set_postfix(best=f'{fb.best_energy:.4f}', it=fb.iteration)
 
-            send = client.send_goal_async(msg, feedback_callback=feedback_callback)
-            _spin_until(executor, send.done, deadline=time.monotonic() + server_timeout)
-            if not send.done():
-                raise ClientError('the design server did not answer the goal request')
-            handle = send.result()
+            handle = _send_goal(executor, client, msg, feedback_callback, server_timeout)
             if not handle.accepted:
                 raise ClientError('goal rejected by the design server')
             result_future = handle.get_result_async()
@@ -194,6 +195,39 @@ def sample_designs(task: str, n: int = 16, *, goal: tuple[float, ...] | None = N
         return {'error_code': int(resp.error_code), 'error_msg': resp.error_msg,
                 'designs': designs, 'seconds': float(resp.seconds),
                 'round_trip_seconds': round_trip}
+
+
+def _send_goal(executor, client, msg, feedback_callback, server_timeout: float):
+    """Send a goal; send it again if unanswered for GOAL_RESEND_S; return the goal handle.
+
+    A design server that restarted is still seen through its predecessor's discovery data
+    for a moment, and a goal sent then is lost without an answer. Sending it again (a new
+    goal id) reaches the new server; an earlier copy accepted late is cancelled, so one goal
+    runs.
+    """
+    deadline = time.monotonic() + server_timeout
+    sends: list = []
+    while True:
+        sends.append(client.send_goal_async(msg, feedback_callback=feedback_callback))
+        _spin_until(executor, lambda: any(f.done() for f in sends),
+                    min(deadline, time.monotonic() + GOAL_RESEND_S))
+        answered = [f for f in sends if f.done()]
+        if answered:
+            break
+        if time.monotonic() > deadline:
+            raise ClientError('the design server did not answer the goal request within '
+                              f'{server_timeout:.0f} s')
+    handle = answered[0].result()
+
+    def cancel_copy(future) -> None:
+        copy = future.result()
+        if copy is not None and copy.accepted:
+            copy.cancel_goal_async()
+
+    for other in sends:
+        if other is not answered[0]:
+            other.add_done_callback(cancel_copy)
+    return handle
 
 
 def _spin_until(executor, done, deadline: float) -> None:

@@ -111,6 +111,46 @@ def call_service(client, request, timeout: float, *, should_stop=None,
     return resp
 
 
+def qos_profile(spec):
+    """Return the rclpy ``QoSProfile`` of a :class:`~diffdesign_ros.bags.recorder.QosSpec`."""
+    from rclpy.duration import Duration  # noqa: PLC0415
+    from rclpy.qos import (  # noqa: PLC0415
+        DurabilityPolicy,
+        HistoryPolicy,
+        LivelinessPolicy,
+        QoSProfile,
+        ReliabilityPolicy,
+    )
+
+    return QoSProfile(
+        history=HistoryPolicy[spec.history.upper()], depth=spec.depth,
+        reliability=ReliabilityPolicy[spec.reliability.upper()],
+        durability=DurabilityPolicy[spec.durability.upper()],
+        deadline=Duration(nanoseconds=spec.deadline_ns),
+        lifespan=Duration(nanoseconds=spec.lifespan_ns),
+        liveliness=LivelinessPolicy[spec.liveliness.upper()],
+        liveliness_lease_duration=Duration(nanoseconds=spec.liveliness_lease_duration_ns),
+        avoid_ros_namespace_conventions=spec.avoid_ros_namespace_conventions)
+
+
+#: Requests a service server (or action server) keeps queued before DDS drops the oldest.
+SERVICE_QUEUE_DEPTH = 1000
+
+
+def service_qos():
+    """QoS of every service and action server of the nodes: rclpy's, with a deep queue.
+
+    rclpy's default keeps the last 10 requests: a burst of more concurrent goals or batches
+    than that loses requests silently (no response, nothing logged). Requests are small,
+    so the queue is deep.
+    """
+    from rclpy.qos import QoSProfile, qos_profile_services_default  # noqa: PLC0415
+
+    base = qos_profile_services_default
+    return QoSProfile(history=base.history, depth=SERVICE_QUEUE_DEPTH,
+                      reliability=base.reliability, durability=base.durability)
+
+
 def designs_array(batch) -> np.ndarray:
     """``DesignBatch`` -> float64 ``[B, D]``; ValueError if the sizes do not add up."""
     n, d = int(batch.batch_size), int(batch.dim)

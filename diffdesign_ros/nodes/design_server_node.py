@@ -54,7 +54,9 @@ from diffdesign_ros.nodes.common import (
     call_service,
     declare,
     fill,
+    qos_profile,
     run_node,
+    service_qos,
 )
 
 #: Largest ``n`` a SampleDesigns request may ask for.
@@ -73,7 +75,6 @@ def build_node():
     from rclpy.action import ActionServer, CancelResponse, GoalResponse  # noqa: PLC0415
     from rclpy.callback_groups import ReentrantCallbackGroup  # noqa: PLC0415
     from rclpy.node import Node  # noqa: PLC0415
-    from rclpy.qos import DurabilityPolicy, QoSProfile  # noqa: PLC0415
     from rclpy.task import Future  # noqa: PLC0415
 
     from diffdesign_ros.backends import BACKENDS  # noqa: PLC0415
@@ -157,23 +158,24 @@ def build_node():
             group = ReentrantCallbackGroup()
             self.evaluate = self.create_client(Evaluate, self.service_name,
                                                callback_group=group)
-            latched = QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-            self.pubs = {
-                'goal': self.create_publisher(Optimize.Goal, '~/goal', latched),
-                'task': self.create_publisher(TaskSpec, '~/task', latched),
-                'candidates': self.create_publisher(DesignBatch, '~/candidates', 100),
-                'energies': self.create_publisher(EnergyBatch, '~/energies', 100),
-                'result': self.create_publisher(Optimize.Result, '~/result', latched),
-            }
+            # The QoS the bag records for each role is the QoS of its publisher here.
+            types = {'goal': Optimize.Goal, 'task': TaskSpec, 'candidates': DesignBatch,
+                     'energies': EnergyBatch, 'result': Optimize.Result}
+            self.pubs = {role: self.create_publisher(cls, f'~/{role}',
+                                                     qos_profile(rec.ROLE_QOS[role]))
+                         for role, cls in types.items()}
             self._active: set[str] = set()
             self._active_lock = threading.Lock()
             self._slots = threading.BoundedSemaphore(self.max_goals)
             self._stopping = threading.Event()
+            deep = service_qos()
             ActionServer(self, Optimize, 'optimize', self.execute, callback_group=group,
+                         goal_service_qos_profile=deep, result_service_qos_profile=deep,
+                         cancel_service_qos_profile=deep,
                          goal_callback=lambda _g: GoalResponse.ACCEPT,
                          cancel_callback=lambda _g: CancelResponse.ACCEPT)
             self.create_service(SampleDesigns, 'sample_designs', self.sample_designs,
-                                callback_group=group)
+                                callback_group=group, qos_profile=deep)
             self.get_logger().info(f'design_server ready; bags in {self.bag_dir.resolve()}')
 
         # ----------------------------------------------------------- lifecycle

@@ -33,6 +33,7 @@ from diffdesign_ros.nodes.common import (
     designs_array,
     fill,
     run_node,
+    service_qos,
     task_goal,
 )
 from diffdesign_ros.nodes.pool import Pool, ShardFailed, WorkerDown
@@ -108,7 +109,7 @@ def build_node():
             self.local.add_worker('in_process', self._rollout_here)
             self._simulators: dict[str, object] = {}
             self.create_service(Evaluate, 'evaluate', self.on_evaluate,
-                                callback_group=self.group)
+                                callback_group=self.group, qos_profile=service_qos())
             self.energies_pub = self.create_publisher(EnergyBatch, '~/energies', 10)
             self.create_subscription(DesignBatch, '~/designs', self.on_designs, 10,
                                      callback_group=self.group)

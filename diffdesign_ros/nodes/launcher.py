@@ -21,6 +21,11 @@ from pathlib import Path
 NODES = ('simulator', 'evaluator', 'design_server')
 
 
+def pool_member(k: int) -> str:
+    """Process name of the k-th simulator (1-based): ``simulator``, ``simulator_2``, ..."""
+    return 'simulator' if k == 1 else f'simulator_{k}'
+
+
 class NodeGraph:
     """The simulator, evaluator and design_server processes.
 
@@ -31,14 +36,21 @@ class NodeGraph:
         echo: print the nodes' output prefixed with their names.
         env: environment of the children (default: this process's).
         cwd: working directory of the children (relative bag_dir resolves against it).
+        simulators: simulator processes; the k-th (k >= 2) runs in namespace
+            ``/simulator_<k>`` (service ``/simulator_<k>/simulate``) and the evaluator
+            spreads its batches over all of them.
 
     """
 
     def __init__(self, params_file: str | Path | None = None, *,
                  extra_ros_args: dict[str, list[str]] | None = None,
                  log_dir: str | Path | None = None, echo: bool = True,
-                 env: dict[str, str] | None = None, cwd: str | Path | None = None) -> None:
+                 env: dict[str, str] | None = None, cwd: str | Path | None = None,
+                 simulators: int = 1) -> None:
         """Configure the graph; :meth:`start` starts it."""
+        if simulators < 1:
+            raise ValueError(f'simulators must be >= 1, got {simulators}')
+        self.names = [pool_member(k) for k in range(1, simulators + 1)] + list(NODES[1:])
         from diffdesign_ros.nodes.common import default_params_file  # noqa: PLC0415
 
         self.params_file = Path(params_file) if params_file else default_params_file()
@@ -53,11 +65,14 @@ class NodeGraph:
         self._threads: list[threading.Thread] = []
 
     def command(self, name: str) -> list[str]:
-        """Return the command line of node ``name``."""
-        cmd = [sys.executable, '-u', '-m', f'diffdesign_ros.nodes.{name}_node', '--ros-args']
+        """Return the command line of process ``name`` (a node, or a pool member)."""
+        node = 'simulator' if name.startswith('simulator') else name
+        cmd = [sys.executable, '-u', '-m', f'diffdesign_ros.nodes.{node}_node', '--ros-args']
         if self.params_file:
             cmd += ['--params-file', str(self.params_file)]
-        return cmd + list(self.extra.get(name, []))
+        if name != node:
+            cmd += ['-r', f'__ns:=/{name}']
+        return cmd + list(self.extra.get(node, []))
 
     def start(self) -> NodeGraph:
         """Start the three processes.
@@ -72,18 +87,33 @@ class NodeGraph:
         rosenv.forbid_reexec(self, 'a NodeGraph of this process is running')
         if self.log_dir:
             self.log_dir.mkdir(parents=True, exist_ok=True)
-        for name in NODES:
-            proc = subprocess.Popen(self.command(name), stdout=subprocess.PIPE,
-                                    stderr=subprocess.STDOUT, env=self.env, cwd=self.cwd,
-                                    start_new_session=True)
-            self.procs[name] = proc
-            t = threading.Thread(target=self._pump, args=(name, proc), daemon=True)
-            t.start()
-            self._threads.append(t)
+        for name in self.names:
+            self._spawn(name)
         return self
 
-    def _pump(self, name: str, proc: subprocess.Popen) -> None:
-        log = open(self.log_dir / f'{name}.log', 'w') if self.log_dir else None  # noqa: SIM115
+    def _spawn(self, name: str, mode: str = 'w') -> None:
+        proc = subprocess.Popen(self.command(name), stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, env=self.env, cwd=self.cwd,
+                                start_new_session=True)
+        self.procs[name] = proc
+        t = threading.Thread(target=self._pump, args=(name, proc, mode), daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        """Send ``sig`` to process ``name`` and wait for it to exit (fault injection)."""
+        proc = self.procs[name]
+        proc.send_signal(sig)
+        proc.wait(timeout=60)
+
+    def restart(self, name: str) -> None:
+        """Start process ``name`` again after it exited (its log is appended to)."""
+        if self.procs[name].poll() is None:
+            raise RuntimeError(f'{name} is still running')
+        self._spawn(name, mode='a')
+
+    def _pump(self, name: str, proc: subprocess.Popen, mode: str = 'w') -> None:
+        log = open(self.log_dir / f'{name}.log', mode) if self.log_dir else None  # noqa: SIM115
         try:
             for raw in proc.stdout:
                 line = raw.decode(errors='replace')
@@ -134,7 +164,8 @@ def run_until_interrupted(graph: NodeGraph) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     graph.start()
-    print(f'diffdesign: nodes up ({", ".join(NODES)}); Ctrl-C stops them', file=sys.stderr)
+    print(f'diffdesign: nodes up ({", ".join(graph.names)}); Ctrl-C stops them',
+          file=sys.stderr)
     died: list[str] = []
     while not stop.wait(0.5):
         died = graph.dead()

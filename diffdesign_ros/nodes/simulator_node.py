@@ -16,7 +16,14 @@ import time
 
 import numpy as np
 
-from diffdesign_ros.nodes.common import as_array, declare, designs_array, run_node, task_goal
+from diffdesign_ros.nodes.common import (
+    as_array,
+    declare,
+    designs_array,
+    run_node,
+    service_qos,
+    task_goal,
+)
 
 
 def _error(resp, code: int, message: str):
@@ -64,7 +71,8 @@ def build_node():
             self.markers = self.create_publisher(MarkerArray, '~/markers', 2)
             # One rollout at a time: the MPM engines keep one set of device buffers.
             self.create_service(Simulate, 'simulate', self.on_simulate,
-                                callback_group=MutuallyExclusiveCallbackGroup())
+                                callback_group=MutuallyExclusiveCallbackGroup(),
+                                qos_profile=service_qos())
             self._lock = threading.Lock()
             self.get_logger().info(f'simulator ready (engine {self.engine}, default backend '
                                    f'{self.default_backend})')

@@ -1,0 +1,206 @@
+"""The evaluator's pool scheduler without DDS: shards, order, retries, fast failure."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from diffdesign_ros.nodes.pool import Pool, ShardFailed, WorkerDown
+
+FAILED = 4
+
+
+def energy_of(designs: np.ndarray) -> np.ndarray:
+    """Return a stand-in energy that identifies each row: its first value times 10."""
+    return designs[:, 0] * 10.0
+
+
+def worker(log: list, name: str, delay: float = 0.0, fail=None):
+    """Make a worker call that records what it ran and optionally fails."""
+    def call(_payload, designs):
+        log.append((name, len(designs)))
+        if fail is not None:
+            fail(designs)
+        time.sleep(delay)
+        return {'energies': energy_of(designs), 'rows': designs.copy()}
+    return call
+
+
+class Waiter:
+    """Collect finished batches; wait for them with a generous timeout."""
+
+    def __init__(self) -> None:
+        """Start empty."""
+        self.batches: list = []
+        self.event = threading.Event()
+        self.lock = threading.Lock()
+
+    def __call__(self, batch) -> None:
+        """Record one finished batch."""
+        with self.lock:
+            self.batches.append(batch)
+        self.event.set()
+
+    def wait(self, n: int = 1, timeout: float = 30.0) -> list:
+        """Return the first n finished batches."""
+        deadline = time.monotonic() + timeout
+        while True:
+            with self.lock:
+                if len(self.batches) >= n:
+                    return list(self.batches)
+            assert time.monotonic() < deadline, f'only {len(self.batches)} of {n} finished'
+            self.event.wait(0.05)
+            self.event.clear()
+
+
+def designs(n: int, d: int = 3) -> np.ndarray:
+    """Designs whose first column is their index."""
+    x = np.random.default_rng(n).uniform(size=(n, d))
+    x[:, 0] = np.arange(n)
+    return x
+
+
+def test_a_batch_is_spread_over_the_workers_and_comes_back_in_design_order():
+    log: list = []
+    pool = Pool(failed_code=FAILED, shard_size=64)
+    for name, delay in (('a', 0.05), ('b', 0.0), ('c', 0.02)):
+        pool.add_worker(name, worker(log, name, delay))
+    done = Waiter()
+    x = designs(32)
+    pool.submit('task', x, done)
+    (batch,) = done.wait()
+    assert batch.error is None
+    np.testing.assert_array_equal(batch.results['energies'], energy_of(x))
+    np.testing.assert_array_equal(batch.results['rows'], x)
+    assert sorted(n for _, n in log) == [10, 11, 11]  # ceil(32 / 3) per shard
+    assert sorted(batch.workers) == ['a', 'b', 'c']
+    pool.close()
+
+
+def test_shard_size_caps_the_shards():
+    log: list = []
+    pool = Pool(failed_code=FAILED, shard_size=4)
+    pool.add_worker('a', worker(log, 'a'))
+    done = Waiter()
+    pool.submit(None, designs(10), done)
+    (batch,) = done.wait()
+    assert [n for _, n in log] == [4, 4, 2] and batch.error is None
+    pool.close()
+
+
+def test_a_shard_whose_worker_goes_down_is_rerun_on_another():
+    log: list = []
+    pool = Pool(failed_code=FAILED, shard_size=64, retry_pause=30.0)
+
+    def gone(_designs):
+        raise WorkerDown('simulator disappeared')
+
+    pool.add_worker('dead', worker(log, 'dead', fail=gone))
+    pool.add_worker('alive', worker(log, 'alive', delay=0.05))
+    done = Waiter()
+    x = designs(16)
+    pool.submit(None, x, done)
+    (batch,) = done.wait()
+    assert batch.error is None and batch.retries == 1
+    assert batch.workers == ['alive', 'alive']
+    np.testing.assert_array_equal(batch.results['energies'], energy_of(x))
+    pool.close()
+
+
+def test_no_worker_up_fails_the_batch_after_unavailable_timeout_not_later():
+    up = {'a': False}
+    pool = Pool(failed_code=FAILED, unavailable_timeout=0.5)
+    pool.add_worker('a', worker([], 'a'), ready=lambda: up['a'])
+    done = Waiter()
+    start = time.monotonic()
+    pool.submit(None, designs(4), done)
+    (batch,) = done.wait(timeout=30)
+    assert batch.error[0] == FAILED and 'no simulator reachable' in batch.error[1]
+    assert time.monotonic() - start < 25  # far below any rollout timeout
+    assert pool.queued() == 0
+    pool.close()
+
+
+def test_a_worker_that_comes_back_takes_the_queued_shards():
+    up = {'a': False}
+    log: list = []
+    pool = Pool(failed_code=FAILED, unavailable_timeout=30.0)
+    pool.add_worker('a', worker(log, 'a'), ready=lambda: up['a'])
+    done = Waiter()
+    pool.submit(None, designs(4), done)
+    time.sleep(0.5)
+    assert not done.batches and pool.queued() == 1
+    up['a'] = True  # the simulator restarted
+    (batch,) = done.wait()
+    assert batch.error is None and log == [('a', 4)]
+    pool.close()
+
+
+def test_a_failed_request_fails_its_batch_with_its_code_and_drops_its_other_shards():
+    log: list = []
+
+    def bad(_designs):
+        raise ShardFailed(2, 'design outside the bounds')
+
+    pool = Pool(failed_code=FAILED, shard_size=2)
+    pool.add_worker('a', worker(log, 'a', fail=bad))
+    done = Waiter()
+    pool.submit(None, designs(8), done)
+    (batch,) = done.wait()
+    assert batch.error == (2, 'design outside the bounds')
+    time.sleep(0.3)
+    assert len(log) == 1 and pool.queued() == 0 and len(done.batches) == 1
+    pool.close()
+
+
+def test_a_shard_fails_after_max_attempts():
+    def gone(_designs):
+        raise WorkerDown('timed out')
+
+    pool = Pool(failed_code=FAILED, max_attempts=2, retry_pause=0.0)
+    pool.add_worker('a', worker([], 'a', fail=gone))
+    done = Waiter()
+    pool.submit(None, designs(3), done)
+    (batch,) = done.wait()
+    assert batch.error[0] == FAILED and '2 attempts failed' in batch.error[1]
+    pool.close()
+
+
+def test_many_concurrent_batches_each_finish_exactly_once_with_their_own_rows():
+    pool = Pool(failed_code=FAILED, shard_size=3)
+    for name in 'abc':
+        pool.add_worker(name, worker([], name))
+    done = Waiter()
+    inputs = [designs(n) + 100 * n for n in range(1, 41)]
+    threads = [threading.Thread(target=pool.submit, args=(i, x, done))
+               for i, x in enumerate(inputs)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    batches = done.wait(len(inputs))
+    time.sleep(0.2)
+    assert len(done.batches) == len(inputs)
+    by_payload = {b.payload: b for b in batches}
+    for i, x in enumerate(inputs):
+        np.testing.assert_array_equal(by_payload[i].results['rows'], x)
+    pool.close()
+
+
+def test_close_fails_what_is_queued_and_bad_input_is_refused():
+    pool = Pool(failed_code=FAILED)
+    pool.add_worker('a', worker([], 'a'), ready=lambda: False)
+    done = Waiter()
+    pool.submit(None, designs(2), done)
+    pool.close()
+    (batch,) = done.wait()
+    assert batch.error == (FAILED, 'the evaluator is shutting down')
+    with pytest.raises(RuntimeError, match='closed'):
+        pool.submit(None, designs(2), done)
+    with pytest.raises(ValueError, match='non-empty'):
+        Pool(failed_code=FAILED).submit(None, np.zeros((0, 3)), done)
+    with pytest.raises(ValueError):
+        Pool(failed_code=FAILED, shard_size=0)

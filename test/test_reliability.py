@@ -1,0 +1,224 @@
+"""Reliability over real DDS: load above every thread count, nodes killed mid-run, bad goals.
+
+One graph for the module: two simulator processes (a pool), the evaluator and a design server
+that runs at most 12 goals at once. The kill tests come last and restart what they kill.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from rosutil import ROOT, run_domain
+from test_nodes import CHILD, Graph, _parse, run_child
+
+from diffdesign_ros.bags import read_run
+
+MAX_GOALS = 12
+R_NONE, R_UNKNOWN_TASK, R_INVALID_OPTIONS, R_SIMULATION_FAILED = 0, 1, 4, 5
+R_CANCELED, R_BUSY = 6, 9
+DESIGN_SERVER_THREADS, EVALUATOR_THREADS = 16, 8  # run_node(threads=...) of the nodes
+
+
+@pytest.fixture(scope='module')
+def pool_graph(install_prefix, tmp_path_factory):
+    """Two simulators, the evaluator, a design server limited to MAX_GOALS goals."""
+    g = Graph(tmp_path_factory.mktemp('pool_graph'), run_domain(3), simulators=2,
+              design_server=['-p', f'max_concurrent_goals:={MAX_GOALS}'],
+              simulator=['-p', 'publish_states:=false'])
+    g.graph.start()
+    wait_for_log(g, 'evaluator', 'simulator /simulator_2/simulate joined the pool', 120)
+    wait_for_log(g, 'evaluator', 'simulator /simulate joined the pool', 120)
+    yield g
+    codes = g.graph.stop()
+    assert all(c == 0 for c in codes.values()), f'unclean exit {codes}\n{g.logs()}'
+
+
+def log_of(g: Graph, name: str) -> str:
+    path = g.tmp / 'logs' / f'{name}.log'
+    return path.read_text() if path.is_file() else ''
+
+
+def wait_for_log(g: Graph, name: str, text: str, timeout: float, count: int = 1) -> None:
+    deadline = time.monotonic() + timeout
+    while log_of(g, name).count(text) < count:
+        assert time.monotonic() < deadline, f'{name} never logged {text!r}\n{g.logs()}'
+        assert not g.graph.dead() or name not in g.graph.dead(), g.logs()
+        time.sleep(0.2)
+
+
+def start_optimize(payload: dict, env: dict) -> subprocess.Popen:
+    """Start a client child that sends one goal and prints its feedback as it comes."""
+    proc = subprocess.Popen([sys.executable, str(CHILD), 'optimize'], env=env, cwd=ROOT,
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    proc.stdin.write(json.dumps(payload))
+    proc.stdin.close()
+    proc.stdin = None  # communicate() must not flush it again
+    return proc
+
+
+def wait_feedback(proc: subprocess.Popen, n: int, timeout: float = 240) -> list[str]:
+    """Read the child's lines until its n-th feedback; return the lines read."""
+    lines: list[str] = []
+    deadline = time.monotonic() + timeout
+    while sum(ln.startswith('FEEDBACK ') for ln in lines) < n:
+        assert time.monotonic() < deadline, f'no feedback: {lines}'
+        line = proc.stdout.readline()
+        assert line, f'the client ended before feedback {n}: {lines}\n{proc.stderr.read()}'
+        lines.append(line)
+    return lines
+
+
+def finish(proc: subprocess.Popen, lines: list[str], timeout: float = 240) -> dict:
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, f'client failed:\n{out[-3000:]}\n{err[-6000:]}'
+    return _parse(''.join(lines) + out, err)['result']
+
+
+def rss_kib(pid: int) -> int:
+    for line in open(f'/proc/{pid}/status'):
+        if line.startswith('VmRSS:'):
+            return int(line.split()[1])
+    raise AssertionError(f'no VmRSS for {pid}')
+
+
+def test_goals_beyond_every_thread_count_all_run_or_are_refused_busy_at_once(pool_graph):
+    """More goals than executor threads of any node: none waits on a timeout."""
+    n = 20
+    assert n > DESIGN_SERVER_THREADS > EVALUATOR_THREADS and n > MAX_GOALS
+    goals = [{'method': 'cem', 'budget': 4, 'seed': s, 'options_json': '{"population": 2}'}
+             for s in range(n)]
+    res = run_child('goals', {'goals': goals, 'timeout': 300}, pool_graph.env,
+                    timeout=400)['results']
+    ok = [r for r in res if r['error_code'] == R_NONE]
+    busy = [r for r in res if r['error_code'] == R_BUSY]
+    assert len(ok) + len(busy) == n, [(r['error_code'], r['error_msg']) for r in res]
+    assert len(ok) >= MAX_GOALS and busy, (len(ok), len(busy))
+    assert all(r['calls_used'] == 4 and not r['aborted'] for r in ok)
+    assert all(r['aborted'] and r['calls_used'] == 0 and not r['bag_path']
+               and 'max_concurrent_goals' in r['error_msg'] for r in busy)
+    assert len({r['bag_path'] for r in ok}) == len(ok)
+    assert all(read_run(r['bag_path']).complete for r in ok)
+    # both simulators of the pool did work
+    for name in ('simulator', 'simulator_2'):
+        assert 'simulated' in log_of(pool_graph, name), pool_graph.logs()
+
+
+def test_goals_refused_up_front_by_the_table_of_checks(pool_graph):
+    """Each check of the design server's table answers with its code; none leaves a bag."""
+    before = set(pool_graph.bags.iterdir()) if pool_graph.bags.is_dir() else set()
+    nested = '{"a": ' * 1000 + '1' + '}' * 1000
+    goals = [
+        {'method': 'cem', 'backend': 'no_such_backend'},
+        {'method': 'cem', 'options_json': '{"population": 300}'},  # over max_batch 256
+        {'method': 'cem', 'options_json': '{"init": "bogus"}'},
+        {'method': 'cem', 'options_json': nested},
+        {'method': 'cem', 'options_json': json.dumps({'population': 'x' * 200_000})},
+        {'method': 'random', 'options_json': '{"batch": 4096}'},
+    ]
+    res = run_child('goals', {'goals': goals}, pool_graph.env)['results']
+    codes = [r['error_code'] for r in res]
+    assert codes == [R_UNKNOWN_TASK] + [R_INVALID_OPTIONS] * 5, [
+        (r['error_code'], r['error_msg'][:200]) for r in res]
+    assert 'no_such_backend' in res[0]['error_msg']
+    assert 'max_batch' in res[1]['error_msg'] and 'max_batch' in res[5]['error_msg']
+    assert 'bogus' in res[2]['error_msg']
+    assert all(len(r['error_msg']) <= 500 and r['aborted'] and r['calls_used'] == 0
+               for r in res)
+    after = set(pool_graph.bags.iterdir()) if pool_graph.bags.is_dir() else set()
+    assert after == before  # refused before a run began: no bag
+
+
+def test_cancel_takes_effect_while_an_evaluation_is_pending(pool_graph):
+    """Cancel right after the first iteration: the second iteration's evaluation is dropped."""
+    proc = start_optimize({'task': 'contain', 'method': 'cem', 'budget': 640,
+                           'options': {'population': 64}, 'cancel_after': 1},
+                          pool_graph.env)
+    res = finish(proc, wait_feedback(proc, 1))
+    assert res['status'] == 'canceled' and res['error_code'] == R_CANCELED, res
+    assert res['iterations'] == 1 and res['calls_used'] == 64, res
+    log = read_run(res['bag_path'])
+    assert log.complete and len(log.iterations) == 1
+    assert log.result['error_code'] == R_CANCELED
+
+
+def test_node_memory_stays_flat_over_goals(pool_graph):
+    """A short soak: every node's RSS after 12 more goals within 5 % of before."""
+    procs = pool_graph.graph.procs
+    goal = {'method': 'cem', 'budget': 8, 'options_json': '{"population": 4}'}
+    run_child('goals', {'goals': [dict(goal, seed=s) for s in range(4)]}, pool_graph.env)
+    before = {name: rss_kib(p.pid) for name, p in procs.items()}
+    for k in range(3):
+        res = run_child('goals', {'goals': [dict(goal, seed=10 + 4 * k + s)
+                                            for s in range(4)]}, pool_graph.env)['results']
+        assert all(r['error_code'] == R_NONE for r in res), res
+    after = {name: rss_kib(p.pid) for name, p in procs.items()}
+    growth = {name: after[name] / before[name] - 1 for name in before}
+    assert all(g < 0.05 for g in growth.values()), (growth, before, after)
+
+
+def test_a_simulator_killed_mid_run_its_shards_go_to_the_other_and_it_rejoins(pool_graph):
+    g = pool_graph
+    proc = start_optimize({'task': 'contain', 'method': 'cem', 'budget': 96,
+                           'options': {'population': 16}}, g.env)
+    lines = wait_feedback(proc, 1)
+    g.graph.kill('simulator_2')  # SIGKILL, mid-batch
+    res = finish(proc, lines)
+    assert res['status'] == 'succeeded' and res['calls_used'] == 96, (res, g.logs())
+    log = read_run(res['bag_path'])
+    assert log.complete and len(log.iterations) == 6
+    assert 'go to another worker' in log_of(g, 'evaluator'), g.logs()
+    # restarted, it is used again
+    restart(g, 'simulator_2')
+    before = log_of(g, 'simulator_2').count('simulated')
+    deadline = time.monotonic() + 60
+    while log_of(g, 'simulator_2').count('simulated') == before:
+        assert time.monotonic() < deadline, g.logs()
+        res = run_child('goals', {'goals': [{'method': 'cem', 'budget': 8,
+                                             'options_json': '{"population": 8}'}]},
+                        g.env)['results']
+        assert res[0]['error_code'] == R_NONE, res
+
+
+def test_all_simulators_killed_the_goal_is_answered_without_waiting_for_a_timeout(pool_graph):
+    """simulate_timeout is 600 s: an answer inside the child's 120 s is the fault path."""
+    g = pool_graph
+    proc = start_optimize({'task': 'contain', 'method': 'cem', 'budget': 4000,
+                           'options': {'population': 8}}, g.env)
+    lines = wait_feedback(proc, 1)
+    for name in ('simulator', 'simulator_2'):
+        os.kill(g.graph.procs[name].pid, signal.SIGKILL)
+    for name in ('simulator', 'simulator_2'):
+        g.graph.procs[name].wait(timeout=30)
+    res = finish(proc, lines, timeout=120)
+    assert res['status'] == 'aborted' and res['error_code'] == R_SIMULATION_FAILED, res
+    assert 'no simulator reachable' in res['error_msg'] or 'attempts failed' in \
+        res['error_msg'], res
+    log = read_run(res['bag_path'])
+    assert log.complete and len(log.iterations) == res['iterations'] >= 1
+    restart(g, 'simulator', 'simulator_2')
+
+
+def restart(g: Graph, *names: str) -> None:
+    """Restart killed processes and wait until each is ready again."""
+    ready = {name: log_of(g, name).count('simulator ready') for name in names}
+    for name in names:
+        g.graph.restart(name)
+    for name in names:
+        wait_for_log(g, name, 'simulator ready', 120, count=ready[name] + 1)
+
+
+def test_a_restarted_design_server_serves_a_client_at_once(pool_graph):
+    """The client sends its goal while discovery still shows the killed server."""
+    g = pool_graph
+    g.graph.kill('design_server')
+    g.graph.restart('design_server')
+    res = run_child('optimize', {'task': 'contain', 'method': 'cem', 'budget': 8,
+                                 'options': {'population': 4}}, g.env, timeout=300)['result']
+    assert res['status'] == 'succeeded' and res['calls_used'] == 8, (res, g.logs())
