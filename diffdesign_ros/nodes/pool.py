@@ -43,7 +43,7 @@ class ShardFailed(Exception):
 WorkerCall = Callable[[object, np.ndarray], dict]
 
 
-@dataclass
+@dataclass(eq=False)  # a batch is itself, not its values (kept in sets and dicts)
 class Batch:
     """One submitted batch and its results, filled shard by shard.
 
