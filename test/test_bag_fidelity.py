@@ -341,3 +341,21 @@ def test_recorded_qos_and_hashes_are_what_rclpy_publishers_offer(closed_bag, ins
         offered = graph[role]
         assert md['type_description_hash'] == offered.pop('hash'), role
         assert {k: entry[k] for k in offered} == offered, role
+
+
+def test_replay_takes_the_recorded_durability(closed_bag, tmp_path):
+    """The replay node latches what the recorded publisher latched; old bags replay volatile."""
+    from diffdesign_ros.bags.reader import recorded_durability
+
+    got = recorded_durability(closed_bag)
+    want = {DEFAULT_TOPICS[role]: durability for role, (durability, _) in EXPECTED_QOS.items()}
+    assert got == want
+    assert got[DEFAULT_TOPICS['goal']] == 'transient_local'
+    assert got[DEFAULT_TOPICS['candidates']] == 'volatile'
+    old = tmp_path / 'old'
+    old.mkdir()
+    meta = yaml.safe_load((closed_bag / 'metadata.yaml').read_text())
+    for entry in meta['rosbag2_bagfile_information']['topics_with_message_count']:
+        entry['topic_metadata']['offered_qos_profiles'] = ''  # what the recorder wrote before
+    (old / 'metadata.yaml').write_text(yaml.safe_dump(meta))
+    assert set(recorded_durability(old).values()) == {'volatile'}

@@ -99,6 +99,27 @@ def _stamp(header) -> int:
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
+def recorded_durability(path: str | Path) -> dict[str, str]:
+    """Topic -> the durability its recorded publisher offered (metadata.yaml, version 9).
+
+    ``'transient_local'`` when any recorded publisher of the topic offered it, else
+    ``'volatile'`` (also for bags that recorded no QoS).
+    """
+    import yaml  # noqa: PLC0415
+
+    meta = yaml.safe_load((Path(path) / 'metadata.yaml').read_text())
+    info = meta.get('rosbag2_bagfile_information', meta)
+    out = {}
+    for entry in info.get('topics_with_message_count', []):
+        topic = entry['topic_metadata']
+        profiles = topic.get('offered_qos_profiles') or []
+        if isinstance(profiles, str):  # metadata before version 9: one YAML string
+            profiles = yaml.safe_load(profiles) or []
+        durable = any(p.get('durability') == 'transient_local' for p in profiles)
+        out[topic['name']] = 'transient_local' if durable else 'volatile'
+    return out
+
+
 def raw_messages(path: str | Path, *, require_run: bool = True):
     """Yield ``(topic, msgtype, log_time_ns, cdr_bytes)`` of a bag in log-time order.
 

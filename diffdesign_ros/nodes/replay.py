@@ -3,7 +3,9 @@
 Reads the bag with :func:`diffdesign_ros.bags.reader.raw_messages` and publishes each
 message's recorded CDR bytes unchanged on its recorded topic, keeping the recorded gaps
 divided by ``rate`` (``rate=0``: as fast as possible). Publishers are reliable with a history
-deep enough for the whole bag, so a subscriber matched before the start receives every message.
+deep enough for the whole bag, so a subscriber matched before the start receives every message,
+and keep the durability the recorded publisher offered: the goal, task spec and result are
+latched (transient local) again, as ``ros2 bag play`` replays them.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ def replay(bag: str | Path, *, rate: float = 1.0, wait_subscribers: int = 0,
         ReliabilityPolicy,
     )
 
-    from diffdesign_ros.bags.reader import raw_messages  # noqa: PLC0415
+    from diffdesign_ros.bags.reader import raw_messages, recorded_durability  # noqa: PLC0415
 
     if rate < 0:
         raise ValueError(f'rate must be >= 0 (0 = as fast as possible), got {rate}')
@@ -52,14 +54,18 @@ def replay(bag: str | Path, *, rate: float = 1.0, wait_subscribers: int = 0,
     if own:
         rclpy.init()
     node = rclpy.create_node('diffdesign_replay')
-    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(10, len(messages)),
-                     reliability=ReliabilityPolicy.RELIABLE,
-                     durability=DurabilityPolicy.VOLATILE)
+    durability = recorded_durability(bag)
+
+    def qos(topic: str) -> QoSProfile:
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(10, len(messages)),
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy[durability.get(topic, 'volatile').upper()])
+
     try:
         pubs = {}
         for topic, msgtype, _, _ in messages:
             if topic not in pubs:
-                pubs[topic] = node.create_publisher(message_class(msgtype), topic, qos)
+                pubs[topic] = node.create_publisher(message_class(msgtype), topic, qos(topic))
         deadline = time.monotonic() + wait_timeout
         while wait_subscribers and time.monotonic() < deadline and any(
                 p.get_subscription_count() < wait_subscribers for p in pubs.values()):
