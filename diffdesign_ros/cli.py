@@ -108,6 +108,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from diffdesign_ros.benchmarks.dds import main as bench_dds  # noqa: PLC0415
 
         return bench_dds(['--json'] if args.json else [])
+    if args.what == 'reliability':
+        from diffdesign_ros.benchmarks.reliability import main as bench_rel  # noqa: PLC0415
+
+        return bench_rel(['--json'] if args.json else [])
     if args.what == 'sample':
         from diffdesign_ros.benchmarks.sample import main as bench_sample  # noqa: PLC0415
 
@@ -331,10 +335,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser('bench', help='benchmarks (see BENCHMARKS.md)')
-    p.add_argument('what', choices=['sim', 'gns', 'dds', 'sample'],
+    p.add_argument('what', choices=['sim', 'gns', 'dds', 'sample', 'reliability'],
                    help='sim: ground-truth simulator vs NumPy; gns: learned simulator vs '
                    'ground truth; dds: evaluate over DDS vs in process; sample: '
-                   'SampleDesigns (16 designs) over DDS vs the prior in process')
+                   'SampleDesigns (16 designs) over DDS vs the prior in process; '
+                   'reliability: two simulators vs one, 32 goals at once, SIGKILL and '
+                   'cancel latency, memory over 100 goals (python -m '
+                   'diffdesign_ros.benchmarks.reliability --help for its options)')
     p.add_argument('--weights', help='gns / sample: weights file (default: the shipped one; '
                    "sample: Contain's prior)")
     p.add_argument('--threads', type=int,
