@@ -214,6 +214,27 @@ def restart(g: Graph, *names: str) -> None:
         wait_for_log(g, name, 'simulator ready', 120, count=ready[name] + 1)
 
 
+def test_an_evaluator_killed_mid_run_ends_the_goal_fast_and_is_used_again(pool_graph):
+    """evaluate_timeout is 600 s: an answer inside the child's 120 s is the fault path."""
+    g = pool_graph
+    proc = start_optimize({'task': 'contain', 'method': 'cem', 'budget': 4000,
+                           'options': {'population': 8}}, g.env)
+    lines = wait_feedback(proc, 1)
+    joined = log_of(g, 'evaluator').count('joined the pool')
+    g.graph.kill('evaluator')
+    res = finish(proc, lines, timeout=120)
+    assert res['status'] == 'aborted' and res['error_code'] == R_SIMULATION_FAILED, res
+    assert 'evaluate' in res['error_msg'], res
+    log = read_run(res['bag_path'])
+    assert log.complete and len(log.iterations) == res['iterations'] >= 1
+    g.graph.restart('evaluator')
+    wait_for_log(g, 'evaluator', 'joined the pool', 120, count=joined + 2)
+    res = run_child('goals', {'goals': [{'method': 'cem', 'budget': 8,
+                                         'options_json': '{"population": 8}'}]},
+                    g.env)['results']
+    assert res[0]['error_code'] == R_NONE, (res, g.logs())
+
+
 def test_a_restarted_design_server_serves_a_client_at_once(pool_graph):
     """The client sends its goal while discovery still shows the killed server."""
     g = pool_graph
