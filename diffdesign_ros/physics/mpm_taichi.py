@@ -24,7 +24,9 @@ Speed comes from these Taichi patterns, measured on this code (``bench/mpm_engin
   node (a per-node bitmask), see :func:`_kernels`' ``advance``;
 * particle and grid arrays are ``ti.ndarray`` passed as kernel arguments, so the kernels
   compile once per process for any batch size, particle count and segment count (fields,
-  ``ti.template()`` arguments, compile once per field set, i.e. for every new state).
+  ``ti.template()`` arguments, compile once per field set, i.e. for every new state); the
+  vector ones are made by :func:`_vector_ndarray`, which frees them with their state or
+  colliders (Taichi 1.7 itself frees only scalar ndarrays before the program ends).
 
 Bit for bit the same results as the scalar kernels (and as Warp and the NumPy reference on
 x86-64): no multiply-add is fused, no operation is reordered, and the work that is skipped is
@@ -41,6 +43,7 @@ import contextlib
 import io
 import os
 import sys
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -530,6 +533,36 @@ def _kernels() -> dict:
     return _KERNELS
 
 
+def _release_ndarray(prog, handle) -> None:
+    """Free the memory of ndarray ``handle`` of program ``prog`` if that is still the program.
+
+    After ``ti.init`` / ``ti.reset`` the old program has freed its ndarrays itself, and a new
+    ndarray of the new program may sit at the same address: then nothing is freed.
+    """
+    ti = _TI
+    if ti is not None and ti.lang.impl.get_runtime().prog is prog:
+        prog.delete_ndarray(handle)
+
+
+def _vector_ndarray(width: int, shape):
+    """Return a float32 ``width``-vector Taichi ndarray whose memory is freed with it.
+
+    Taichi 1.7 frees an ndarray's memory when the Python object is collected only for scalar
+    ndarrays (``ScalarNdarray.__del__``); vector and matrix ndarrays have no ``__del__`` and
+    keep their memory until the program ends. A solver makes such arrays for every state and
+    every set of colliders, so without this every rollout would keep its state and node
+    normals for good (0.68 MB for 16 designs of ``contain``), and every solver rebuilt for a
+    new batch size its grid. The finalizer does what ``__del__`` does for scalars; on a Taichi
+    whose vector ndarrays free themselves (a ``__del__``) nothing is added.
+    """
+    ti = _ensure_taichi()
+    arr = ti.Vector.ndarray(width, ti.f32, shape=shape)
+    if getattr(type(arr), '__del__', None) is None:
+        fin = weakref.finalize(arr, _release_ndarray, _program(), arr.arr)
+        fin.atexit = False  # the program frees everything when the process ends
+    return arr
+
+
 def _ndarray(values: np.ndarray, kind: str):
     """Return a flat Taichi ndarray of ``values``.
 
@@ -547,7 +580,7 @@ def _ndarray(values: np.ndarray, kind: str):
             values = values.reshape(-1)
             arr = ti.ndarray(ti.f32, shape=values.size)
         else:
-            arr = ti.Vector.ndarray(width, ti.f32, shape=len(values))
+            arr = _vector_ndarray(width, len(values))
     arr.from_numpy(values)
     return arr
 
@@ -604,8 +637,7 @@ def _packed_state(x: np.ndarray, v: np.ndarray, C: np.ndarray, J: np.ndarray) ->
     n_pk = -(-n // LANES)
     rows = np.pad(rows, ((0, 0), (0, n_pk * LANES - n), (0, 0)), mode='edge')
     rows = np.ascontiguousarray(np.moveaxis(rows, -1, 0).reshape(N_ROWS, b * n_pk, LANES))
-    ti = _ensure_taichi()
-    arr = ti.Vector.ndarray(LANES, ti.f32, shape=(N_ROWS, b * n_pk))
+    arr = _vector_ndarray(LANES, (N_ROWS, b * n_pk))
     arr.from_numpy(rows)
     return arr
 

@@ -1,0 +1,87 @@
+"""The ground-truth simulator's memory stays flat over repeated rollouts.
+
+A long-running simulator node rolls out batch after batch, so whatever a rollout allocates
+must be released with it. The rollouts run in a fresh child process (Taichi's program and
+its arrays are per process; the kernels run on one thread). After a warm-up that compiles
+the kernels and fills the allocators' pools, the test measures the resident set size over
+many short rollouts of small batches with a new goal each time, alternating batch sizes (a
+CEM run's last batch may be smaller, which rebuilds the solver's grids) and asking for every
+frame now and then (as the node does while it publishes states).
+
+Measured on this loop (2-core x86-64, Taichi 1.7.4): while the solver's vector ndarrays were
+never freed, every rollout kept about 390 kB (its state and node normals, and the grid of
+each rebuilt solver); with them freed, 300 rollouts grow the resident set by 0 to a few
+pages. The threshold sits an order of magnitude from both.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+ROLLOUTS = 300
+MAX_KB_PER_ROLLOUT = 40.0
+
+CHILD = r'''
+import json
+import os
+import sys
+from dataclasses import replace
+
+import numpy as np
+
+from diffdesign_ros.physics.mpm_taichi import stdout_to_stderr
+from diffdesign_ros.physics.simulator import GroundTruthSimulator
+from diffdesign_ros.physics.tasks import load_task
+
+rollouts = int(sys.argv[1])
+page = os.sysconf('SC_PAGE_SIZE')
+
+
+def rss_kb():
+    with open('/proc/self/statm') as f:
+        return int(f.read().split()[1]) * page / 1e3
+
+
+base = load_task('contain')
+base = replace(base, sim=replace(base.sim, frames=2, substeps_per_frame=2))
+(xl, xh), (yl, yh) = base.goal_range
+rng = np.random.default_rng(0)
+with stdout_to_stderr():
+    sim = GroundTruthSimulator('taichi')
+
+
+def one(i):
+    task = base.with_goal((rng.uniform(xl, xh), rng.uniform(yl, yh)))
+    designs = rng.uniform(task.lower, task.upper, size=(4 if i % 2 == 0 else 3, task.design_dim))
+    with stdout_to_stderr():
+        roll = sim.rollout(task, designs, return_frames=i % 4 == 1)
+    assert np.isfinite(roll.final_positions).all()
+
+
+for i in range(40):
+    one(i)
+start = rss_kb()
+for i in range(rollouts):
+    one(i)
+print(json.dumps({'kb_per_rollout': (rss_kb() - start) / rollouts,
+                  'start_mb': start / 1e3}))
+'''
+
+
+@pytest.mark.skipif(not Path('/proc/self/statm').is_file(), reason='needs /proc (Linux)')
+def test_rollouts_do_not_grow_memory():
+    """RSS growth per rollout after a warm-up stays far below what a leaked array costs."""
+    pytest.importorskip('taichi')
+    env = {**os.environ, 'OMP_NUM_THREADS': '1'}
+    proc = subprocess.run([sys.executable, '-c', CHILD, str(ROLLOUTS)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got['kb_per_rollout'] < MAX_KB_PER_ROLLOUT, got
