@@ -25,12 +25,26 @@ R_CANCELED, R_BUSY = 6, 9
 DESIGN_SERVER_THREADS, EVALUATOR_THREADS = 16, 8  # run_node(threads=...) of the nodes
 
 
+SHARD, SIM_MAX_BATCH = 8, 32  # evaluator shard_size, simulator max_batch (both -p)
+
+
 @pytest.fixture(scope='module')
 def pool_graph(install_prefix, tmp_path_factory):
-    """Two simulators, the evaluator, a design server limited to MAX_GOALS goals."""
-    g = Graph(tmp_path_factory.mktemp('pool_graph'), run_domain(3), simulators=2,
-              design_server=['-p', f'max_concurrent_goals:={MAX_GOALS}'],
-              simulator=['-p', 'publish_states:=false'])
+    """Two simulators, the evaluator, a design server limited to MAX_GOALS goals.
+
+    The limit comes from a params file of our own (the shipped one, edited); the evaluator's
+    shard size and the simulators' max_batch from ``-p`` on the command line.
+    """
+    tmp = tmp_path_factory.mktemp('pool_graph')
+    shipped = (ROOT / 'config' / 'nodes.yaml').read_text()
+    assert 'max_concurrent_goals: 64 ' in shipped
+    params = tmp / 'nodes.yaml'
+    params.write_text(shipped.replace('max_concurrent_goals: 64 ',
+                                      f'max_concurrent_goals: {MAX_GOALS} '))
+    g = Graph(tmp, run_domain(3), simulators=2,
+              evaluator=['-p', f'shard_size:={SHARD}'],
+              simulator=['-p', 'publish_states:=false', '-p', f'max_batch:={SIM_MAX_BATCH}'])
+    g.graph.params_file = params
     g.graph.start()
     wait_for_log(g, 'evaluator', 'simulator /simulator_2/simulate joined the pool', 120)
     wait_for_log(g, 'evaluator', 'simulator /simulate joined the pool', 120)
@@ -102,12 +116,36 @@ def test_goals_beyond_every_thread_count_all_run_or_are_refused_busy_at_once(poo
     assert len(ok) >= MAX_GOALS and busy, (len(ok), len(busy))
     assert all(r['calls_used'] == 4 and not r['aborted'] for r in ok)
     assert all(r['aborted'] and r['calls_used'] == 0 and not r['bag_path']
-               and 'max_concurrent_goals' in r['error_msg'] for r in busy)
+               and f'{MAX_GOALS} goals are running' in r['error_msg'] for r in busy)
     assert len({r['bag_path'] for r in ok}) == len(ok)
-    assert all(read_run(r['bag_path']).complete for r in ok)
+    logs = [read_run(r['bag_path']) for r in ok]
+    assert all(log.complete for log in logs)
+    # They ran at the same time: the most runs in flight at one instant (first candidate
+    # batch to the end of the last evaluation) is far above the 1 of a serial server.
+    spans = [(log.iterations[0].stamp_ns,
+              log.iterations[-1].stamp_ns + int(log.iterations[-1].compute_seconds * 1e9))
+             for log in logs]
+    in_flight = max(sum(a <= t < b for a, b in spans) for t, _ in spans)
+    assert in_flight >= 4, spans
     # both simulators of the pool did work
     for name in ('simulator', 'simulator_2'):
         assert 'simulated' in log_of(pool_graph, name), pool_graph.logs()
+
+
+def test_the_real_nodes_obey_their_command_line_parameters(pool_graph):
+    """shard_size (evaluator) and max_batch (simulator) given with -p, not their defaults."""
+    sizes = [int(line.split('simulated ')[1].split()[0])
+             for name in ('simulator', 'simulator_2')
+             for line in log_of(pool_graph, name).splitlines() if 'simulated ' in line]
+    assert sizes and max(sizes) <= SHARD, sizes
+    from diffdesign_ros.physics.tasks import load_task
+
+    task = load_task('contain')
+    x = task.random_design(SIM_MAX_BATCH + 1, seed=0)
+    out = run_child('simulate', {'task': 'contain', 'batch_size': len(x),
+                                 'dim': task.design_dim, 'data': x.reshape(-1).tolist()},
+                    pool_graph.env)
+    assert out['error_code'] == 3 and f'max_batch {SIM_MAX_BATCH}' in out['error_msg'], out
 
 
 def test_goals_refused_up_front_by_the_table_of_checks(pool_graph):
