@@ -143,7 +143,8 @@ def mode_evaluate(payload: dict) -> dict:
         wait_for(future.done, 300, 'evaluate response')
         resp = future.result()
         out.append({'error_code': resp.error_code, 'error_msg': resp.error_msg,
-                    'energies': list(resp.energies), 'simulator_calls': resp.simulator_calls})
+                    'energies': list(resp.energies), 'gradients': list(resp.gradients),
+                    'simulator_calls': resp.simulator_calls})
     spin.close()
     return {'responses': out}
 

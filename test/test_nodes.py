@@ -235,6 +235,17 @@ def test_learned_backend_simulates_and_adam_gets_gradients_over_dds(graph):
     assert out['error_code'] == 0, out['error_msg']
     np.testing.assert_allclose(out['energies'], LearnedSimulator().energy(task, x), atol=1e-6)
 
+    # Evaluate's gradients over DDS are energy_and_grad's in process, row-major B x D
+    xs = task.random_design(2, seed=5)
+    req = {'task': 'contain', 'backend': 'learned', 'want_gradient': True, 'batch_size': 2,
+           'dim': task.design_dim, 'data': xs.reshape(-1).tolist()}
+    (got,) = run_child('evaluate', {'requests': [req]}, graph.env)['responses']
+    assert got['error_code'] == E_NONE, got['error_msg']
+    e, g = LearnedSimulator().energy_and_grad(task, xs)
+    np.testing.assert_allclose(got['energies'], e, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(np.reshape(got['gradients'], xs.shape), g, rtol=1e-4, atol=1e-6)
+    assert np.abs(g).max() > 0 and got['simulator_calls'] == 2
+
     goals = [{'method': 'adam', 'budget': 4, 'seed': 1,
               'options_json': '{"batch": 2, "lr": 0.05}'}]  # backend: learned by default
     res = run_child('goals', {'goals': goals}, graph.env)['results'][0]
