@@ -5,9 +5,11 @@ a task within its bounds, a new goal c for every batch, the batch sizes cycling 
 ``--batches``, e.g. ``16,7`` for a CEM run whose last batch is smaller), optionally asking
 for every frame (as the node does while it publishes states), and computes the energies as
 the node does. Every ``--every`` rollouts it prints one JSON line: resident set size (from
-``/proc/self/statm``) and, with ``--tracemalloc``, the Python-heap bytes traced; at the end a
-summary with the growth per rollout after the warm-up (RSS and Python heap: the difference is
-native memory) and, with ``--tracemalloc``, the allocation sites that grew most.
+``/proc/self/statm``), what glibc's malloc has handed out and keeps free (``mallinfo2``)
+and, with ``--tracemalloc``, the Python-heap bytes traced; at the end a summary with the
+growth per rollout after the warm-up and, with ``--tracemalloc``, the allocation sites that
+grew most. RSS that grows while malloc's bytes in use and the Python heap stay flat is memory
+malloc keeps free, not a leak. (``--tracemalloc`` costs memory itself: read RSS without it.)
 
 Usage::
 
@@ -21,6 +23,7 @@ Only the ground truth's process is measured (no DDS); the simulator runs on one 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import sys
@@ -38,6 +41,28 @@ def rss_mb() -> float:
     """Resident set size of this process [MB], from ``/proc/self/statm``."""
     with open('/proc/self/statm') as f:
         return int(f.read().split()[1]) * PAGE / 1e6
+
+
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in (
+        'arena', 'ordblks', 'smblks', 'hblks', 'hblkhd', 'usmblks', 'fsmblks', 'uordblks',
+        'fordblks', 'keepcost')]
+
+
+def malloc_mb() -> tuple[float, float] | None:
+    """Bytes glibc's malloc has handed out and holds free [MB] (``mallinfo2``), or None.
+
+    In use is ``uordblks + hblkhd`` (heap chunks in use plus mmapped chunks); free is
+    ``fordblks``: memory malloc keeps for reuse, which counts in the RSS without being held
+    by anyone (fragmentation, an untrimmed heap top).
+    """
+    try:
+        fn = ctypes.CDLL(None).mallinfo2
+    except (AttributeError, OSError):
+        return None
+    fn.restype = _MallInfo2
+    info = fn()
+    return (info.uordblks + info.hblkhd) / 1e6, info.fordblks / 1e6
 
 
 def make_batch(task, rng: np.random.Generator, batch: int):
@@ -94,6 +119,9 @@ def main(argv: list[str] | None = None) -> int:
         one(args.warmup + i)
         if (i + 1) % args.every == 0 or i + 1 == args.rollouts:
             row = {'rollouts': i + 1, 'rss_mb': round(rss_mb(), 2)}
+            heap = malloc_mb()
+            if heap is not None:
+                row['malloc_used_mb'], row['malloc_free_mb'] = (round(v, 2) for v in heap)
             if args.tracemalloc:
                 row['py_heap_mb'] = round(tracemalloc.get_traced_memory()[0] / 1e6, 3)
             samples.append(row)

@@ -10,8 +10,8 @@ frame now and then (as the node does while it publishes states).
 
 Measured on this loop (2-core x86-64, Taichi 1.7.4): while the solver's vector ndarrays were
 never freed, every rollout kept about 390 kB (its state and node normals, and the grid of
-each rebuilt solver); with them freed, 300 rollouts grow the resident set by 0 to a few
-pages. The threshold sits an order of magnitude from both.
+each rebuilt solver); with them freed, the growth measured here is 0. The threshold sits an
+order of magnitude below the leak.
 """
 
 from __future__ import annotations
@@ -67,11 +67,16 @@ def one(i):
 
 for i in range(40):
     one(i)
-start = rss_kb()
+# RSS after every rollout. A leak grows it steadily; the allocators' pools make it step up
+# and down. The growth counted is from the highest sample of the first window to the lowest
+# of the last, so a step that comes back does not count and a leak counts in full.
+samples = []
 for i in range(rollouts):
     one(i)
-print(json.dumps({'kb_per_rollout': (rss_kb() - start) / rollouts,
-                  'start_mb': start / 1e3}))
+    samples.append(rss_kb())
+w = rollouts // 6
+print(json.dumps({'kb_per_rollout': (min(samples[-w:]) - max(samples[:w])) / (rollouts - w),
+                  'first_mb': samples[0] / 1e3, 'last_mb': samples[-1] / 1e3}))
 '''
 
 
