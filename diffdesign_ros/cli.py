@@ -225,7 +225,7 @@ def cmd_dataset(args: argparse.Namespace) -> int:
 
 
 def _method_table(items: list[str] | None, kind, flag: str) -> dict:
-    """``['adam=learned', ...]`` -> ``{'adam': 'learned'}``; SystemExit on a malformed item."""
+    """``['adam=learned', ...]`` -> ``{'adam': 'learned'}``; ValueError on a malformed item."""
     out = {}
     for item in items or []:
         method, sep, value = item.partition('=')
@@ -234,7 +234,7 @@ def _method_table(items: list[str] | None, kind, flag: str) -> dict:
                 raise ValueError
             out[method] = kind(value)
         except ValueError:
-            raise SystemExit(f'{flag}: expected METHOD=VALUE, got {item!r}') from None
+            raise ValueError(f'{flag}: expected METHOD=VALUE, got {item!r}') from None
     return out
 
 
@@ -252,12 +252,12 @@ def cmd_baselines(args: argparse.Namespace) -> int:
         try:
             given = json.loads(args.options)
         except json.JSONDecodeError as exc:
-            raise SystemExit(f'--options: not JSON: {exc}') from None
+            raise ValueError(f'--options: not JSON: {exc}') from None
         if not isinstance(given, dict):
-            raise SystemExit('--options: expected a JSON object {"method": {...}}')
+            raise ValueError('--options: expected a JSON object {"method": {...}}')
         unknown = set(given) - set(args.methods)
         if unknown:
-            raise SystemExit(f'--options: names methods not run: {sorted(unknown)}')
+            raise ValueError(f'--options: names methods not run: {sorted(unknown)}')
         options = {**options, **given}
     cfg = BaselineConfig(variants=tuple(args.variants), methods=tuple(args.methods),
                          n_tasks=args.tasks, budget=args.budget,
@@ -268,13 +268,16 @@ def cmd_baselines(args: argparse.Namespace) -> int:
 
     weights = Path(args.weights or DEFAULT_WEIGHTS)
     if not weights.is_file():
-        raise SystemExit(f'--weights: no such file: {weights}')
+        raise ValueError(f'--weights: no such file: {weights}')
     tag = f'{weights.name} sha256:{hashlib.sha256(weights.read_bytes()).hexdigest()[:16]}'
     # --report runs nothing: the weights' hash is enough to match the stored runs
     model = None if args.report else make_simulator('learned', weights=str(weights))
     summary = run_baselines(cfg, model, bag_dir=args.bags, runs_dir=Path(args.out) / 'runs',
                             model_tag=tag, progress=not args.quiet, report_only=args.report,
                             goals=args.goals)
+    if args.report and not summary['reused_runs']:
+        raise ValueError(f'--report: no finished runs in {Path(args.out) / "runs"}; run '
+                         'without --report first (or give --out the folder of a study)')
     if summary['reused_runs']:
         print(f'reused {summary["reused_runs"]} finished run(s) from {Path(args.out) / "runs"}')
     if summary['missing_runs']:
