@@ -289,6 +289,85 @@ def test_sigkill_leaves_every_completed_iteration(tmp_path):
     assert [it.iteration for it in run.iterations] == list(range(8))
 
 
+def _record_until_killed(bag: Path, kill_at: int) -> int:
+    """Record a 2-iteration run in a forked child that dies at its ``kill_at``-th file step.
+
+    The file steps are every ``os.fsync`` and ``os.replace`` of the recorder (each flush and
+    the final compaction write a file and metadata.yaml: data, fsync, rename, fsync of the
+    folder). The child ``os._exit``s *before* the step, as a SIGKILL there would leave it,
+    with a temporary file cut to half its size. Returns the child's count of steps (it
+    finishes when ``kill_at`` is past the last one).
+    """
+    import diffdesign_ros.bags.recorder as recorder
+
+    read_end, write_end = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: instrument, record, report
+        os.close(read_end)
+        steps = {'n': 0}
+        real_fsync, real_replace = os.fsync, os.replace
+
+        def step(tmp: str | None = None) -> None:
+            steps['n'] += 1
+            if steps['n'] == kill_at:
+                if tmp is not None and os.path.exists(tmp):
+                    os.truncate(tmp, os.path.getsize(tmp) // 2)
+                os._exit(137)
+
+        class _Os:
+            def __getattr__(self, name):
+                return getattr(os, name)
+
+            @staticmethod
+            def fsync(fd):
+                step()
+                return real_fsync(fd)
+
+            @staticmethod
+            def replace(src, dst):
+                step(str(src))
+                return real_replace(src, dst)
+
+        recorder.os = _Os()
+        try:
+            spec = RunSpec(task='contain', method='random', budget=8, options={'batch': 4})
+            run_optimization(spec, load_task('contain'), lambda x, i: ((x ** 2).sum(1), len(x)),
+                             observers=(RunRecorder(bag, spec, 'faulted'),))
+            os.write(write_end, str(steps['n']).encode())
+        finally:
+            os._exit(0)
+    os.close(write_end)
+    _, status = os.waitpid(pid, 0)
+    with os.fdopen(read_end) as f:
+        reported = f.read()
+    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) in (0, 137), status
+    return int(reported) if reported else -1
+
+
+def test_a_kill_at_any_file_step_of_a_flush_or_the_compaction_loses_nothing_completed(
+        tmp_path):
+    total = _record_until_killed(tmp_path / 'clean', 0)
+    # flushes: goal and task, 2 iterations, the result; the compaction; 2 files, 3 steps each
+    assert total == 30
+    done_before: list[int] = []
+    for k in range(1, total + 1):
+        bag = tmp_path / f'killed_{k}'
+        assert _record_until_killed(bag, k) == -1  # it died at step k
+        try:
+            run = read_run(bag)
+        except BagError as exc:  # killed before the first metadata.yaml existed
+            assert 'no metadata.yaml' in str(exc) and not done_before, (k, exc)
+            continue
+        iterations = [it.iteration for it in run.iterations]
+        assert iterations == list(range(len(iterations))), (k, iterations)
+        assert not done_before or len(iterations) >= done_before[-1], (k, done_before)
+        done_before.append(len(iterations))
+        if run.complete:
+            assert len(iterations) == 2
+    assert done_before[-1] == 2 and done_before.count(2) >= 6  # the compaction's steps
+    assert read_run(tmp_path / 'clean').complete
+
+
 def test_truncated_and_foreign_bags_give_clear_errors(tmp_path):
     spec = RunSpec(task='contain', method='random', budget=8, options={'batch': 4})
     _record(tmp_path / 'bag', spec)
