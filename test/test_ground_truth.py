@@ -1,6 +1,7 @@
 """Ground-truth MLS-MPM environment: invariants of the batched simulator."""
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -137,3 +138,38 @@ def test_bad_input_is_rejected_before_simulating(sim):
         sim.rollout(task, np.full((2, 16), np.nan))
     with pytest.raises(ValueError, match='outside its bounds'):
         sim.rollout(task, np.full((1, 16), 1.0))
+
+
+#: Energy of the flat tool on Contain's default goal c = (0.5, 0.2), from the Taichi engine
+#: (150 frames, float32) when the physics was last changed on purpose. It pins the physics: a
+#: change of grid, substeps, material, tool collision or energy that moves this number is a
+#: change of the environment, and whoever makes it on purpose records the new value here.
+FLAT_CONTAIN_ENERGY = -0.12486207077977196
+
+
+def test_the_simulation_settings_are_the_task_tables():
+    import yaml
+
+    root = Path(__file__).resolve().parents[1]
+    table = yaml.safe_load((root / 'config' / 'tasks.yaml').read_text())['simulation']
+    assert table == {'frames': 150, 'substeps_per_frame': 25, 'frame_dt': 0.01, 'n_grid': 64,
+                     'particles_per_box_side': 16, 'bulk_modulus': 400.0, 'gravity': 9.8,
+                     'wall_cells': 3, 'tool_radius': 0.008, 'goal_points': 64}
+    for name in available_tasks():
+        task = load_task(name)
+        for key, value in table.items():
+            assert getattr(task.sim, key) == value, (name, key)
+        assert task.sim.tool_friction == 0.5  # not in the table: the code's value, pinned
+        assert task.seed == 0  # the goal points' seed
+    pts = load_task('contain').goal_points()
+    np.testing.assert_array_equal(pts, load_task('contain').goal_points())
+    assert pts.shape == (64, 2)
+
+
+def test_the_flat_tool_energy_is_the_recorded_value_on_both_engines():
+    task = load_task('contain')
+    x = np.concatenate([task.flat_design(1), task.random_design(1, seed=3)])
+    taichi = GroundTruthSimulator('taichi').energy(task, x)
+    assert abs(taichi[0] - FLAT_CONTAIN_ENERGY) < 1e-6, taichi
+    warp = GroundTruthSimulator('warp').energy(task, x)  # end to end through the other engine
+    np.testing.assert_allclose(warp, taichi, atol=1e-6)

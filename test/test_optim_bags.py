@@ -90,6 +90,24 @@ def quadratic_grad(designs: np.ndarray, iteration: int):
     return e, 2 * (designs - TARGET), n
 
 
+def test_random_search_and_adam_repeat_exactly_under_a_seed():
+    for method, options in (('random', {'batch': 8}), ('adam', {'batch': 4, 'lr': 0.05,
+                                                                'init': 'random'})):
+        spec = RunSpec(task='contain', method=method, budget=64, seed=3, options=options)
+        runs = []
+        for seed in (3, 3, 4):
+            log = Log()
+            res = run_optimization(RunSpec(**{**spec.__dict__, 'seed': seed}), TASK,
+                                   quadratic, evaluate_grad=quadratic_grad, observers=(log,))
+            designs = np.concatenate([b.designs for k, b in log.events if k == 'candidates'])
+            runs.append((res, designs))
+        (a, xa), (b, xb), (c, xc) = runs
+        np.testing.assert_array_equal(xa, xb)  # every batch, not only the best
+        np.testing.assert_array_equal(a.best_design, b.best_design)
+        assert a.best_energy == b.best_energy and a.calls_used == b.calls_used == 64
+        assert not np.array_equal(xa, xc), method  # another seed, another run
+
+
 def test_adam_descends_with_gradients_and_counts_them():
     spec = RunSpec(task='contain', method='adam', budget=400, seed=1,
                    options={'batch': 4, 'lr': 0.05})
