@@ -1,6 +1,6 @@
 """Baseline curves: best energy vs simulator calls for Adam and CEM from random designs.
 
-The paper's baselines (its Figure "simple task"): Adam through the learned simulator and CEM
+The paper's baselines (its Figure "simple task"): Adam through a simulator and CEM
 (over the learned or the ground-truth backend, ``backends``), started from random designs, on
 held-out Contain tasks with and without the tool shift. For every (task variant, method,
 held-out goal c) one run of ``budget`` calls (or the method's own entry in ``budgets``) is made
@@ -50,7 +50,7 @@ class BaselineConfig:
         checkpoints: calls at which the curves are read (must be <= budget).
         options: method options by method (``init`` is forced to ``'random'``).
         backends: optimiser backend by method (``learned`` or ``ground_truth``; default
-            learned; Adam needs ``learned``: it takes the learned simulator's gradients).
+            learned; both give Adam its gradients, ``energy_and_grad``).
         budgets: calls per run by method, overriding ``budget`` (checkpoints past a method's
             budget stay empty for it).
         seed: seed of the held-out goals (runs use seeds 0..n_tasks-1).
@@ -107,9 +107,6 @@ class BaselineConfig:
             if self.budget_of(m) not in self.checkpoints:
                 raise ValueError(f'the budget of {m} ({self.budget_of(m)}) must be one of the '
                                  'checkpoints, so its final best is on the curve')
-        if 'adam' in self.methods and self.backend_of('adam') != 'learned':
-            raise ValueError('adam takes gradients of the learned simulator: its backend '
-                             'must be learned')
 
 
 def heldout_goals(task_name: str, n: int, seed: int) -> list[tuple[float, float]]:

@@ -122,7 +122,7 @@ def run_campaign(cfg: CampaignConfig, out_dir: str | Path, *, progress: bool = T
     grad_methods = [m for m in cfg.methods if get_method(m).needs_gradient]
     if grad_methods and not hasattr(sim, 'energy_and_grad'):
         raise ValueError(f'method(s) {", ".join(grad_methods)} need gradients; backend '
-                         f'{cfg.backend!r} has none (use the learned backend)')
+                         f'{cfg.backend!r} has no energy_and_grad')
     summary = {'planned': len(plan), 'skipped_complete': 0, 'moved_partial': 0, 'ran': 0,
                'failed': 0, 'busy': [], 'bags': []}
     runs = plan

@@ -215,7 +215,7 @@ def diffusion_tell(state: DiffusionState, designs: np.ndarray, energies: np.ndar
     o = state.options
     if state.pending == 'guide':
         if grads is None:
-            raise ValueError('energy guidance needs gradients (the learned backend)')
+            raise ValueError('energy guidance needs gradients (a backend with energy_and_grad)')
         g = np.zeros((len(state.x), state.task.design_dim))
         g[:len(grads)] = state.prior.scaler.grad_to_unit(grads)
         g = torch.as_tensor(g, dtype=state.x.dtype)

@@ -169,7 +169,7 @@ def random_tell(state: RandomState, designs: np.ndarray, energies: np.ndarray,
 # ------------------------------------------------------------------------------------ Adam
 @dataclass(frozen=True)
 class AdamOptions:
-    """Adam through the learned simulator's gradients (``torch.optim.Adam``), projected.
+    """Adam on a simulator's design gradients (``torch.optim.Adam``), projected.
 
     Attributes:
         batch: designs optimised side by side (independent runs; one call each per step).
@@ -231,7 +231,8 @@ def adam_tell(state: AdamState, designs: np.ndarray, energies: np.ndarray,
     import torch  # noqa: PLC0415
 
     if grads is None:
-        raise ValueError('adam needs gradients (the learned backend)')
+        raise ValueError('adam needs gradients (a backend with energy_and_grad: learned or '
+                         'ground_truth)')
     g = torch.zeros_like(state.x)
     g[:len(grads)] = torch.as_tensor(np.asarray(grads, np.float64))
     state.optimizer.zero_grad(set_to_none=False)
@@ -285,7 +286,7 @@ METHODS: dict[str, Method] = {
     'random': Method('random', RandomOptions, random_init, random_ask, random_tell,
                      'uniform random search within the bounds'),
     'adam': Method('adam', AdamOptions, adam_init, adam_ask, adam_tell,
-                   'Adam on dE/dx through the differentiable learned simulator',
+                   'Adam on dE/dx (learned or ground-truth gradients)',
                    needs_gradient=True),
 }
 

@@ -247,7 +247,8 @@ def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate | None, *,
     options = parse_options(method, spec.options)
     budget = validate_budget(spec.budget, max_budget)
     if method.uses_gradient(options) and evaluate_grad is None:
-        raise ValueError(f'method {method.name!r} needs gradients: the learned backend')
+        raise ValueError(f'method {method.name!r} needs gradients: give evaluate_grad (a '
+                         f'backend with energy_and_grad)')
     if not method.needs_gradient and evaluate is None:
         raise ValueError('no evaluate function given')
     run_id = run_id or new_run_id(spec.method, task.name)

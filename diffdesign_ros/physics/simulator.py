@@ -4,6 +4,11 @@ Wraps a batched MLS-MPM solver (Taichi by default, :mod:`diffdesign_ros.physics.
 Warp in :mod:`diffdesign_ros.physics.mpm`): validates the designs,
 places tools by forward kinematics, runs ``frames x substeps_per_frame`` substeps for all B
 designs in single kernel launches, and returns final (optionally every frame's) positions.
+
+:meth:`GroundTruthSimulator.energy_and_grad` gives exact design gradients of the ground truth:
+the same physics on the differentiable Warp MLS-MPM (:mod:`diffdesign_ros.physics.mpm_diff`),
+reverse mode through the rollout, then through the torch forward kinematics (design -> tool
+segments).
 """
 
 from __future__ import annotations
@@ -11,14 +16,35 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from diffdesign_ros.physics.energy import energy
-from diffdesign_ros.physics.kinematics import collider_segments
+from diffdesign_ros.physics.kinematics import collider_segments, tool_segments
 from diffdesign_ros.physics.tasks import Task
 
 #: Engines of the ground-truth MLS-MPM; all give bit-identical results (tested).
 ENGINES = ('taichi', 'warp')
 DEFAULT_ENGINE = 'taichi'  # ~1.5x faster than Warp on this scene (BENCHMARKS.md)
+
+
+@dataclass(frozen=True)
+class GradOptions:
+    """How :meth:`GroundTruthSimulator.energy_and_grad` backpropagates through the rollout.
+
+    Attributes:
+        window: backpropagate through the last ``window`` frames only (None: all frames).
+        clip: at every frame boundary, rescale each design's state adjoint to at most
+            ``clip`` times the norm of ``dE/d(final positions)`` (None: no clipping).
+        dtype: ``'float32'`` (the engines' arithmetic) or ``'float64'``.
+
+    """
+
+    window: int | None = None
+    clip: float | None = None
+    dtype: str = 'float32'
+
+
+DEFAULT_GRAD = GradOptions()
 
 
 def make_solver(engine: str, sim, batch: int, n_particles: int, particle_volume: float):
@@ -65,6 +91,7 @@ class GroundTruthSimulator:
                              f'{", ".join(ENGINES)}')
         self.engine = engine
         self._solvers: dict[tuple, object] = {}
+        self._diff_solvers: dict[tuple, object] = {}
 
     def _solver(self, task: Task, batch: int, n: int):
         key = (task.sim, batch, n, task.particle_volume())
@@ -109,3 +136,53 @@ class GroundTruthSimulator:
     def energy(self, task: Task, designs: np.ndarray) -> np.ndarray:
         """Ground-truth energy of every design, float64 ``[B]`` (one rollout each)."""
         return energy(task, self.rollout(task, designs).final_positions)
+
+    def _diff_solver(self, task: Task, batch: int, n: int, n_seg: int, dtype: str):
+        key = (task.sim, batch, n, task.particle_volume(), n_seg, dtype)
+        if key not in self._diff_solvers:
+            from diffdesign_ros.physics.mpm_diff import DiffMPMSolver  # noqa: PLC0415
+
+            self._diff_solvers.clear()  # one set of buffers, as for the forward solvers
+            self._diff_solvers[key] = DiffMPMSolver(task.sim, batch, n, task.particle_volume(),
+                                                    n_seg, dtype=dtype)
+        return self._diff_solvers[key]
+
+    def energy_and_grad(self, task: Task, designs: np.ndarray, *, frames: int | None = None,
+                        options: GradOptions = DEFAULT_GRAD) -> tuple[np.ndarray, np.ndarray]:
+        """Ground-truth energies ``[B]`` and their gradients w.r.t. the designs ``[B, D]``.
+
+        The energy is the one of :meth:`energy` (same physics, same float32 rollout as the
+        Taichi engine, to rounding); ``dE/dx`` is reverse mode through the rollout of
+        :mod:`~diffdesign_ros.physics.mpm_diff` and the forward kinematics, with the
+        truncation and clipping of ``options``. ``frames`` shortens the rollout (default: the
+        task's). Raises ValueError for invalid designs (as :meth:`energy`), RuntimeError for a
+        non-finite rollout or gradient.
+        """
+        x = task.validate_designs(designs)
+        n_frames = task.sim.frames if frames is None else int(frames)
+        if n_frames < 0:
+            raise ValueError(f'frames must be >= 0, got {frames}')
+        d = torch.tensor(x, dtype=torch.float64, requires_grad=True)
+        with torch.enable_grad():
+            tool = tool_segments(task, d)  # [B, K, 2, 2]
+        obs = task.obstacle_segments()
+        seg = tool.detach().numpy()
+        if len(obs):
+            seg = np.concatenate([seg, np.broadcast_to(obs, (len(x), *obs.shape))], axis=1)
+        pos0 = task.initial_positions()
+        solver = self._diff_solver(task, len(x), len(pos0), seg.shape[1], options.dtype)
+        rec = solver.forward(pos0, seg, n_frames)
+        final = rec.final_positions()
+        if not np.isfinite(final).all():
+            raise RuntimeError('MPM rollout produced non-finite positions (unstable settings)')
+        pos = torch.tensor(final, dtype=torch.float64, requires_grad=True)
+        with torch.enable_grad():
+            e = energy(task, pos)
+            (adj_x,) = torch.autograd.grad(e.sum(), pos)
+        dseg = solver.backward(rec, adj_x.numpy(), window=options.window, clip=options.clip)
+        (g,) = torch.autograd.grad(tool, d, grad_outputs=torch.from_numpy(
+            np.ascontiguousarray(dseg[:, :tool.shape[1]])))
+        g = g.numpy()
+        if not np.isfinite(g).all():
+            raise RuntimeError('the MPM gradient is not finite')
+        return e.detach().numpy().astype(np.float64), g.astype(np.float64)
