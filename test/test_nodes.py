@@ -83,9 +83,9 @@ def _flat_energy(task_name: str = 'contain') -> float:
 
 
 def test_cem_over_dds_beats_flat_and_bag_equals_published(graph):
-    """The issue's integration test: CEM on Contain, 256 calls, three processes over DDS."""
+    """CEM on Contain from the flat tool, 256 calls, three processes over DDS."""
     out = run_child('optimize', {'task': 'contain', 'method': 'cem', 'budget': 256,
-                                 'seed': 3}, graph.env)
+                                 'seed': 3, 'options': {'init': 'flat'}}, graph.env)
     res = out['result']
     assert res['status'] == 'succeeded' and res['error_code'] == R_NONE, (res, graph.logs())
     assert res['calls_used'] == 256
@@ -109,6 +109,10 @@ def test_cem_over_dds_beats_flat_and_bag_equals_published(graph):
         stamp = c['header']['stamp']
         assert stamp['sec'] * 10**9 + stamp['nanosec'] == it.stamp_ns
     assert min(float(it.energies.min()) for it in log.iterations) == res['best_energy']
+    # it learned: the best is not from the first population (all near the flat tool), and the
+    # last population is better on average than the first
+    assert res['best_energy'] < float(log.iterations[0].energies.min())
+    assert log.iterations[-1].energies.mean() < log.iterations[0].energies.mean()
     # the recorded type hashes are the ones rclpy reports for the live publisher
     meta = (Path(res['bag_path']) / 'metadata.yaml').read_text()
     assert out['candidate_hashes'] == [build_typestore().hash_rihs01(
