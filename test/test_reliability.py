@@ -171,6 +171,13 @@ def test_goals_refused_up_front_by_the_table_of_checks(pool_graph):
                for r in res)
     after = set(pool_graph.bags.iterdir()) if pool_graph.bags.is_dir() else set()
     assert after == before  # refused before a run began: no bag
+    # the services do not echo a huge input back either
+    huge = 'x' * 100_000
+    bad = {'task': huge, 'batch_size': 1, 'dim': 16, 'data': [0.0] * 16}
+    (ev,) = run_child('evaluate', {'requests': [bad]}, pool_graph.env)['responses']
+    sim = run_child('simulate', bad, pool_graph.env)
+    for r in (ev, sim):
+        assert r['error_code'] == 1 and 0 < len(r['error_msg']) <= 500, r['error_msg'][:80]
 
 
 def test_cancel_takes_effect_while_an_evaluation_is_pending(pool_graph):

@@ -18,6 +18,7 @@ import numpy as np
 
 from diffdesign_ros.nodes.common import (
     as_array,
+    bounded,
     declare,
     designs_array,
     run_node,
@@ -28,7 +29,7 @@ from diffdesign_ros.nodes.common import (
 
 def _error(resp, code: int, message: str):
     resp.error_code = code
-    resp.error_msg = message
+    resp.error_msg = bounded(message)
     return resp
 
 
