@@ -255,19 +255,21 @@ def mode_listen(payload: dict) -> dict:
 
     spin = Spinner('test_listener')
     got: dict[str, list[str]] = {t: [] for t in payload['topics']}
+    times: dict[str, list[float]] = {t: [] for t in payload['topics']}
     lock = threading.Lock()
     qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     for topic, msgtype in payload['topics'].items():
         def on_msg(raw, topic=topic):
             with lock:
                 got[topic].append(bytes(raw).hex())
+                times[topic].append(time.monotonic())
         spin.node.create_subscription(message_class(msgtype), topic, on_msg, qos, raw=True)
     print('LISTENING', flush=True)
     wait_for(lambda: sum(len(v) for v in got.values()) >= payload['count'],
              payload.get('timeout', 120), f'{payload["count"]} samples')
     time.sleep(0.5)
     spin.close()
-    return {'received': got}
+    return {'received': got, 'arrival_seconds': times}
 
 
 def mode_params(payload: dict) -> dict:

@@ -210,6 +210,14 @@ def test_replay_delivers_every_message_of_the_bag(campaign, install_prefix, tmp_
     err.close()
     assert code == 0, (tmp_path / 'listener.err').read_text()[-4000:]
     got = json.loads(rest.strip().splitlines()[-1][len('__RESULT__ '):])['received']
+    # counted against metadata.yaml (rosbag2's own count), not the reader replay uses
+    import yaml
+
+    meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    counts = {t['topic_metadata']['name']: t['message_count']
+              for t in meta['topics_with_message_count']}
+    assert sum(counts.values()) == meta['message_count'] == len(msgs)
+    assert {t: len(v) for t, v in got.items()} == counts
     for topic in topics:
         want = [raw for t, _, _, raw in msgs if t == topic]
         have = [bytes.fromhex(h) for h in got[topic]]
@@ -217,6 +225,45 @@ def test_replay_delivers_every_message_of_the_bag(campaign, install_prefix, tmp_
         for a, b in zip(have, want, strict=True):
             # DDS pads the serialized payload to a multiple of 4 bytes with zeros
             assert a[:len(b)] == b and set(a[len(b):]) <= {0} and len(a) - len(b) < 4, topic
+
+
+def test_replay_keeps_the_recorded_spacing_divided_by_rate(install_prefix, tmp_path):
+    """Messages 1, 1, 2, 4 s apart, replayed at --rate 4: gaps 0.25, 0.25, 0.5, 1 s.
+
+    Checked by ratios of the gaps (a loaded machine shifts every arrival alike), not by
+    absolute times.
+    """
+    from rosutil import dds_env, run_domain
+
+    from diffdesign_ros.bags.recorder import TASK_TYPE
+
+    bag = tmp_path / 'spaced'
+    stamps = [0.0, 1.0, 2.0, 4.0, 8.0]
+    with BagWriter(bag) as w:
+        w.add_topic('/spaced', TASK_TYPE)
+        for k, t in enumerate(stamps):
+            w.write('/spaced', {'name': f'm{k}', 'goal': [], 'backend': ''}, int(t * 1e9))
+    env = dds_env(tmp_path, run_domain(3))
+    listener = subprocess.Popen([sys.executable, str(ROOT / 'test' / 'ros_child.py'), 'listen'],
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                stderr=subprocess.DEVNULL, text=True, env=env, cwd=ROOT)
+    listener.stdin.write(json.dumps({'topics': {'/spaced': TASK_TYPE}, 'count': 5}))
+    listener.stdin.close()
+    assert listener.stdout.readline().strip() == 'LISTENING'
+    replay = subprocess.run([sys.executable, '-m', 'diffdesign_ros.cli', 'replay', str(bag),
+                             '--rate', '4', '--wait-subscribers', '1', '--quiet'],
+                            env=env, cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert replay.returncode == 0, replay.stderr[-4000:]
+    out = json.loads(listener.stdout.read().strip().splitlines()[-1][len('__RESULT__ '):])
+    assert listener.wait(timeout=60) == 0
+    want_raw = [raw for _, _, _, raw in raw_messages(bag, require_run=False)]
+    have = [bytes.fromhex(h) for h in out['received']['/spaced']]
+    assert len(have) == 5 and all(a.startswith(b) for a, b in zip(have, want_raw, strict=True))
+    gaps = np.diff(out['arrival_seconds']['/spaced'])
+    want = np.diff(stamps) / 4
+    ratio = gaps / gaps.sum() / (want / want.sum())  # each gap's share of the span
+    assert np.all((ratio > 0.5) & (ratio < 2.0)), (gaps, want)
+    assert gaps[-1] > 2 * gaps[0], gaps  # 1 s against 0.25 s
 
 
 def test_gradient_methods_need_a_differentiable_backend(tmp_path):
