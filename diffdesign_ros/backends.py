@@ -1,9 +1,9 @@
 """Simulator backends by name: ``ground_truth`` (MLS-MPM) and ``learned`` (the GNS).
 
 Both follow one contract: ``rollout(task, designs[B, D], return_frames=...) -> Rollout`` and
-``energy(task, designs[B, D]) -> [B]``; the learned one also has
-``energy_and_grad(task, designs) -> ([B], [B, D])``. Instances are built lazily and cached
-per process, because a backend holds compiled kernels or model weights.
+``energy(task, designs[B, D]) -> [B]``; both also have
+``energy_and_grad(task, designs) -> ([B], [B, D])`` (see :func:`has_gradients`). Instances are
+built lazily and cached per process, because a backend holds compiled kernels or model weights.
 """
 
 from __future__ import annotations
@@ -29,6 +29,27 @@ def make_simulator(name: str, **options):
         if key not in _cache:
             _cache[key] = _build(name, options)
         return _cache[key]
+
+
+def backend_class(name: str) -> type:
+    """Return the simulator class of backend ``name`` (ValueError for an unknown one)."""
+    if name not in BACKENDS:
+        raise ValueError(f'unknown simulator backend {name!r}; known: {", ".join(BACKENDS)}')
+    if name == 'ground_truth':
+        from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
+
+        return GroundTruthSimulator
+    from diffdesign_ros.learned.simulator import LearnedSimulator  # noqa: PLC0415
+
+    return LearnedSimulator
+
+
+def has_gradients(name: str) -> bool:
+    """Whether backend ``name`` computes ``energy_and_grad`` (without building it)."""
+    try:
+        return callable(getattr(backend_class(name), 'energy_and_grad', None))
+    except (ValueError, ImportError):
+        return False
 
 
 def _build(name: str, options: dict):

@@ -275,27 +275,16 @@ _RCLPY_PUBLISHERS = textwrap.dedent('''
     from diffdesign_ros.nodes.rosenv import ensure_ros_environment
     ensure_ros_environment()
     import rclpy
-    from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
-                           ReliabilityPolicy)
-    from rclpy.duration import Duration
     from diffdesign_msgs.action import Optimize
     from diffdesign_msgs.msg import DesignBatch, EnergyBatch, TaskSpec
     from diffdesign_ros.bags.recorder import ROLE_QOS
+    from diffdesign_ros.nodes.common import qos_profile  # what the design server uses
     classes = {'goal': Optimize.Goal, 'task': TaskSpec, 'candidates': DesignBatch,
                'energies': EnergyBatch, 'result': Optimize.Result}
     rclpy.init()
     node = rclpy.create_node('bag_fidelity_probe')
     for role, q in ROLE_QOS.items():
-        profile = QoSProfile(
-            history=HistoryPolicy[q.history.upper()], depth=q.depth,
-            reliability=ReliabilityPolicy[q.reliability.upper()],
-            durability=DurabilityPolicy[q.durability.upper()],
-            deadline=Duration(nanoseconds=q.deadline_ns),
-            lifespan=Duration(nanoseconds=q.lifespan_ns),
-            liveliness=LivelinessPolicy[q.liveliness.upper()],
-            liveliness_lease_duration=Duration(nanoseconds=q.liveliness_lease_duration_ns),
-            avoid_ros_namespace_conventions=q.avoid_ros_namespace_conventions)
-        node.create_publisher(classes[role], f'/bag_fidelity/{role}', profile)
+        node.create_publisher(classes[role], f'/bag_fidelity/{role}', qos_profile(q))
     out, deadline = {}, time.monotonic() + 20
     while len(out) < len(classes) and time.monotonic() < deadline:
         for role in classes:

@@ -184,32 +184,38 @@ def test_percentiles_of_ties_and_groups():
     np.testing.assert_array_equal(cost_percentiles(e, g), [0.75, 0.0, 0.5, 0.0, 0.0])
 
 
-def test_replay_delivers_every_message_of_the_bag(campaign, install_prefix, tmp_path):
-    """A node subscribed to the replayed topics receives every message, byte for byte."""
+def replay_to_listener(bag: Path, topics: dict, count: int, rate: float, tmp_path: Path):
+    """``diffdesign replay bag --rate rate`` to a listener child; the listener's result."""
     from rosutil import dds_env, run_domain
 
-    out, _ = campaign
-    bag = out / 'contain-c000-cem-s0'
-    msgs = list(raw_messages(bag))
-    topics = {t: m for t, m, _, _ in msgs}
     env = dds_env(tmp_path, run_domain(3))
     err = open(tmp_path / 'listener.err', 'w')  # noqa: SIM115
     listener = subprocess.Popen([sys.executable, str(ROOT / 'test' / 'ros_child.py'), 'listen'],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err,
                                 text=True, env=env, cwd=ROOT)
-    listener.stdin.write(json.dumps({'topics': topics, 'count': len(msgs)}))
+    listener.stdin.write(json.dumps({'topics': topics, 'count': count}))
     listener.stdin.close()
     assert listener.stdout.readline().strip() == 'LISTENING'
     replay = subprocess.run([sys.executable, '-m', 'diffdesign_ros.cli', 'replay', str(bag),
-                             '--rate', '20', '--wait-subscribers', '1', '--quiet'],
+                             '--rate', str(rate), '--wait-subscribers', '1', '--quiet'],
                             env=env, cwd=ROOT, capture_output=True, text=True, timeout=180)
     assert replay.returncode == 0, replay.stderr[-4000:]
-    assert json.loads(replay.stdout.strip().splitlines()[-1])['messages'] == len(msgs)
+    assert json.loads(replay.stdout.strip().splitlines()[-1])['messages'] == count
     rest = listener.stdout.read()
     code = listener.wait(timeout=180)
     err.close()
     assert code == 0, (tmp_path / 'listener.err').read_text()[-4000:]
-    got = json.loads(rest.strip().splitlines()[-1][len('__RESULT__ '):])['received']
+    return json.loads(rest.strip().splitlines()[-1][len('__RESULT__ '):])
+
+
+def test_replay_delivers_every_message_of_the_bag(campaign, install_prefix, tmp_path):
+    """A node subscribed to the replayed topics receives every message, byte for byte."""
+    out, _ = campaign
+    bag = out / 'contain-c000-cem-s0'
+    msgs = list(raw_messages(bag))
+    topics = {t: m for t, m, _, _ in msgs}
+    out = replay_to_listener(bag, topics, len(msgs), 20, tmp_path)
+    got = out['received']
     # counted against metadata.yaml (rosbag2's own count), not the reader replay uses
     import yaml
 
@@ -233,8 +239,6 @@ def test_replay_keeps_the_recorded_spacing_divided_by_rate(install_prefix, tmp_p
     Checked by ratios of the gaps (a loaded machine shifts every arrival alike), not by
     absolute times.
     """
-    from rosutil import dds_env, run_domain
-
     from diffdesign_ros.bags.recorder import TASK_TYPE
 
     bag = tmp_path / 'spaced'
@@ -243,19 +247,7 @@ def test_replay_keeps_the_recorded_spacing_divided_by_rate(install_prefix, tmp_p
         w.add_topic('/spaced', TASK_TYPE)
         for k, t in enumerate(stamps):
             w.write('/spaced', {'name': f'm{k}', 'goal': [], 'backend': ''}, int(t * 1e9))
-    env = dds_env(tmp_path, run_domain(3))
-    listener = subprocess.Popen([sys.executable, str(ROOT / 'test' / 'ros_child.py'), 'listen'],
-                                stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                stderr=subprocess.DEVNULL, text=True, env=env, cwd=ROOT)
-    listener.stdin.write(json.dumps({'topics': {'/spaced': TASK_TYPE}, 'count': 5}))
-    listener.stdin.close()
-    assert listener.stdout.readline().strip() == 'LISTENING'
-    replay = subprocess.run([sys.executable, '-m', 'diffdesign_ros.cli', 'replay', str(bag),
-                             '--rate', '4', '--wait-subscribers', '1', '--quiet'],
-                            env=env, cwd=ROOT, capture_output=True, text=True, timeout=180)
-    assert replay.returncode == 0, replay.stderr[-4000:]
-    out = json.loads(listener.stdout.read().strip().splitlines()[-1][len('__RESULT__ '):])
-    assert listener.wait(timeout=60) == 0
+    out = replay_to_listener(bag, {'/spaced': TASK_TYPE}, 5, 4, tmp_path)
     want_raw = [raw for _, _, _, raw in raw_messages(bag, require_run=False)]
     have = [bytes.fromhex(h) for h in out['received']['/spaced']]
     assert len(have) == 5 and all(a.startswith(b) for a, b in zip(have, want_raw, strict=True))

@@ -131,14 +131,15 @@ def test_bad_requests_get_error_codes_and_nodes_keep_serving(graph):
         {**good, 'batch_size': 0, 'data': []},                              # empty batch
         {**good, 'batch_size': 2},                                          # sizes disagree
         {**good, 'backend': 'quantum'},                                     # unknown backend
-        {**good, 'want_gradient': True},                                    # gradient on GT
+        {**good, 'backend': 'quantum', 'want_gradient': True},              # ... with gradient
+        {**good, 'want_gradient': True, 'data': [float('nan')] + [0.0] * (d - 1)},  # NaN, grad
         good,                                                               # still serving
     ]
     got = run_child('evaluate', {'requests': reqs}, graph.env)['responses']
     codes = [r['error_code'] for r in got]
     assert codes == [E_UNKNOWN_TASK, E_INVALID_DESIGN, E_INVALID_DESIGN, E_INVALID_DESIGN,
                      E_INVALID_DESIGN, E_INVALID_DESIGN, E_INVALID_REQUEST, E_INVALID_REQUEST,
-                     E_NONE], got
+                     E_INVALID_DESIGN, E_NONE], got
     assert all(r['error_msg'] for r in got[:-1])
     assert 'design length 15' in got[1]['error_msg'] and 'NaN' in got[2]['error_msg']
     assert len(got[-1]['energies']) == 1 and got[-1]['simulator_calls'] == 1
@@ -226,8 +227,8 @@ def test_simulator_publishes_states_for_rviz(graph):
     np.testing.assert_array_equal(pts[:, 0, 3], [0.0, 1.0])
 
 
-def test_learned_backend_simulates_and_adam_gets_gradients_over_dds(graph):
-    """The simulator node's `learned` backend, and Adam's dE/dx through evaluator over DDS."""
+def test_gradients_over_dds_equal_in_process_and_adam_runs_on_them(graph):
+    """The learned backend over DDS; Evaluate gradients of both backends; Adam over DDS."""
     from diffdesign_ros.learned import LearnedSimulator
     from diffdesign_ros.physics.tasks import load_task
 
@@ -250,8 +251,18 @@ def test_learned_backend_simulates_and_adam_gets_gradients_over_dds(graph):
     np.testing.assert_allclose(np.reshape(got['gradients'], xs.shape), g, rtol=1e-4, atol=1e-6)
     assert np.abs(g).max() > 0 and got['simulator_calls'] == 2
 
-    goals = [{'method': 'adam', 'budget': 4, 'seed': 1,
-              'options_json': '{"batch": 2, "lr": 0.05}'}]  # backend: learned by default
+    # and the ground truth's exact gradients, through its differentiable MPM
+    from diffdesign_ros.physics.simulator import GroundTruthSimulator
+
+    (gt,) = run_child('evaluate', {'requests': [{**req, 'backend': 'ground_truth'}]},
+                      graph.env)['responses']
+    assert gt['error_code'] == E_NONE, gt['error_msg']
+    e, g = GroundTruthSimulator().energy_and_grad(task, xs)
+    np.testing.assert_allclose(gt['energies'], e, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.reshape(gt['gradients'], xs.shape), g, rtol=1e-5, atol=1e-7)
+
+    goals = [{'method': 'adam', 'budget': 4, 'seed': 1, 'backend': 'learned',
+              'options_json': '{"batch": 2, "lr": 0.05}'}]
     res = run_child('goals', {'goals': goals}, graph.env)['results'][0]
     assert res['error_code'] == R_NONE, res
     assert res['calls_used'] == res['gradient_calls'] == 4 and res['iterations'] == 2

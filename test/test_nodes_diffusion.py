@@ -51,7 +51,6 @@ def test_diffusion_goals_spend_their_budget_and_are_recorded(graph, two_mode_pri
 
     task = load_task('contain')
     guided = _goal('diffusion', 2, two_mode_prior_file, batch=1, steps=1, guidance='linear')
-    del guided['backend']  # energy guidance asks gradients: the learned backend by default
     goals = [_goal('diffusion_ps', 32, two_mode_prior_file, particles=8, steps=8),
              _goal('diffusion', 40, two_mode_prior_file, batch=16, steps=8), guided]
     ps, plain, guided = run_child('goals', {'goals': goals}, graph.env)['results']
@@ -82,7 +81,7 @@ def test_diffusion_goals_spend_their_budget_and_are_recorded(graph, two_mode_pri
     # 2 designs: x-hat with gradients at each of 2 steps, then the final designs
     assert guided['calls_used'] == 2 and guided['gradient_calls'] == 1
     log = read_run(guided['bag_path'])
-    assert log.backend == 'learned'
+    assert log.backend == 'ground_truth'  # exact gradients of the ground truth
     assert [(it.simulator_calls, it.gradient_calls) for it in log.iterations] == [(1, 1), (1, 0)]
 
 

@@ -303,10 +303,7 @@ def build_node():
                 raise _Refused(R.INVALID_PRIOR, str(exc)) from None
             except ValueError as exc:
                 raise _Refused(R.INVALID_OPTIONS, str(exc)) from None
-            # Runs that ask for gradients (Adam, energy-guided diffusion) need the
-            # differentiable backend: the default for them.
-            backend = g.task.backend or self.default_backend or (
-                'learned' if method.uses_gradient(parsed) else '')
+            backend = g.task.backend or self.default_backend
             spec = RunSpec(task=task.name, goal=task.goal if len(g.task.goal) else None,
                            backend=backend, method=g.method,
                            budget=int(g.budget), seed=int(g.seed), options=options)

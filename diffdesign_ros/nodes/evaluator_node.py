@@ -9,8 +9,9 @@
   join and leave the pool by themselves). Shards of at most ``shard_size`` designs go to the
   simulators that are up; a shard whose simulator disappears or times out is re-run on
   another one, and the energies come back in design order (:mod:`diffdesign_ros.nodes.pool`).
-  ``mode: in_process`` rolls out in this process (no DDS hop). Gradients (``want_gradient``)
-  need the differentiable ``learned`` backend and are computed in process.
+  ``mode: in_process`` rolls out in this process (no DDS hop). Gradients (``want_gradient``:
+  ``energy_and_grad`` of the backend, exact through the ground truth's differentiable MPM or
+  through the learned model) are computed in this process, one batch at a time.
 
 No executor thread waits for a simulator: ``evaluate`` is an ``async`` callback that awaits
 the pool, so any number of concurrent requests is queued, never deadlocked.
@@ -64,7 +65,11 @@ def build_node():
     from rclpy.node import Node  # noqa: PLC0415
     from rclpy.task import Future  # noqa: PLC0415
 
-    from diffdesign_ros.backends import BACKENDS, make_simulator  # noqa: PLC0415
+    from diffdesign_ros.backends import (  # noqa: PLC0415
+        BACKENDS,
+        has_gradients,
+        make_simulator,
+    )
     from diffdesign_ros.optim.run import resolve_task  # noqa: PLC0415
     from diffdesign_ros.physics.tasks import available_tasks  # noqa: PLC0415
 
@@ -184,9 +189,9 @@ def build_node():
                 designs = task.validate_designs(designs_array(batch_msg))
             except ValueError as exc:
                 raise EvaluationFailed(codes.INVALID_DESIGN, str(exc)) from None
-            if want_gradient and backend != 'learned':
-                raise EvaluationFailed(codes.INVALID_REQUEST, 'gradients need the '
-                                       "differentiable 'learned' backend")
+            if want_gradient and not has_gradients(backend):
+                raise EvaluationFailed(codes.INVALID_REQUEST, f'backend {backend!r} has no '
+                                       'gradients (energy_and_grad)')
             return (task_msg, task, backend, want_gradient), designs
 
         def submit(self, payload, designs, done) -> None:
