@@ -65,6 +65,7 @@ def main(argv=None) -> int:
     sim = GroundTruthSimulator()
     variants = {'full': GradOptions(), 'window_1': GradOptions(window=1),
                 'window_5': GradOptions(window=5), 'window_20': GradOptions(window=20),
+                'window_50': GradOptions(window=50),
                 'clip_1': GradOptions(clip=1.0), 'clip_10': GradOptions(clip=10.0)}
     record = {'steps': list(STEPS), 'designs_per_task': args.designs, 'seed': args.seed,
               'note': 'designs: 0.8 x task.random_design(seed); cosine of each reverse-mode '

@@ -65,6 +65,7 @@ def _kernels(dtype_name: str, n_seg: int) -> dict:
     arr3v = wp.array3d(dtype=vec2)
     arr3s = wp.array3d(dtype=S)
     arr3i = wp.array3d(dtype=int)
+    arr2i = wp.array2d(dtype=int)
     passes = COLLIDER_PASSES
     n_seg_rt = n_seg
     max_events = MAX_EVENTS
@@ -82,6 +83,17 @@ def _kernels(dtype_name: str, n_seg: int) -> dict:
     def bspline_weights(f: S) -> vec3:
         return vec3(S(0.5) * (S(1.5) - f) * (S(1.5) - f), S(0.75) - (f - S(1.0)) * (f - S(1.0)),
                     S(0.5) * (f - S(0.5)) * (f - S(0.5)))
+
+    @wp.func
+    def velocity(mv: vec2, m: S) -> vec2:
+        return mv / m
+
+    @wp.func_grad(velocity)
+    def adj_velocity(mv: vec2, m: S, adj_ret: vec2):
+        # Warp's adjoint of vec / scalar divides by m * m, which underflows to 0 (inf
+        # gradient) for the tiny masses at a stencil's edge (w ~ 1e-14); ret / m does not.
+        wp.adjoint[mv] += adj_ret / m
+        wp.adjoint[m] += -wp.dot(mv / m, adj_ret) / m
 
     @wp.kernel(**DIFF_KERNEL)
     def node_field(seg_a: arr2v, seg_b: arr2v, dx: S, node_d: arr3s, node_n: arr3v):
@@ -103,11 +115,17 @@ def _kernels(dtype_name: str, n_seg: int) -> dict:
 
     @wp.kernel(**DIFF_KERNEL)
     def p2g(x: arr2v, v: arr2v, C: arr2m, J: arr2s, grid_mv: arr3v, grid_m: arr3s,  # noqa: N803
-            inv_dx: S, dt: S, p_vol: S, p_mass: S, bulk: S):
+            inv_dx: S, dt: S, p_vol: S, p_mass: S, bulk: S, box: arr2i):
+        # ``box[s]`` gathers the range of base nodes (i lo, i hi, j lo, j hi): every node with
+        # mass lies in it, or 2 past its high ends (min / max: a replay changes nothing).
         s, p = wp.tid()
         xp = x[s, p] * inv_dx
         bx = int(xp[0] - S(0.5))
         by = int(xp[1] - S(0.5))
+        wp.atomic_min(box, s, 0, bx)
+        wp.atomic_max(box, s, 1, bx)
+        wp.atomic_min(box, s, 2, by)
+        wp.atomic_max(box, s, 3, by)
         f = xp - vec2(S(float(bx)), S(float(by)))
         wx = bspline_weights(f[0])
         wy = bspline_weights(f[1])
@@ -123,18 +141,21 @@ def _kernels(dtype_name: str, n_seg: int) -> dict:
 
     @wp.kernel(**DIFF_KERNEL)
     def grid_update(grid_mv: arr3v, grid_m: arr3s, node_d: arr3s, node_n: arr3v, dt: S,
-                    gravity: S, bound: int, n_grid: int, band: S, friction: S,
+                    gravity: S, bound: int, n_grid: int, band: S, friction: S, box: arr2i,
                     grid_v: arr3v):
         # One thread per grid row (a 3D launch index costs integer divisions per node on the
         # CPU); no variable is carried from one node of the loop to the next, so the
-        # adjoint's replay of the loop is exact.
+        # adjoint's replay of the loop is exact. Only the nodes of P2G's box (those that can
+        # hold mass) are updated: G2P reads no other.
         s, i = wp.tid()
-        for j in range(n_grid):
+        if i < box[s, 0] or i > box[s, 1] + 2:
+            return
+        for j in range(box[s, 2], box[s, 3] + 3):
             m = grid_m[s, i, j]
             vx = S(0.0)
             vy = S(0.0)
             if m > S(0.0):
-                vel = grid_mv[s, i, j] / m + vec2(S(0.0), -dt * gravity)
+                vel = velocity(grid_mv[s, i, j], m) + vec2(S(0.0), -dt * gravity)
                 if node_d[s, i, j] < band:
                     n = node_n[s, i, j]
                     if wp.dot(n, n) < S(0.25):
@@ -228,6 +249,7 @@ def _kernels(dtype_name: str, n_seg: int) -> dict:
         s, p = wp.tid()
         xn, new_v, new_c, new_j = gather(x, C, J, grid_v, s, p, inv_dx, dt, vmax)
         n_ev = int(0)  # noqa: UP018 - Warp: a mutable (dynamic) local
+        reach = S(2.0) * radius
         gi = wp.clamp(int(xn[0] * inv_dx + S(0.5)), 0, n_grid - 1)
         gj = wp.clamp(int(xn[1] * inv_dx + S(0.5)), 0, n_grid - 1)
         if node_d[s, gi, gj] < radius + S(0.75) / inv_dx:
@@ -235,15 +257,20 @@ def _kernels(dtype_name: str, n_seg: int) -> dict:
                 for k in range(n_seg_rt):
                     a = seg_a[s, k]
                     b = seg_b[s, k]
-                    c = closest_on_segment(xn, a, b)
-                    d = wp.length(xn - c)
-                    if d < radius:
-                        xn, new_v = project(xn, new_v, a, b, c, d, radius)
-                        if n_ev < max_events:
-                            events[s, p, n_ev] = k
-                        else:
-                            wp.atomic_add(overflow, 0, 1)
-                        n_ev += 1
+                    # a segment whose box grown by 2 r misses xn is farther than r: skipped
+                    # (the engines test it and find d >= r; the result is the same)
+                    if (xn[0] > wp.min(a[0], b[0]) - reach and xn[0] < wp.max(a[0], b[0]) + reach
+                            and xn[1] > wp.min(a[1], b[1]) - reach
+                            and xn[1] < wp.max(a[1], b[1]) + reach):
+                        c = closest_on_segment(xn, a, b)
+                        d = wp.length(xn - c)
+                        if d < radius:
+                            xn, new_v = project(xn, new_v, a, b, c, d, radius)
+                            if n_ev < max_events:
+                                events[s, p, n_ev] = k
+                            else:
+                                wp.atomic_add(overflow, 0, 1)
+                            n_ev += 1
         for e in range(n_ev, max_events):
             events[s, p, e] = -1
         xw, vw = walls(xn, new_v, lo, hi)
@@ -350,6 +377,9 @@ class DiffMPMSolver:
         self._adj_node_n = self._zeros(gshape, 'v')
         self._events = wp.zeros((n, batch, n_particles, MAX_EVENTS), dtype=int, device=DEVICE)
         self._overflow = wp.zeros(1, dtype=int, device=DEVICE)
+        # per substep and scene, the base-node range of P2G (reset to empty every frame)
+        self._box = wp.zeros((n, batch, 4), dtype=int, device=DEVICE)
+        self._box_empty = np.tile(np.array([g, -1, g, -1], np.int32), (n, batch, 1))
         self._record_launches()
 
     # ----------------------------------------------------------------- buffers
@@ -382,9 +412,11 @@ class DiffMPMSolver:
             mv, m, gv = self._at(self._gr, t)
             aa, ab = self._at(self._adj_st, t), self._at(self._adj_st, t + 1)
             amv, am, agv = self._at(self._adj_gr, t)
-            p2g_in = [*a, mv, m, inv_dx, sim.dt, self.p_vol, self.p_mass, sim.bulk_modulus]
+            box = self._box[t]
+            p2g_in = [*a, mv, m, inv_dx, sim.dt, self.p_vol, self.p_mass, sim.bulk_modulus,
+                      box]
             upd_in = [mv, m, node_d, node_n, sim.dt, sim.gravity, sim.wall_cells, g,
-                      sim.tool_radius + sim.dx, sim.tool_friction]
+                      sim.tool_radius + sim.dx, sim.tool_friction, box]
             g2p_in = [*a, gv, seg_a, seg_b, node_d, inv_dx, sim.dt, sim.tool_radius,
                       self.vmax, self.lo, self.hi, g]
             apply_in = [*a, gv, seg_a, seg_b, self._events[t], inv_dx, sim.dt,
@@ -404,10 +436,11 @@ class DiffMPMSolver:
                                       0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
                           adj_outputs=ab, adjoint=True, device=DEVICE, record_cmd=True),
                 wp.launch(k['grid_update'], dim=dims_g, inputs=upd_in, outputs=[gv],
-                          adj_inputs=[amv, am, nd, self._adj_node_n, 0.0, 0.0, 0, 0, 0.0, 0.0],
+                          adj_inputs=[amv, am, nd, self._adj_node_n, 0.0, 0.0, 0, 0, 0.0, 0.0,
+                                      None],
                           adj_outputs=[agv], adjoint=True, device=DEVICE, record_cmd=True),
                 wp.launch(k['p2g'], dim=dims_p, inputs=p2g_in,
-                          adj_inputs=[*aa, amv, am, 0.0, 0.0, 0.0, 0.0, 0.0], adjoint=True,
+                          adj_inputs=[*aa, amv, am, 0.0, 0.0, 0.0, 0.0, 0.0, None], adjoint=True,
                           device=DEVICE, record_cmd=True)])
         nf = [seg_a, seg_b, sim.dx]
         self._node_fwd = wp.launch(k['node_field'], dim=(self.batch, g, g), inputs=nf,
@@ -429,6 +462,7 @@ class DiffMPMSolver:
         """Substeps of one frame from state 0 to state n (grids zeroed first)."""
         self._gr[0].zero_()
         self._gr[1].zero_()
+        self._box.assign(self._box_empty)
         for launches in self._fwd:
             for launch in launches:
                 launch.launch()
