@@ -98,3 +98,15 @@ def test_invalid_designs_raise_like_energy(sim):
         with pytest.raises(ValueError) as got:
             sim.energy_and_grad(task, bad)
         assert str(got.value) == str(want.value)
+
+
+def test_smoothed_gradient_is_the_mean_over_antithetic_perturbations(sim):
+    """``samples=2``: the mean of the gradients at x + sigma eps and x - sigma eps."""
+    task = short('contain')
+    x = task.random_design(1, seed=1) * 0.5
+    opt = GradOptions(samples=2, sigma=0.01, seed=3)
+    e, g = sim.energy_and_grad(task, x, options=opt)
+    eps = np.random.default_rng(3).standard_normal((1, 1, task.design_dim))[:, 0]
+    _, gp = sim.energy_and_grad(task, np.concatenate([x + 0.01 * eps, x - 0.01 * eps]))
+    np.testing.assert_allclose(g[0], gp.mean(0), rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(e, sim.energy(task, x), rtol=0, atol=1e-12)

@@ -13,7 +13,7 @@ segments).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -36,12 +36,21 @@ class GradOptions:
         clip: at every frame boundary, rescale each design's state adjoint to at most
             ``clip`` times the norm of ``dE/d(final positions)`` (None: no clipping).
         dtype: ``'float32'`` (the engines' arithmetic) or ``'float64'``.
+        samples: with ``samples >= 2`` (even), the gradient is the mean of the gradients at
+            ``samples`` antithetic perturbations ``x +- sigma * eps`` (eps standard normal,
+            clipped into the bounds): the gradient of the energy smoothed at scale ``sigma``,
+            at ``samples`` times the cost. The energy stays the unperturbed one.
+        sigma: perturbation scale in design units (rad for joint angles).
+        seed: seed of the perturbations.
 
     """
 
     window: int | None = None
     clip: float | None = None
     dtype: str = 'float32'
+    samples: int = 1
+    sigma: float = 0.0
+    seed: int = 0
 
 
 DEFAULT_GRAD = GradOptions()
@@ -84,12 +93,16 @@ class GroundTruthSimulator:
 
     name = 'ground_truth'
 
-    def __init__(self, engine: str = DEFAULT_ENGINE) -> None:
-        """Create a simulator on ``engine``; solvers are built lazily per (settings, batch)."""
+    def __init__(self, engine: str = DEFAULT_ENGINE, grad: GradOptions = DEFAULT_GRAD) -> None:
+        """Create a simulator on ``engine``; solvers are built lazily per (settings, batch).
+
+        ``grad`` is how :meth:`energy_and_grad` differentiates unless a call says otherwise.
+        """
         if engine not in ENGINES:
             raise ValueError(f'unknown MPM engine {engine!r}; known engines: '
                              f'{", ".join(ENGINES)}')
         self.engine = engine
+        self.grad = grad
         self._solvers: dict[tuple, object] = {}
         self._diff_solvers: dict[tuple, object] = {}
 
@@ -148,13 +161,14 @@ class GroundTruthSimulator:
         return self._diff_solvers[key]
 
     def energy_and_grad(self, task: Task, designs: np.ndarray, *, frames: int | None = None,
-                        options: GradOptions = DEFAULT_GRAD) -> tuple[np.ndarray, np.ndarray]:
+                        options: GradOptions | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Ground-truth energies ``[B]`` and their gradients w.r.t. the designs ``[B, D]``.
 
         The energy is the one of :meth:`energy` (same physics, same float32 rollout as the
         Taichi engine, to rounding); ``dE/dx`` is reverse mode through the rollout of
         :mod:`~diffdesign_ros.physics.mpm_diff` and the forward kinematics, with the
-        truncation and clipping of ``options``. ``frames`` shortens the rollout (default: the
+        truncation, clipping and smoothing of ``options`` (default: the simulator's
+        ``grad``). ``frames`` shortens the rollout (default: the
         task's). Raises ValueError for invalid designs (as :meth:`energy`), RuntimeError for a
         non-finite rollout or gradient.
         """
@@ -162,6 +176,28 @@ class GroundTruthSimulator:
         n_frames = task.sim.frames if frames is None else int(frames)
         if n_frames < 0:
             raise ValueError(f'frames must be >= 0, got {frames}')
+        options = self.grad if options is None else options
+        if options.samples > 1:
+            return self._smoothed_energy_and_grad(task, x, n_frames, options)
+        return self._energy_and_grad(task, x, n_frames, options)
+
+    def _smoothed_energy_and_grad(self, task: Task, x: np.ndarray, n_frames: int,
+                                  options: GradOptions) -> tuple[np.ndarray, np.ndarray]:
+        """Energy ``[B]`` of ``x``; mean gradient ``[B, D]`` over antithetic perturbations."""
+        m = int(options.samples)
+        if m % 2 or not options.sigma > 0:
+            raise ValueError('smoothing needs an even number of samples and sigma > 0')
+        b, d = x.shape
+        eps = np.random.default_rng(options.seed).standard_normal((b, m // 2, d))
+        xs = x[:, None] + options.sigma * np.concatenate([eps, -eps], axis=1)
+        xs = np.clip(xs, task.lower, task.upper).reshape(b * m, d)
+        _, g = self._energy_and_grad(task, xs, n_frames, replace(options, samples=1))
+        e = energy(task, self.rollout(task, x, frames=n_frames).final_positions)
+        return e, g.reshape(b, m, d).mean(1)
+
+    def _energy_and_grad(self, task: Task, x: np.ndarray, n_frames: int,
+                         options: GradOptions) -> tuple[np.ndarray, np.ndarray]:
+        """One reverse-mode pass for validated designs ``x [B, D]``."""
         d = torch.tensor(x, dtype=torch.float64, requires_grad=True)
         with torch.enable_grad():
             tool = tool_segments(task, d)  # [B, K, 2, 2]
