@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from diffdesign_ros.optim.claims import busy_label, claim, claim_path, holder
+from diffdesign_ros.optim.methods import get_method
 from diffdesign_ros.optim.run import RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
 
@@ -258,6 +259,11 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
 
         ground_truth = GroundTruthSimulator()
     models = {'learned': simulator, 'ground_truth': ground_truth}
+    for m in cfg.methods if not report_only else ():
+        b = cfg.backend_of(m)
+        if get_method(m).needs_gradient and not callable(getattr(models[b], 'energy_and_grad',
+                                                                 None)):
+            raise ValueError(f'{m} needs gradients: its backend {b!r} has no energy_and_grad')
     jobs = [(v, m, gi, g) for v in cfg.variants
             for gi, g in enumerate(heldout_goals(v, cfg.n_tasks, cfg.seed)) if gi in goals
             for m in cfg.methods]
