@@ -318,7 +318,7 @@ class ForwardRecord:
         segments: collider segments ``[B, K, 2, 2]``.
         frames: number of frames F.
         overflow: capsule projections past ``MAX_EVENTS`` in one particle's substep (their
-            gradient is dropped; 0 in every scene measured).
+            gradient is dropped; 0 over full rollouts of 8 random designs of every task).
 
     """
 
