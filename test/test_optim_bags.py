@@ -487,8 +487,8 @@ def test_baselines_per_method_backend_and_budget():
     assert 128 < gt.calls <= 128 + 2 * 3
     assert summary['curves']['contain/adam']['ground_truth']['mean'][-1] is None
     assert '| contain | cem (ground_truth) |' in table(summary)
-    with pytest.raises(ValueError, match='must be learned'):
-        run_baselines(BaselineConfig(backends={'adam': 'ground_truth'}), StubModel(), gt)
+    with pytest.raises(ValueError, match='must be learned or ground_truth'):
+        run_baselines(BaselineConfig(backends={'adam': 'quantum'}), StubModel(), gt)
     with pytest.raises(ValueError, match='budget of cem'):
         run_baselines(BaselineConfig(budgets={'cem': 5000}), StubModel(), gt)
     with pytest.raises(ValueError, match='methods not run'):
