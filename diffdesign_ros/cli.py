@@ -108,6 +108,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from diffdesign_ros.benchmarks.dds import main as bench_dds  # noqa: PLC0415
 
         return bench_dds(['--json'] if args.json else [])
+    if args.what == 'grad':
+        from diffdesign_ros.benchmarks.grad import main as bench_grad  # noqa: PLC0415
+
+        return bench_grad(['--json'] if args.json else [])
     if args.what == 'reliability':
         from diffdesign_ros.benchmarks.reliability import main as bench_rel  # noqa: PLC0415
 
@@ -338,10 +342,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser('bench', help='benchmarks (see BENCHMARKS.md)')
-    p.add_argument('what', choices=['sim', 'gns', 'dds', 'sample', 'reliability'],
+    p.add_argument('what', choices=['sim', 'gns', 'dds', 'sample', 'reliability', 'grad'],
                    help='sim: ground-truth simulator vs NumPy; gns: learned simulator vs '
                    'ground truth; dds: evaluate over DDS vs in process; sample: '
                    'SampleDesigns (16 designs) over DDS vs the prior in process; '
+                   'grad: ground-truth forward + backward (16 Contain designs) vs the '
+                   "forward rollout and the learned model's energy_and_grad; "
                    'reliability: two simulators vs one, 32 goals at once, SIGKILL and '
                    'cancel latency, memory over 100 goals (python -m '
                    'diffdesign_ros.benchmarks.reliability --help for its options)')

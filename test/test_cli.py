@@ -90,7 +90,7 @@ def test_bag_info_and_dataset_build_read_a_recorded_run(recorded_bag, tmp_path):
 def test_bench_help_names_every_benchmark():
     proc = diffdesign('bench', '--help')
     assert proc.returncode == 0
-    for name in ('sim', 'gns', 'dds', 'sample', 'reliability'):
+    for name in ('sim', 'gns', 'dds', 'sample', 'reliability', 'grad'):
         assert name in proc.stdout
     proc = subprocess.run([sys.executable, '-m', 'diffdesign_ros.benchmarks.reliability',
                            '--what', 'nope'], capture_output=True, text=True, timeout=120)
