@@ -191,22 +191,21 @@ def build_node():
             task_msg = TaskSpec(name=spec.task, goal=list(spec.goal or ()),
                                 backend=spec.backend)
 
-            def ask(req):
+            def ask(req, retry: bool = True):
                 """Return the evaluator's response; ask again once if the evaluator came back."""
-                for attempt in (1, 2):
-                    try:
-                        return call_service(self.evaluate, req, self.timeout,
-                                            should_stop=should_stop,
-                                            wait_for_server=self.unavailable)
-                    except ServiceCallCanceled as exc:
-                        raise EvaluationCanceled(str(exc)) from None
-                    except ServiceGone as exc:
-                        if attempt == 2:
-                            raise EvaluationError(str(exc)) from None
-                        self.get_logger().warn(f'{exc}; asking again when it is back')
-                    except ServiceCallError as exc:
+                try:
+                    return call_service(self.evaluate, req, self.timeout,
+                                        should_stop=should_stop,
+                                        wait_for_server=self.unavailable)
+                except ServiceCallCanceled as exc:
+                    raise EvaluationCanceled(str(exc)) from None
+                except ServiceGone as exc:
+                    if not retry:
                         raise EvaluationError(str(exc)) from None
-                raise AssertionError('unreachable')
+                    self.get_logger().warn(f'{exc}; asking again when it is back')
+                    return ask(req, retry=False)
+                except ServiceCallError as exc:
+                    raise EvaluationError(str(exc)) from None
 
             def call(designs, iteration, want_gradient: bool):
                 b, d = designs.shape

@@ -22,12 +22,12 @@ from __future__ import annotations
 import fnmatch
 import sys
 import time
+from typing import NamedTuple
 
 import numpy as np
 
 from diffdesign_ros.nodes.common import (
     ServiceCallError,
-    ServiceGone,
     bounded,
     call_service,
     declare,
@@ -50,6 +50,15 @@ class EvaluationFailed(Exception):
         """Keep the error code and message (bounded in length)."""
         super().__init__(bounded(message))
         self.code = code
+
+
+class _Request(NamedTuple):
+    """A checked evaluation: what every shard of its batch is computed with."""
+
+    task_msg: object  # diffdesign_msgs/msg/TaskSpec, passed on to the simulators
+    task: object  # diffdesign_ros.physics.tasks.Task
+    backend: str
+    want_gradient: bool
 
 
 def matches(name: str, patterns: list[str]) -> bool:
@@ -137,16 +146,13 @@ def build_node():
 
         def _remote_call(self, client):
             def call(payload, designs):
-                task_msg = payload[0]
-                req = Simulate.Request(task=task_msg, return_frames=False)
+                req = Simulate.Request(task=payload.task_msg, return_frames=False)
                 b, d = designs.shape
                 fill(req.designs, {'run_id': '', 'iteration': 0, 'batch_size': b, 'dim': d,
                                    'data': designs.reshape(-1)})
                 try:
                     resp = call_service(client, req, self.timeout, wait_for_server=0.0)
-                except ServiceGone as exc:
-                    raise WorkerDown(str(exc)) from None
-                except ServiceCallError as exc:  # not available, timed out: try elsewhere
+                except ServiceCallError as exc:  # gone, not available, timed out: elsewhere
                     raise WorkerDown(str(exc)) from None
                 if resp.error_code != Simulate.Response.NONE:
                     raise ShardFailed(int(resp.error_code), resp.error_msg)
@@ -154,14 +160,14 @@ def build_node():
             return call
 
         def _rollout_here(self, payload, designs):
-            _task_msg, task, backend, want_gradient = payload
+            task, backend = payload.task, payload.backend
             try:
                 opts = {'engine': self.engine} if backend == 'ground_truth' else \
                     {'weights': self.weights}
                 sim = make_simulator(backend, **opts)
             except ValueError as exc:
                 raise ShardFailed(codes.SIMULATION_FAILED, str(exc)) from None
-            if want_gradient:
+            if payload.want_gradient:
                 e, g = sim.energy_and_grad(task, designs)
                 return {'energies': np.asarray(e, np.float64),
                         'gradients': np.asarray(g, np.float64)}
@@ -169,7 +175,7 @@ def build_node():
 
         # ----------------------------------------------------------- the evaluation
         def check(self, task_msg, batch_msg, want_gradient: bool):
-            """Validate a request; return ``(payload, designs [B, D])`` or raise."""
+            """Validate a request; return ``(_Request, designs [B, D])`` or raise."""
             if task_msg.name not in available_tasks():
                 raise EvaluationFailed(codes.UNKNOWN_TASK, f'unknown task {task_msg.name!r}; '
                                        f'known: {", ".join(available_tasks())}')
@@ -192,11 +198,11 @@ def build_node():
             if want_gradient and not has_gradients(backend):
                 raise EvaluationFailed(codes.INVALID_REQUEST, f'backend {backend!r} has no '
                                        'gradients (energy_and_grad)')
-            return (task_msg, task, backend, want_gradient), designs
+            return _Request(task_msg, task, backend, want_gradient), designs
 
         def submit(self, payload, designs, done) -> None:
             """Queue a checked batch on the pool that computes it; ``done(batch)`` later."""
-            here = self.mode == 'in_process' or payload[3]
+            here = self.mode == 'in_process' or payload.want_gradient
             (self.local if here else self.pool).submit(payload, designs, done)
 
         # ----------------------------------------------------------- endpoints
