@@ -4,7 +4,7 @@ The batch of ``diffdesign bench gns`` (Contain, 16 random designs, seed 0, full 
 one forward rollout without gradients, then energy and ``d energy / d design``, in three
 variants that compute the same numbers:
 
-* ``checkpoint+glibc`` (the reference, the method up to session 10): the gradient by
+* ``checkpoint+glibc`` (the reference, the method before the reverse sweep): the gradient by
   ``rollout_tensor(..., checkpoint=True)``, ``torch.utils.checkpoint`` around every learned
   step with its forward pass under autograd; glibc's default allocator settings;
 * ``sweep+glibc``: the gradient by ``rollout_final`` (learned/simulator.py), a forward pass

@@ -5,7 +5,7 @@ times the forward pass of one learned step for 16 Contain scenes taken from held
 ground-truth rollouts (so the cost does not depend on how well a model is trained), counts its
 matrix FLOPs (``torch.utils.flop_counter``) and the edges, and extrapolates to the full
 150-frame rollout (``150 / k`` steps). Accuracy of each config after the same training wall
-time is in BENCHMARKS.md (sweep with ``diffdesign train gns --minutes 5``).
+time is in docs/decisions/gns-model-size.md (sweep with ``diffdesign train gns --minutes 5``).
 
 Usage: ``.venv/bin/python bench/gns_tradeoff.py [--json]``.
 """
@@ -27,7 +27,7 @@ from diffdesign_ros.learned.simulator import scene_geometry, walls
 
 CONFIGS = [  # (latent, M, R, k)
     (16, 2, 0.015, 2), (32, 2, 0.015, 2), (16, 2, 0.015, 1), (32, 3, 0.02, 2),
-    (128, 10, 0.02, 2),  # the "naive" GNS size of the issue, for scale
+    (128, 10, 0.02, 2),  # the "naive" GNS size (as in GNS), for scale
 ]
 
 

@@ -12,7 +12,7 @@ and the volume ratio ``J``. This script runs the ground truth itself, but after 
 
 Everything else (``C`` included) is the exact MPM. A least-squares estimate of ``C`` from the
 velocities was tried and is not offered: its noise drives a few particles of some scenes to
-NaN within a substep, and the MPM kernel then crashes (BENCHMARKS.md, session 15).
+NaN within a substep, and the MPM kernel then crashes (docs/decisions/gns-position-state.md).
 
 It reports the Spearman correlation of the final energies with the clean rollout's, the mean
 final particle error and the Chamfer distance, per task. The estimators are simple ones: a

@@ -107,8 +107,8 @@ def window_errors(model: GNS, task: Task, designs: torch.Tensor, frames: torch.T
     The error growth from the true history at frame ``start`` (a multiple of the model's
     ``frame_stride`` k) against the true frames ``start + k i``: how fast the learned errors
     add up, measured over ``B x N`` particles, so much steadier than a rank correlation over a
-    few designs (BENCHMARKS.md, session 14). ``designs`` ``[B, D]``; ``frames`` ``[B, F + 1, N,
-    2]`` their ground-truth rollouts.
+    few designs (docs/decisions/gns-selection.md). ``designs`` ``[B, D]``; ``frames``
+    ``[B, F + 1, N, 2]`` their ground-truth rollouts.
     """
     k, c = model.cfg.frame_stride, model.cfg.history
     if start % k or start < 0 or steps < 1 or start + k * steps > frames.shape[1] - 1:

@@ -1,6 +1,6 @@
 """A coarse-grid branch for the GNS: long-range coupling at the cost of a few convolutions.
 
-Why (BENCHMARKS.md, "Where the ranking is lost"): the ground-truth water is weakly
+Why (docs/decisions/gns-grid-branch.md): the ground-truth water is weakly
 compressible with a sound speed of 20 units/s, so at impact a pressure wave crosses the whole
 fluid block (0.1 units) within one learned step, while the particle graph reaches only
 ``mp_steps * radius`` = 0.03 units per step. From ground-truth histories the learned step is

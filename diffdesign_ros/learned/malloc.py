@@ -5,10 +5,10 @@ and their sizes change from step to step with the number of edges. With glibc's 
 request above the (dynamic) mmap threshold is mapped anew, and the top of the heap is given
 back to the kernel as soon as more than twice the threshold is free there, which is what
 happens at the end of every step; the next step faults the same memory in again, one fault
-per 4 KiB page. Measured on a full forward rollout of 16 Contain designs (BENCHMARKS.md,
-"Forward + backward by a reverse sweep"): with session 10's weights 0.3-1.7 million minor
-page faults and 2-3 s of system time per rollout with the defaults, 18-27 thousand with the
-thresholds below, and a 1.24x faster rollout; with session 11's weights (fewer edges) the
+per 4 KiB page. Measured on a full forward rollout of 16 Contain designs
+(docs/decisions/gns-reverse-sweep.md): with one weights file (training leg 6) 0.3-1.7 million
+minor page faults and 2-3 s of system time per rollout with the defaults, 18-27 thousand with
+the thresholds below, and a 1.24x faster rollout; with the next one (leg 7, fewer edges) the
 defaults fault only 2-580 thousand pages and the setting made the rollout 0.8-0.9x as fast
 (more user time). Opt-in, therefore: ``LearnedSimulator(retain_memory=True)``.
 

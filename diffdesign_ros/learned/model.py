@@ -313,7 +313,7 @@ def grow(src: GNS, cfg: GNSConfig, init: str = 'identity') -> GNS:
     * ``'identity'``: the last layer of their two residual branches (edge and node update)
       outputs zero (LayerNorm gain and bias 0, or the last Linear 0 without LayerNorm), so the
       grown model computes exactly what ``src`` does. Those gains still get gradients, but
-      from zero they grow slowly (BENCHMARKS.md, session 8).
+      from zero they grow slowly (docs/decisions/gns-model-size.md).
     * ``'stack'``: copies of the source's steps, ``m`` from step ``m mod M_src`` (progressive
       stacking, Gong et al. 2019): the processor runs twice, which changes the function, but
       the new steps start from trained weights instead of a saddle.

@@ -184,7 +184,7 @@ class _ReverseSweep(torch.autograd.Function):
     design gradient is then the chain rule through the forward kinematics, once. This is
     per-step gradient checkpointing done by hand: the same recomputation as
     ``torch.utils.checkpoint``, but the forward pass builds no autograd graph and the memory
-    is freed step by step (BENCHMARKS.md, "Forward + backward by a reverse sweep").
+    is freed step by step (docs/decisions/gns-reverse-sweep.md).
     Gradients w.r.t. the model's parameters are not computed.
     """
 
@@ -264,7 +264,7 @@ class LearnedSimulator:
         ``retain_memory`` (opt-in) keeps freed memory in the process for reuse
         (:func:`diffdesign_ros.learned.malloc.retain_freed_memory`, process-wide glibc
         settings): measured 1.24x faster forward rollouts with one weights file and 0.9x
-        with another (BENCHMARKS.md), so it is off by default.
+        with another (docs/decisions/gns-reverse-sweep.md), so it is off by default.
         """
         if retain_memory:
             retain_freed_memory()

@@ -12,7 +12,7 @@ section "Training noise"). Checkpoints (model, optimiser, step) are written atom
 ``checkpoint_every`` steps and at the end; ``resume`` continues from the checkpoint.
 
 Model selection by rollouts (``val_dir``): a lower one-step loss does not mean better
-150-step rollouts here (BENCHMARKS.md, sessions 3-4), so with a validation data set the
+150-step rollouts here (docs/decisions/gns-selection.md), so with a validation data set the
 model rolls out its first ``val_designs`` held-out designs per task every ``val_every`` steps
 and the weights file receives the best state by ``val_metric`` (final Chamfer distance to the
 ground truth, the Spearman correlation of learned and true energies, or the error growth over
@@ -28,7 +28,7 @@ pushforward, the gradient reaches the earlier steps, so the model is trained on 
 grow.
 
 Weight averaging (``weight_ema``): the rollout quality of single states jumps by up to 4x
-between checkpoints 2,500 steps apart (BENCHMARKS.md, session 4), so an exponential moving
+between checkpoints 2,500 steps apart (docs/decisions/gns-selection.md), so an exponential moving
 average of the weights (Polyak averaging, ``torch.optim.swa_utils.AveragedModel``) is kept
 next to the trained state. With validation both are scored and the weights file gets the best
 of either; without it, the average.
@@ -98,13 +98,13 @@ class TrainConfig:
     rollout_steps: int = 4
     # Those rollouts start no later than this frame (0: anywhere). The shipped model loses the
     # water's speed in its own rollouts through the impact on the tool, frames ~17-40
-    # (BENCHMARKS.md, "Where the ranking is lost"), which uniform starts reach rarely.
+    # (docs/decisions/gns-grid-branch.md), which uniform starts reach rarely.
     rollout_start_max: int = 0
     # Weight of a set distance in those rollouts' loss: the squared MMD of the learned and true
     # fluid under the task's energy kernel (rollout_loss), 0: off. The position loss asks the
     # chaotic flow for every particle's place; the energy only sees the density. Measured
-    # (BENCHMARKS.md, session 12): 1.0 gave the closest final sets of any model but a worse
-    # energy ranking; the shipped weights do not use it.
+    # (docs/decisions/gns-rollout-training.md): 1.0 gave the closest final sets of any model
+    # but a worse energy ranking; the shipped weights do not use it.
     rollout_mmd: float = 0.0
     # Model selection by held-out rollouts: ``val_dir`` holds data of other designs than
     # ``data_dir``'s (``diffdesign data gns --seed S --out DIR``); its held-out split is rolled
@@ -117,7 +117,7 @@ class TrainConfig:
     # noisy with few designs, so use more ``val_designs``); 'window': the mean particle error
     # over ``val_window_frames`` frames of learned steps from the true states at the frames
     # ``val_window_starts`` (evaluate.window_errors; how fast the errors add up, steadier than
-    # a Spearman over few designs and ordering models like it, BENCHMARKS.md session 14).
+    # a Spearman over few designs and ordering models like it, docs/decisions/gns-selection.md).
     # Lower is better for all.
     val_metric: str = 'chamfer'
     val_window_starts: tuple[int, ...] = (20, 60)
@@ -265,7 +265,7 @@ def rollout_loss(model: GNS, t: _TaskTensors, hist: torch.Tensor, kin: torch.Ten
     bounds the energy error of the state for any goal. Its gradient goes through that one
     step only, from the model's own (detached) state before it, as in pushforward: through
     all the steps before, without the position terms' ``1 / growth^2`` damping, it made
-    training diverge (BENCHMARKS.md, session 12).
+    training diverge (docs/decisions/gns-rollout-training.md).
     """
     task = t.data.task
     box, tool_radius = walls(task), task.sim.tool_radius
