@@ -14,8 +14,8 @@
 # leg 4 not replayed). Leg 1 was recorded as `--steps 80000 --minutes 55` (stopped at 45.8 min)
 # and `--resume --minutes 0.02`, 52,531 steps in all; --stop-at 52531 trains the same number of
 # steps on the same schedule, but a resume reseeds the batch generator, so leg 1 (and with it
-# every later leg) is not expected to be bit-equal to the shipped file. Output paths of the
-# intermediate legs are under out/ (the recorded leg 1 wrote the default weights path).
+# every later leg) is not expected to be bit-equal to the shipped file. Every leg writes under
+# out/ (the recorded legs 1 and 11 wrote the shipped path); the last is copied there.
 #
 # Rerun after a kill: legs whose weights file exists are skipped; delete the run folder
 # (--run-dir) of the leg that was killed first (an --init-from leg refuses an existing one).
@@ -29,7 +29,7 @@ grid=(--grid-res 32 --grid-layers 4 --grid-channels 16 --density-limit 20)
 val=(--val-dir out/gns_val --val-designs 24 --val-metric spearman)
 leg() {  # output-weights-file train-gns-arguments...
   local out=$1; shift
-  if [ -f "$out" ] && [ "$out" != "$shipped" ]; then echo "skip: $out exists"; return; fi
+  if [ -f "$out" ]; then echo "skip: $out exists"; return; fi
   $dd train gns "$@" --weights "$out"
 }
 
@@ -78,9 +78,10 @@ leg out/gns_leg10.pt --init-from out/gns_leg9.pt --run-dir out/gns_train_on "${g
   --lr 5e-5 --lr-final 5e-6 --rollout-loss 0.6 --rollout-steps 25 "${val[@]}" \
   --val-every 1000 --steps 3000
 # Leg 11: a second grid pass (starting as the identity), 3,000 steps: the shipped file.
-leg "$shipped" --init-from out/gns_leg10.pt --run-dir out/gns_train_passes "${grid[@]}" \
+leg out/gns_leg11.pt --init-from out/gns_leg10.pt --run-dir out/gns_train_passes "${grid[@]}" \
   --grid-passes 2 --lr 1e-4 --lr-final 1e-5 --rollout-loss 0.6 --rollout-steps 25 \
   "${val[@]}" --val-every 1000 --steps 3000
 
+cp out/gns_leg11.pt "$shipped"
 sha256sum "$shipped"   # the committed file: f70f3a929c4b3a6e...
 $dd eval gns --n 64 --floor-eps 0 --json > out/gns_eval.json  # the figures of BENCHMARKS.md
