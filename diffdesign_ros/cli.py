@@ -66,15 +66,17 @@ def cmd_tasks(args: argparse.Namespace) -> int:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     """Roll designs out on the ground-truth simulator, print energies, write pictures."""
-    from diffdesign_ros.physics.energy import energy  # noqa: PLC0415
-    from diffdesign_ros.physics.render import save_gif, save_png  # noqa: PLC0415
-    from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
     from diffdesign_ros.physics.tasks import load_task  # noqa: PLC0415
 
     task = load_task(args.task, goal=tuple(args.goal) if args.goal else None)
     designs = task.validate_designs(_designs(task, args.design, args.seed, args.batch))
     if not 0 <= args.index < len(designs):
         raise ValueError(f'--index {args.index} out of range for {len(designs)} design(s)')
+    # the engine, torch and matplotlib load only once the input is known to be good
+    from diffdesign_ros.physics.energy import energy  # noqa: PLC0415
+    from diffdesign_ros.physics.render import save_gif, save_png  # noqa: PLC0415
+    from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
+
     want_frames = args.gif is not None
     sim = GroundTruthSimulator()
     roll = sim.rollout(task, designs, return_frames=want_frames, progress=not args.quiet)
@@ -438,7 +440,8 @@ def _add_ros_parsers(sub) -> None:
                        'Ctrl-C cancels the goal. Exit status 1 if the run did not succeed.')
     p.add_argument('--task', required=True, help='task name (see `diffdesign tasks`)')
     p.add_argument('--goal', type=float, nargs=2, metavar=('X', 'Y'), help='goal c')
-    p.add_argument('--method', default='cem', help='cem | random (default cem)')
+    p.add_argument('--method', default='cem',
+                   help='cem | random | adam | diffusion | diffusion_ps (default cem)')
     p.add_argument('--budget', type=int, default=256, help='simulator calls (default 256)')
     p.add_argument('--seed', type=int, default=0, help='run seed (default 0)')
     p.add_argument('--backend', default='', help="ground_truth | learned ('' = default)")

@@ -149,8 +149,8 @@ def add_parsers(sub) -> None:
                    'the identity) and --density-limit')
     p.add_argument('--grow-init', choices=['identity', 'stack'], default='identity',
                    help='with --init-from and a larger --mp-steps: the extra steps start as the '
-                   'identity (the same function; their gains start at 0 and grew slowly in '
-                   'session 8) or as copies of the file\'s steps (stack: the processor runs '
+                   'identity (the same function; their gains start at 0, so they grow slowly) '
+                   'or as copies of the file\'s steps (stack: the processor runs '
                    'twice)')
     p.add_argument('--pushforward', type=float, default=0.0,
                    help='share of steps trained on the model\'s own 1..--unroll step rollout '
