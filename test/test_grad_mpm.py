@@ -110,3 +110,37 @@ def test_smoothed_gradient_is_the_mean_over_antithetic_perturbations(sim):
     _, gp = sim.energy_and_grad(task, np.concatenate([x + 0.01 * eps, x - 0.01 * eps]))
     np.testing.assert_allclose(g[0], gp.mean(0), rtol=1e-5, atol=1e-9)
     np.testing.assert_allclose(e, sim.energy(task, x), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize('options', [GradOptions(), GradOptions(clip=1e-2, window=8),
+                                     GradOptions(dtype='float64')])
+def test_threads_give_the_one_solver_numbers_bit_for_bit(sim, options):
+    """Workers 2 and 3 (threads over slices of the batch) equal one solver exactly."""
+    task = short('contain')
+    x = task.random_design(3, seed=4) * 0.5
+    e1, g1 = sim.energy_and_grad(task, x, options=replace(options, workers=1))
+    assert np.linalg.norm(g1) > 1e-4
+    for workers in (2, 3):
+        e, g = sim.energy_and_grad(task, x, options=replace(options, workers=workers))
+        assert np.array_equal(e, e1) and np.array_equal(g, g1)
+
+
+@pytest.mark.parametrize('name', ['contain', 'obstacle'])
+def test_stored_substeps_give_the_recomputed_gradient_bit_for_bit(name):
+    """The backward pass from stored substeps equals the one that recomputes G2P per frame."""
+    from diffdesign_ros.physics.mpm_diff import DiffMPMSolver
+
+    task = short(name)
+    x = task.random_design(2, seed=5) * 0.5
+    seg = collider_segments(task, x)
+    pos0 = task.initial_positions()
+    solver = DiffMPMSolver(task.sim, 2, len(pos0), task.particle_volume(), seg.shape[1])
+    adj = np.random.default_rng(0).standard_normal((2, len(pos0), 2))
+    kept = solver.forward(pos0, seg, FRAMES, keep_substeps=True)
+    redo = solver.forward(pos0, seg, FRAMES, keep_substeps=False)
+    assert kept.substeps is not None and redo.substeps is None
+    assert np.array_equal(kept.final_positions(), redo.final_positions())
+    for kw in ({}, {'clip': 1e-2, 'window': 8}):
+        g = solver.backward(kept, adj, **kw)
+        assert np.linalg.norm(g) > 0
+        assert np.array_equal(g, solver.backward(redo, adj, **kw))

@@ -32,6 +32,9 @@ of the state adjoint at every frame boundary.
 # No ``from __future__ import annotations``: Warp evaluates the kernel annotations, which
 # name closure types.
 import functools
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,6 +53,13 @@ MAX_EVENTS = 6
 # Kernels with adjoints: their loops over segments and events must be unrolled (Warp's adjoint
 # of a dynamic loop that updates a variable is wrong), hence the unroll limit above any K.
 DIFF_KERNEL = {'enable_backward': True, 'module': 'unique', 'module_options': {'max_unroll': 256}}
+# The forward pass keeps every substep's state and G2P events (``ForwardRecord.substeps``) while
+# they take at most this many bytes; past it, the backward pass recomputes each frame from its
+# checkpoint (slower: G2P and its sweeps run twice; the gradient is the same, bit for bit).
+SUBSTEP_STORE_BYTES = 2 * 2**30
+# Profile names of the launches of one substep, forward and backward (in launch order).
+FWD_NAMES = ('p2g', 'grid_update', 'g2p')
+BWD_NAMES = ('adjoint g2p_apply', 'adjoint grid_update', 'adjoint p2g')
 
 
 @functools.cache
@@ -303,7 +313,25 @@ def _kernels(dtype_name: str, n_seg: int) -> dict:
         C1[s, p] = new_c
         J1[s, p] = new_j
 
+    arr4v = wp.array4d(dtype=vec2)
+    arr4s = wp.array4d(dtype=S)
+
+    @wp.kernel(enable_backward=False, module='unique')
+    def zero_boxes(mv: arr4v, m: arr4s, gv: arr4v, box: arr3i, n_grid: int, with_gv: int):
+        # Zero the nodes of every substep's P2G box (all that P2G, the grid update and the
+        # adjoint kernels write), one thread per substep, scene and grid row: the grids are
+        # zero outside their boxes, so this leaves them zero at a fraction of a full memset.
+        t, s, i = wp.tid()
+        if i < box[t, s, 0] or i > box[t, s, 1] + 2:
+            return
+        for j in range(wp.max(box[t, s, 2], 0), wp.min(box[t, s, 3] + 3, n_grid)):
+            mv[t, s, i, j] = vec2(S(0.0), S(0.0))
+            m[t, s, i, j] = S(0.0)
+            if with_gv != 0:
+                gv[t, s, i, j] = vec2(S(0.0), S(0.0))
+
     return {'node_field': node_field, 'p2g': p2g, 'grid_update': grid_update, 'g2p': g2p,
+            'zero_boxes': zero_boxes,
             'g2p_apply': g2p_apply,
             'vec2': vec2, 'mat22': mat22, 'S': S}
 
@@ -319,6 +347,10 @@ class ForwardRecord:
         frames: number of frames F.
         overflow: capsule projections past ``MAX_EVENTS`` in one particle's substep (their
             gradient is dropped; 0 over full rollouts of 8 random designs of every task).
+        substeps: None (the backward pass recomputes every frame from its checkpoint), or per
+            frame the states of its substeps 1..n-1 and the projection events of its G2P
+            (``(x, v, C, J, events)``, events as int8), so that the backward pass recomputes
+            only the grids (P2G and the grid update), not G2P and its capsule sweeps.
 
     """
 
@@ -326,6 +358,7 @@ class ForwardRecord:
     segments: np.ndarray
     frames: int
     overflow: int = 0
+    substeps: list | None = None
 
     def final_positions(self) -> np.ndarray:
         """Positions after the last frame, ``[B, N, 2]``."""
@@ -381,6 +414,22 @@ class DiffMPMSolver:
         self._box = wp.zeros((n, batch, 4), dtype=int, device=DEVICE)
         self._box_empty = np.tile(np.array([g, -1, g, -1], np.int32), (n, batch, 1))
         self._record_launches()
+        #: None, or ``{phase: [wall s, thread CPU s, count]}`` accumulated by every phase of
+        #: :meth:`forward` and :meth:`backward` (``bench/grad_profile.py``).
+        self.profile: dict | None = None
+
+    def _tick(self, name: str, t0: tuple) -> tuple:
+        """Add the time since ``t0`` (from :meth:`_now`) to phase ``name``; return now."""
+        now = self._now()
+        if self.profile is not None:
+            acc = self.profile.setdefault(name, [0.0, 0.0, 0])
+            acc[0] += now[0] - t0[0]
+            acc[1] += now[1] - t0[1]
+            acc[2] += 1
+        return now
+
+    def _now(self) -> tuple:
+        return (time.perf_counter(), time.thread_time()) if self.profile is not None else ()
 
     # ----------------------------------------------------------------- buffers
     def _zeros(self, shape, kind: str) -> wp.array:
@@ -442,6 +491,13 @@ class DiffMPMSolver:
                 wp.launch(k['p2g'], dim=dims_p, inputs=p2g_in,
                           adj_inputs=[*aa, amv, am, 0.0, 0.0, 0.0, 0.0, 0.0, None], adjoint=True,
                           device=DEVICE, record_cmd=True)])
+        dims_z = (sim.substeps_per_frame, self.batch, g)
+        self._zero_grids = wp.launch(k['zero_boxes'], dim=dims_z,
+                                     inputs=[*self._gr, self._box, g, 0], device=DEVICE,
+                                     record_cmd=True)
+        self._zero_adj_grids = wp.launch(k['zero_boxes'], dim=dims_z,
+                                         inputs=[*self._adj_gr, self._box, g, 1],
+                                         device=DEVICE, record_cmd=True)
         nf = [seg_a, seg_b, sim.dx]
         self._node_fwd = wp.launch(k['node_field'], dim=(self.batch, g, g), inputs=nf,
                                    outputs=[node_d, node_n], device=DEVICE, record_cmd=True)
@@ -458,14 +514,30 @@ class DiffMPMSolver:
     def _save(self, fields: list, t: int) -> tuple:
         return tuple(f[t].numpy().copy() for f in fields)
 
-    def _run_frame(self) -> None:
-        """Substeps of one frame from state 0 to state n (grids zeroed first)."""
-        self._gr[0].zero_()
-        self._gr[1].zero_()
+    def _reset_grids(self) -> None:
+        """Zero every grid and adjoint grid and empty the boxes, once per pass.
+
+        Within a pass only the boxes are zeroed (:meth:`_run_frame`, :meth:`backward`).
+        """
+        for arr in (*self._gr, *self._adj_gr):
+            arr.zero_()
         self._box.assign(self._box_empty)
+
+    def _run_frame(self, phase: str, *, grids_only: bool = False) -> None:
+        """Substeps of one frame from state 0 to state n (grids zeroed first).
+
+        ``grids_only``: the states of every substep are loaded; only P2G and the grid update
+        run, to give each substep's grids (and P2G boxes) to the adjoint kernels.
+        """
+        t = self._now()
+        self._zero_grids.launch()  # the boxes of the frame run last
+        self._box.assign(self._box_empty)
+        t = self._tick(f'{phase}: zero grids', t)
         for launches in self._fwd:
-            for launch in launches:
+            for name, launch in zip(FWD_NAMES, launches[:2] if grids_only else launches,
+                                    strict=False):
                 launch.launch()
+                t = self._tick(f'{phase}: {name}', t)
 
     def _set_segments(self, segments: np.ndarray) -> None:
         seg = np.asarray(segments, self.np_dtype)
@@ -477,14 +549,28 @@ class DiffMPMSolver:
         self._node_fwd.launch()
 
     # ----------------------------------------------------------------- public API
+    def substep_bytes(self, frames: int) -> int:
+        """Bytes that :attr:`ForwardRecord.substeps` takes for ``frames`` frames."""
+        n = self.sim.substeps_per_frame
+        per = self.batch * self.n_particles
+        state = 9 * np.dtype(self.np_dtype).itemsize  # x, v, C, J
+        return int(frames) * per * ((n - 1) * state + n * MAX_EVENTS * self._event_dtype.itemsize)
+
+    @property
+    def _event_dtype(self) -> np.dtype:
+        return np.dtype(np.int8 if self.n_segments <= 127 else np.int32)
+
     def forward(self, positions: np.ndarray, segments: np.ndarray,
-                frames: int) -> ForwardRecord:
+                frames: int, *, keep_substeps: bool | None = None) -> ForwardRecord:
         """Roll out ``frames`` frames from rest at ``positions`` against ``segments``.
 
         Args:
             positions: initial positions ``[N, 2]`` (shared) or ``[B, N, 2]``.
             segments: collider segments ``[B, K, 2, 2]`` (tools then obstacles).
             frames: number of frames F >= 0.
+            keep_substeps: keep every substep's state for the backward pass
+                (:attr:`ForwardRecord.substeps`); None: if it takes at most
+                ``SUBSTEP_STORE_BYTES`` (see :meth:`substep_bytes`).
 
         Returns:
             A :class:`ForwardRecord` with the state of every frame boundary.
@@ -501,12 +587,21 @@ class DiffMPMSolver:
         self._load(self._st, 0, (pos, np.zeros((*shape, 2)), np.zeros((*shape, 2, 2)),
                                  np.ones(shape)))
         rec.checkpoints.append(self._save(self._st, 0))
+        if keep_substeps is None:
+            keep_substeps = self.substep_bytes(rec.frames) <= SUBSTEP_STORE_BYTES
+        rec.substeps = [] if keep_substeps else None
         self._overflow.zero_()
+        self._reset_grids()
         for _ in range(rec.frames):
-            self._run_frame()
+            self._run_frame('forward')
+            t = self._now()
+            if rec.substeps is not None:
+                rec.substeps.append((*(f.numpy()[1:n].copy() for f in self._st),
+                                     self._events.numpy().astype(self._event_dtype)))
             for f in self._st:
                 wp.copy(f[0], f[n])
             rec.checkpoints.append(self._save(self._st, 0))
+            self._tick('forward: checkpoint', t)
         rec.overflow = int(self._overflow.numpy()[0])
         return rec
 
@@ -531,25 +626,41 @@ class DiffMPMSolver:
         self._set_segments(rec.segments)
         for arr in (*self._adj_seg, self._adj_node_n):
             arr.zero_()
+        self._reset_grids()
         self._load(self._adj_st, n, (np.asarray(adj_x).reshape(*shape, 2),
                                      np.zeros((*shape, 2)), np.zeros((*shape, 2, 2)),
                                      np.zeros(shape)))
         base = np.sqrt((np.asarray(adj_x, np.float64) ** 2).reshape(self.batch, -1).sum(1))
         first = 0 if window is None else max(0, rec.frames - int(window))
         for f in range(rec.frames - 1, first - 1, -1):
+            t = self._now()
             self._load(self._st, 0, rec.checkpoints[f])
-            self._run_frame()
-            for arr in self._adj_gr:
-                arr.zero_()
+            if rec.substeps is None:
+                self._tick('recompute: load checkpoint', t)
+                self._run_frame('recompute')
+            else:
+                self._load(self._st, n, rec.checkpoints[f + 1])
+                *states, events = rec.substeps[f]
+                for field, src in zip(self._st, states, strict=True):
+                    field.numpy()[1:n] = src
+                self._events.numpy()[:] = events
+                self._tick('recompute: load substeps', t)
+                self._run_frame('recompute', grids_only=True)
+            t = self._now()
             for arr in self._adj_st:
                 arr[:n].zero_()
+            t = self._tick('backward: zero adjoints', t)
             for launches in reversed(self._bwd):
-                for launch in launches:
+                for name, launch in zip(BWD_NAMES, launches, strict=True):
                     launch.launch()
+                    t = self._tick(f'backward: {name}', t)
             if clip is not None:
                 self._clip(float(clip) * base)
             for arr in self._adj_st:
                 wp.copy(arr[n], arr[0])
+            t = self._tick('backward: clip, carry adjoint', t)
+            self._zero_adj_grids.launch()  # this frame's boxes, for the next frame
+            self._tick('backward: zero adjoints', t)
         self._node_bwd.launch()
         return np.stack([a.numpy() for a in self._adj_seg], axis=2).astype(np.float64)
 
@@ -562,3 +673,83 @@ class DiffMPMSolver:
         for arr, p in zip(self._adj_st, parts, strict=True):
             sc = scale.reshape((-1,) + (1,) * (p.ndim - 1))
             arr[0].assign((p * sc).astype(self.np_dtype))
+
+
+def default_workers(batch: int) -> int:
+    """Threads for a batch of ``batch`` scenes: the CPUs this process may use, at most B."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(int(batch), cpus))
+
+
+@dataclass
+class SplitRecord:
+    """The :class:`ForwardRecord` of every part of a :class:`SplitDiffMPM`, in batch order."""
+
+    parts: list
+
+    @property
+    def overflow(self) -> int:
+        """Capsule projections past ``MAX_EVENTS``, over all parts."""
+        return sum(r.overflow for r in self.parts)
+
+    def final_positions(self) -> np.ndarray:
+        """Positions after the last frame, ``[B, N, 2]``."""
+        return np.concatenate([r.final_positions() for r in self.parts])
+
+
+class SplitDiffMPM:
+    """:class:`DiffMPMSolver` over ``workers`` contiguous slices of the batch, one thread each.
+
+    Warp runs a CPU kernel on the calling thread and releases the GIL while it runs, so the
+    slices' launches run in parallel on as many cores. Every kernel indexes one scene at a time
+    (the P2G atomics of a scene are still added in particle order), so energies and gradients
+    equal the one-solver ones bit for bit (tested). Same ``forward`` / ``backward`` API, with a
+    :class:`SplitRecord` for a record.
+    """
+
+    def __init__(self, sim: SimConfig, batch: int, n_particles: int, particle_volume: float,
+                 n_segments: int, dtype: str = 'float32', workers: int = 2):
+        """Build one solver per slice (``workers`` is capped at ``batch``)."""
+        if workers < 1:
+            raise ValueError(f'workers must be >= 1, got {workers}')
+        sizes = [len(a) for a in np.array_split(np.arange(batch), min(workers, batch))]
+        self.batch = batch
+        self.bounds = np.cumsum([0, *sizes])
+        self.parts = [DiffMPMSolver(sim, b, n_particles, particle_volume, n_segments, dtype)
+                      for b in sizes]
+
+    def _map(self, fn, *per_part) -> list:
+        if len(self.parts) == 1:
+            return [fn(self.parts[0], *(a[0] for a in per_part))]
+        with ThreadPoolExecutor(len(self.parts)) as pool:
+            futures = [pool.submit(fn, s, *args)
+                       for s, args in zip(self.parts, zip(*per_part, strict=True), strict=True)]
+            return [f.result() for f in futures]
+
+    def _slices(self, arr: np.ndarray) -> list:
+        return [arr[lo:hi] for lo, hi in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
+
+    def forward(self, positions: np.ndarray, segments: np.ndarray, frames: int,
+                **kwargs) -> SplitRecord:
+        """:meth:`DiffMPMSolver.forward` of every slice, in parallel.
+
+        ``SUBSTEP_STORE_BYTES`` bounds the substep states of all slices together.
+        """
+        if kwargs.get('keep_substeps') is None:
+            kwargs['keep_substeps'] = sum(s.substep_bytes(frames)
+                                          for s in self.parts) <= SUBSTEP_STORE_BYTES
+        pos = np.asarray(positions)
+        pos = [pos] * len(self.parts) if pos.ndim == 2 else self._slices(pos)
+        seg = np.asarray(segments)
+        if seg.shape[:1] != (self.batch,):
+            raise ValueError(f'segments must have {self.batch} scenes, got shape {seg.shape}')
+        return SplitRecord(self._map(lambda s, p, g: s.forward(p, g, frames, **kwargs), pos,
+                                     self._slices(seg)))
+
+    def backward(self, rec: SplitRecord, adj_x: np.ndarray, **kwargs) -> np.ndarray:
+        """:meth:`DiffMPMSolver.backward` of every slice, in parallel: ``[B, K, 2, 2]``."""
+        return np.concatenate(self._map(lambda s, r, a: s.backward(r, a, **kwargs), rec.parts,
+                                        self._slices(np.asarray(adj_x))))

@@ -42,6 +42,9 @@ class GradOptions:
             at ``samples`` times the cost. The energy stays the unperturbed one.
         sigma: perturbation scale in design units (rad for joint angles).
         seed: seed of the perturbations.
+        workers: threads that share the batch (contiguous slices, one differentiable solver
+            each); None: as many as the CPUs this process may use, at most the batch. The
+            numbers do not depend on it (bit for bit), only the wall time.
 
     """
 
@@ -51,6 +54,7 @@ class GradOptions:
     samples: int = 1
     sigma: float = 0.0
     seed: int = 0
+    workers: int | None = None
 
 
 DEFAULT_GRAD = GradOptions()
@@ -150,14 +154,18 @@ class GroundTruthSimulator:
         """Ground-truth energy of every design, float64 ``[B]`` (one rollout each)."""
         return energy(task, self.rollout(task, designs).final_positions)
 
-    def _diff_solver(self, task: Task, batch: int, n: int, n_seg: int, dtype: str):
-        key = (task.sim, batch, n, task.particle_volume(), n_seg, dtype)
-        if key not in self._diff_solvers:
-            from diffdesign_ros.physics.mpm_diff import DiffMPMSolver  # noqa: PLC0415
+    def _diff_solver(self, task: Task, batch: int, n: int, n_seg: int, dtype: str,
+                     workers: int | None):
+        from diffdesign_ros.physics.mpm_diff import SplitDiffMPM, default_workers  # noqa: PLC0415
 
+        workers = default_workers(batch) if workers is None else int(workers)
+        # the number of frames is an argument of the rollout, not of the buffers
+        key = (replace(task.sim, frames=1), batch, n, task.particle_volume(), n_seg, dtype,
+               workers)
+        if key not in self._diff_solvers:
             self._diff_solvers.clear()  # one set of buffers, as for the forward solvers
-            self._diff_solvers[key] = DiffMPMSolver(task.sim, batch, n, task.particle_volume(),
-                                                    n_seg, dtype=dtype)
+            self._diff_solvers[key] = SplitDiffMPM(task.sim, batch, n, task.particle_volume(),
+                                                   n_seg, dtype=dtype, workers=workers)
         return self._diff_solvers[key]
 
     def energy_and_grad(self, task: Task, designs: np.ndarray, *, frames: int | None = None,
@@ -206,7 +214,8 @@ class GroundTruthSimulator:
         if len(obs):
             seg = np.concatenate([seg, np.broadcast_to(obs, (len(x), *obs.shape))], axis=1)
         pos0 = task.initial_positions()
-        solver = self._diff_solver(task, len(x), len(pos0), seg.shape[1], options.dtype)
+        solver = self._diff_solver(task, len(x), len(pos0), seg.shape[1], options.dtype,
+                                   options.workers)
         rec = solver.forward(pos0, seg, n_frames)
         final = rec.final_positions()
         if not np.isfinite(final).all():
