@@ -313,25 +313,8 @@ def _kernels(dtype_name: str, n_seg: int) -> dict:
         C1[s, p] = new_c
         J1[s, p] = new_j
 
-    arr4v = wp.array4d(dtype=vec2)
-    arr4s = wp.array4d(dtype=S)
-
-    @wp.kernel(enable_backward=False, module='unique')
-    def zero_boxes(mv: arr4v, m: arr4s, gv: arr4v, box: arr3i, n_grid: int, with_gv: int):
-        # Zero the nodes of every substep's P2G box (all that P2G, the grid update and the
-        # adjoint kernels write), one thread per substep, scene and grid row: the grids are
-        # zero outside their boxes, so this leaves them zero at a fraction of a full memset.
-        t, s, i = wp.tid()
-        if i < box[t, s, 0] or i > box[t, s, 1] + 2:
-            return
-        for j in range(wp.max(box[t, s, 2], 0), wp.min(box[t, s, 3] + 3, n_grid)):
-            mv[t, s, i, j] = vec2(S(0.0), S(0.0))
-            m[t, s, i, j] = S(0.0)
-            if with_gv != 0:
-                gv[t, s, i, j] = vec2(S(0.0), S(0.0))
-
     return {'node_field': node_field, 'p2g': p2g, 'grid_update': grid_update, 'g2p': g2p,
-            'zero_boxes': zero_boxes,
+
             'g2p_apply': g2p_apply,
             'vec2': vec2, 'mat22': mat22, 'S': S}
 
@@ -491,13 +474,6 @@ class DiffMPMSolver:
                 wp.launch(k['p2g'], dim=dims_p, inputs=p2g_in,
                           adj_inputs=[*aa, amv, am, 0.0, 0.0, 0.0, 0.0, 0.0, None], adjoint=True,
                           device=DEVICE, record_cmd=True)])
-        dims_z = (sim.substeps_per_frame, self.batch, g)
-        self._zero_grids = wp.launch(k['zero_boxes'], dim=dims_z,
-                                     inputs=[*self._gr, self._box, g, 0], device=DEVICE,
-                                     record_cmd=True)
-        self._zero_adj_grids = wp.launch(k['zero_boxes'], dim=dims_z,
-                                         inputs=[*self._adj_gr, self._box, g, 1],
-                                         device=DEVICE, record_cmd=True)
         nf = [seg_a, seg_b, sim.dx]
         self._node_fwd = wp.launch(k['node_field'], dim=(self.batch, g, g), inputs=nf,
                                    outputs=[node_d, node_n], device=DEVICE, record_cmd=True)
@@ -514,15 +490,6 @@ class DiffMPMSolver:
     def _save(self, fields: list, t: int) -> tuple:
         return tuple(f[t].numpy().copy() for f in fields)
 
-    def _reset_grids(self) -> None:
-        """Zero every grid and adjoint grid and empty the boxes, once per pass.
-
-        Within a pass only the boxes are zeroed (:meth:`_run_frame`, :meth:`backward`).
-        """
-        for arr in (*self._gr, *self._adj_gr):
-            arr.zero_()
-        self._box.assign(self._box_empty)
-
     def _run_frame(self, phase: str, *, grids_only: bool = False) -> None:
         """Substeps of one frame from state 0 to state n (grids zeroed first).
 
@@ -530,7 +497,8 @@ class DiffMPMSolver:
         run, to give each substep's grids (and P2G boxes) to the adjoint kernels.
         """
         t = self._now()
-        self._zero_grids.launch()  # the boxes of the frame run last
+        self._gr[0].zero_()
+        self._gr[1].zero_()
         self._box.assign(self._box_empty)
         t = self._tick(f'{phase}: zero grids', t)
         for launches in self._fwd:
@@ -591,7 +559,6 @@ class DiffMPMSolver:
             keep_substeps = self.substep_bytes(rec.frames) <= SUBSTEP_STORE_BYTES
         rec.substeps = [] if keep_substeps else None
         self._overflow.zero_()
-        self._reset_grids()
         for _ in range(rec.frames):
             self._run_frame('forward')
             t = self._now()
@@ -626,7 +593,6 @@ class DiffMPMSolver:
         self._set_segments(rec.segments)
         for arr in (*self._adj_seg, self._adj_node_n):
             arr.zero_()
-        self._reset_grids()
         self._load(self._adj_st, n, (np.asarray(adj_x).reshape(*shape, 2),
                                      np.zeros((*shape, 2)), np.zeros((*shape, 2, 2)),
                                      np.zeros(shape)))
@@ -647,6 +613,8 @@ class DiffMPMSolver:
                 self._tick('recompute: load substeps', t)
                 self._run_frame('recompute', grids_only=True)
             t = self._now()
+            for arr in self._adj_gr:
+                arr.zero_()
             for arr in self._adj_st:
                 arr[:n].zero_()
             t = self._tick('backward: zero adjoints', t)
@@ -658,9 +626,7 @@ class DiffMPMSolver:
                 self._clip(float(clip) * base)
             for arr in self._adj_st:
                 wp.copy(arr[n], arr[0])
-            t = self._tick('backward: clip, carry adjoint', t)
-            self._zero_adj_grids.launch()  # this frame's boxes, for the next frame
-            self._tick('backward: zero adjoints', t)
+            self._tick('backward: clip, carry adjoint', t)
         self._node_bwd.launch()
         return np.stack([a.numpy() for a in self._adj_seg], axis=2).astype(np.float64)
 
