@@ -74,6 +74,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/Simulate.srv"
   "srv/Evaluate.srv"
   "srv/SampleDesigns.srv"
+  "srv/RetrainPrior.srv"
   "action/Optimize.action"
   DEPENDENCIES std_msgs
 )

@@ -129,7 +129,7 @@ def test_every_interface_is_generated_and_every_field_documented():
     files = _interface_files()
     assert {p.name for p in files} == {
         'TaskSpec.msg', 'DesignBatch.msg', 'EnergyBatch.msg', 'Simulate.srv', 'Evaluate.srv',
-        'SampleDesigns.srv', 'Optimize.action'}
+        'SampleDesigns.srv', 'RetrainPrior.srv', 'Optimize.action'}
     for path in files:
         rel = path.relative_to(MSG_DEFS).as_posix()
         assert f'"{rel}"' in cmake, f'{rel} missing from rosidl_generate_interfaces()'
@@ -330,7 +330,7 @@ def test_rosbags_type_hashes_equal_rclpy(rclpy_probe, typestore, install_prefix)
         for entry in json.loads(path.read_text())['type_hashes']:
             built[entry['type_name']] = entry['hash_string']
     names = sorted(n for n in typestore.fielddefs if n.startswith(f'{PKG}/'))
-    assert len(names) == 3 + 3 * 4 + (3 + 2 * 4 + 2), names  # msgs, srvs, action family
+    assert len(names) == 3 + 4 * 4 + (3 + 2 * 4 + 2), names  # msgs, srvs, action family
     for name in names:
         ours = typestore.hash_rihs01(name)
         assert ours == ts_hashes[name], name
