@@ -10,11 +10,32 @@ from pathlib import Path
 import numpy as np
 
 
+def bag_dirs(paths: list[str]) -> list[Path]:
+    """Expand ``--bags`` arguments: a bag directory as is, a folder of bags to its bags.
+
+    A folder without ``metadata.yaml`` stands for its subfolders that have one (a campaign's
+    ``--out``, a design server's ``bag_dir``; ``.partial/`` is skipped); anything else is
+    passed on as is, for the reader to report.
+    """
+    out = []
+    for arg in paths:
+        path = Path(arg)
+        inner = sorted(p for p in path.iterdir() if (p / 'metadata.yaml').is_file()) \
+            if path.is_dir() and not (path / 'metadata.yaml').exists() else []
+        out.extend(inner or [path])
+    return out
+
+
 def cmd_train_prior(args: argparse.Namespace) -> int:
-    """Train a diffusion prior on a dataset (``dataset build``'s .npz) or on run bags."""
+    """Train (or, with --init-from, fine-tune) a prior on a dataset .npz or on run bags.
+
+    ``--bags`` are read by ``build_dataset``, the code of ``dataset build``; a bag it cannot
+    use is one line on stderr and exit status 2 (``cli.main`` prints ValueErrors so).
+    """
     import torch  # noqa: PLC0415
 
     from diffdesign_ros.bags.dataset import Dataset, DatasetFilter, build_dataset  # noqa: PLC0415
+    from diffdesign_ros.bags.recorder import BagError  # noqa: PLC0415
     from diffdesign_ros.diffusion.train import PriorTrainConfig, train_prior  # noqa: PLC0415
 
     if bool(args.data) == bool(args.bags):
@@ -24,8 +45,26 @@ def cmd_train_prior(args: argparse.Namespace) -> int:
     if args.data:
         ds = Dataset.load(args.data)
     else:
-        ds = build_dataset([Path(b) for b in args.bags],
-                           DatasetFilter(max_percentile=args.max_percentile))
+        flt = DatasetFilter(max_energy=args.max_energy, max_percentile=args.max_percentile,
+                            allow_incomplete=args.allow_incomplete)
+        try:
+            ds = build_dataset(bag_dirs(args.bags), flt)
+        except BagError as exc:  # one line, whatever the reader's message holds
+            raise ValueError(' '.join(str(exc).split())) from None
+    if args.init_from:
+        from diffdesign_ros.diffusion.prior import Prior  # noqa: PLC0415
+        from diffdesign_ros.diffusion.retrain import FinetuneConfig, finetune_prior  # noqa: PLC0415
+
+        cfg = FinetuneConfig(steps=args.steps, batch=args.batch, lr=args.lr,
+                             lr_final=min(args.lr_final, args.lr), ema=args.ema,
+                             p_uncond=args.p_uncond, seed=args.seed)
+        prior = finetune_prior(Prior.load(args.init_from), ds, cfg)
+        path = prior.save(args.out)
+        last = prior.meta['finetune'][-1]
+        print(json.dumps({'weights': str(path), 'bytes': path.stat().st_size,
+                          'tasks': prior.task_names, 'init_from': args.init_from,
+                          'examples': last['examples'], 'final_loss': last['final_loss']}))
+        return 0
     cfg = PriorTrainConfig(steps=args.steps, batch=args.batch, lr=args.lr,
                            lr_final=args.lr_final, ema=args.ema, p_uncond=args.p_uncond,
                            hidden=args.hidden, layers=args.layers, embed=args.embed,
@@ -84,9 +123,18 @@ def add_train_parser(tsub) -> None:
                         'from `diffdesign dataset build` or directly on run bags. Progress bar, '
                         'checkpoints in --run-dir, --resume continues a stopped run.')
     p.add_argument('--data', help='dataset .npz (dataset build)')
-    p.add_argument('--bags', nargs='+', help='run bag directories (read as dataset build does)')
+    p.add_argument('--bags', nargs='+', metavar='DIR',
+                   help='run bag directories, or folders of them (read as dataset build '
+                   'reads them; a bag it cannot use is an error: exit status 2)')
     p.add_argument('--max-percentile', type=float, help='with --bags: keep cost percentiles '
                    '<= this (0 = best)')
+    p.add_argument('--max-energy', type=float, help='with --bags: keep energies <= this')
+    p.add_argument('--allow-incomplete', action='store_true',
+                   help='with --bags: use runs without a recorded result (killed)')
+    p.add_argument('--init-from', metavar='PRIOR',
+                   help='fine-tune this prior file instead of training a new one (what the '
+                   'prior_trainer node does: --steps, --batch, --lr, --lr-final, --ema, '
+                   '--p-uncond, --seed apply; the model options are the file\'s)')
     p.add_argument('--out', required=True, help='output prior file (.pt)')
     p.add_argument('--run-dir', default='out/prior_train', help='checkpoint folder')
     p.add_argument('--resume', action='store_true', help='continue from --run-dir')
