@@ -44,6 +44,7 @@ setup(
             'simulator = diffdesign_ros.nodes.simulator_node:main',
             'evaluator = diffdesign_ros.nodes.evaluator_node:main',
             'design_server = diffdesign_ros.nodes.design_server_node:main',
+            'prior_trainer = diffdesign_ros.nodes.prior_trainer_node:main',
         ],
     },
 )

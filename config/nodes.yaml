@@ -38,3 +38,21 @@ design_server:
     max_concurrent_goals: 64      # goals over this many running get BUSY at once
     max_batch: 256                # largest batch a method may ask (the evaluator's max_batch)
     unavailable_timeout: 5.0      # s to wait for an evaluator that disappeared mid-call
+
+prior_trainer:
+  ros__parameters:
+    weights_dir: priors           # prior versions prior_<task>_vNNNN.pt + prior_<task>.latest
+    task: contain                 # the prior it trains
+    initial_weights: ''           # start here while weights_dir has no version ('' = shipped)
+    retrain_every: 256            # new examples that start a round (0: on ~/retrain only)
+    backends: ['ground_truth']    # learn from these backends' energies only
+    default_backend: ground_truth # backend of runs that name none (the evaluator's default)
+    allow_incomplete: false       # also learn from runs that never got a result (killed)
+    max_percentile: 1.0           # train on cost percentiles <= this (1: all)
+    result_wait: 30.0             # s a result waits for the iterations it counts
+    finetune_steps: 500           # optimiser steps of a round
+    finetune_batch: 128
+    finetune_lr: 0.0003
+    finetune_ema: 0.99
+    torch_threads: 1
+    design_server: /design_server # namespace of the run topics it listens to

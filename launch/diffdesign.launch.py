@@ -1,4 +1,4 @@
-"""Launch simulator, evaluator and design_server with the shipped parameters (full ROS 2).
+"""Launch simulator, evaluator, design_server, prior_trainer with the shipped parameters.
 
     ros2 launch diffdesign_ros diffdesign.launch.py [params_file:=/path/nodes.yaml]
 
@@ -16,12 +16,12 @@ from launch import LaunchDescription
 
 
 def generate_launch_description():
-    """Three nodes, one process each, parameters from ``params_file``."""
+    """Four nodes, one process each, parameters from ``params_file``."""
     default = os.path.join(get_package_share_directory('diffdesign_ros'), 'config', 'nodes.yaml')
     params = LaunchConfiguration('params_file')
     nodes = [Node(package='diffdesign_ros', executable=name, name=name, output='screen',
                   parameters=[params], emulate_tty=True)
-             for name in ('simulator', 'evaluator', 'design_server')]
+             for name in ('simulator', 'evaluator', 'design_server', 'prior_trainer')]
     return LaunchDescription([
         DeclareLaunchArgument('params_file', default_value=default,
                               description='node parameters (ros__parameters YAML)'),
