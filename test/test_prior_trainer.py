@@ -231,7 +231,7 @@ def test_only_ground_truth_energies_are_kept_unless_told_otherwise(bags):
 
 # -------------------------------------------------------------------------------- retrain
 def test_a_retrain_writes_a_new_version_whose_file_loads(bags, prior_file, tmp_path):
-    fine = retrain.FinetuneConfig(steps=20, batch=16)
+    fine = retrain.FinetuneConfig(steps=60, batch=32, lr=3e-3, ema=0.9)
     trainer = PriorTrainer(tmp_path / 'w', 'contain', initial_weights=str(prior_file),
                            retrain_every=30, finetune=fine)
     assert trainer.version is None and not trainer.due()
@@ -246,8 +246,12 @@ def test_a_retrain_writes_a_new_version_whose_file_loads(bags, prior_file, tmp_p
     loaded = load_prior(str(v1.path), 'contain')
     base = Prior.load(prior_file)
     assert loaded.meta['finetune'][-1]['examples'] == 32
-    assert any(not np.array_equal(a.numpy(), b.numpy()) for a, b in zip(
-        loaded.model.state_dict().values(), base.model.state_dict().values(), strict=True))
+    # it learned: the denoising loss on the collected examples (fixed noise) went down
+    from diffdesign_ros.diffusion.train import examples_from, validation_loss
+
+    ex = examples_from(trainer.collector.dataset())[0]
+    before, after = (validation_loss(p.model, p.sde, ex) for p in (base, loaded))
+    assert after < 0.9 * before, (before, after)
     task = load_task('contain')
     assert loaded.sample(task, 4, steps=4).shape == (4, 16)
     # the next round starts from version 1; a trainer started later resumes from it
@@ -264,8 +268,8 @@ def _write_until_killed(weights_dir: Path, prior: Prior, kill_at: int) -> int:
     """Write one version in a forked child that SIGKILLs itself before its ``kill_at``-th step.
 
     The steps are every ``os.fsync`` and ``os.replace`` of a version write (weights file:
-    fsync, replace, fsync of the folder; then the pointer the same way). Killed before an
-    fsync, the child first cuts the temporary file to half (a write in progress). Returns
+    fsync, replace, fsync of the folder; then the pointer the same way). Killed before the
+    fsync of a file, the child first cuts that file to half (a write in progress). Returns
     the number of steps of a write that was not killed, -1 if the child was killed.
     """
     read_end, write_end = os.pipe()
@@ -292,7 +296,7 @@ def _write_until_killed(weights_dir: Path, prior: Prior, kill_at: int) -> int:
                 @staticmethod
                 def fsync(fd):
                     path = os.readlink(f'/proc/self/fd/{fd}')
-                    tmps[:] = [path] if path.endswith('.tmp') else []
+                    tmps[:] = [path] if os.path.isfile(path) else []  # a file, not the folder
                     step()
                     return real_fsync(fd)
 
@@ -345,7 +349,19 @@ def test_a_reader_polling_during_writes_never_loads_a_half_written_file(prior_fi
     pid = os.fork()
     if pid == 0:
         try:
-            for _ in range(8):
+            real_fsync = os.fsync
+
+            class _SlowDisk:  # every fsync takes 20 ms: a reader gets to look in between
+                def __getattr__(self, name):
+                    return getattr(os, name)
+
+                @staticmethod
+                def fsync(fd):
+                    time.sleep(0.02)
+                    return real_fsync(fd)
+
+            retrain.os = _SlowDisk()
+            for _ in range(20):
                 write_version(w, 'contain', prior)
         finally:
             os._exit(0)
@@ -357,7 +373,7 @@ def test_a_reader_polling_during_writes_never_loads_a_half_written_file(prior_fi
         seen.append(v.version)
         if done:
             break
-    assert seen == sorted(seen) and seen[-1] == 9
+    assert seen == sorted(seen) and seen[-1] == 21
 
 
 # -------------------------------------------------------------------------------- CLI
