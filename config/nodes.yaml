@@ -56,3 +56,4 @@ prior_trainer:
     finetune_ema: 0.99
     torch_threads: 1
     design_server: /design_server # namespace of the run topics it listens to
+    bags: ['']                    # bags / folders read at start, e.g. the design server's bag_dir

@@ -416,17 +416,19 @@ def test_a_replayed_run_reaches_the_trainer_and_a_retrain_publishes_a_version(
     env = dds_env(tmp_path, run_domain(4), OMP_NUM_THREADS='1')
     weights = tmp_path / 'weights'
     log_path = tmp_path / 'prior_trainer.log'
+    exe = Path(sys.executable).with_name('prior_trainer')  # what `ros2 run` runs (setup.py)
+    assert exe.is_file(), f'{exe} missing: `make setup` installs the entry points'
     with open(log_path, 'w') as log:
         node = subprocess.Popen(
-            [sys.executable, '-u', '-m', 'diffdesign_ros.nodes.prior_trainer_node',
-             '--ros-args', '-p', f'weights_dir:={weights}', '-p',
+            [str(exe), '--ros-args', '-p', f'weights_dir:={weights}', '-p',
              f'initial_weights:={prior_file}', '-p', 'retrain_every:=0', '-p',
-             'finetune_steps:=10', '-p', 'finetune_batch:=16'],
+             'finetune_steps:=10', '-p', 'finetune_batch:=16', '-p',
+             f"bags:=['{bags['gt'][1]}']"],  # a run heard before a restart
             stdout=log, stderr=subprocess.STDOUT, env=env, cwd=tmp_path,
             start_new_session=True)
     try:
         deadline = time.monotonic() + 120
-        while 'prior_trainer ready' not in log_path.read_text():
+        while '16 examples collected from the bags of' not in log_path.read_text():
             assert node.poll() is None and time.monotonic() < deadline, log_path.read_text()
             time.sleep(0.2)
         bag = bags['gt'][0]
@@ -437,7 +439,7 @@ def test_a_replayed_run_reaches_the_trainer_and_a_retrain_publishes_a_version(
                 capture_output=True, text=True, timeout=180)
             assert replay.returncode == 0, replay.stderr[-3000:]
         deadline = time.monotonic() + 60
-        while '16 examples collected (16 new)' not in log_path.read_text():
+        while '16 examples collected (32 new)' not in log_path.read_text():
             assert time.monotonic() < deadline, log_path.read_text()[-4000:]
             time.sleep(0.2)
         proc = subprocess.run([sys.executable, str(CHILD)], env=env, cwd=ROOT,
@@ -447,9 +449,10 @@ def test_a_replayed_run_reaches_the_trainer_and_a_retrain_publishes_a_version(
         resp, published = out['response'], json.loads(out['version'])
         assert resp['success'] and resp['version'] == 1, (resp, log_path.read_text()[-3000:])
         assert published['version'] == 1 and published['path'] == resp['path']
-        assert 'examples of 1 runs' in resp['message'], resp
+        assert '32 examples of 2 runs' in resp['message'], resp
         assert latest_version(weights, 'contain').path == Path(resp['path'])
-        assert Prior.load(resp['path']).meta['finetune'][-1]['examples'] == 16
+        assert Prior.load(resp['path']).meta['finetune'][-1]['examples'] == 32
+        assert log_path.read_text().count('examples collected (') == 1  # the replay: once
     finally:
         node.send_signal(signal.SIGINT)
         try:

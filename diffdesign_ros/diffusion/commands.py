@@ -10,22 +10,6 @@ from pathlib import Path
 import numpy as np
 
 
-def bag_dirs(paths: list[str]) -> list[Path]:
-    """Expand ``--bags`` arguments: a bag directory as is, a folder of bags to its bags.
-
-    A folder without ``metadata.yaml`` stands for its subfolders that have one (a campaign's
-    ``--out``, a design server's ``bag_dir``; ``.partial/`` is skipped); anything else is
-    passed on as is, for the reader to report.
-    """
-    out = []
-    for arg in paths:
-        path = Path(arg)
-        inner = sorted(p for p in path.iterdir() if (p / 'metadata.yaml').is_file()) \
-            if path.is_dir() and not (path / 'metadata.yaml').exists() else []
-        out.extend(inner or [path])
-    return out
-
-
 def cmd_train_prior(args: argparse.Namespace) -> int:
     """Train (or, with --init-from, fine-tune) a prior on a dataset .npz or on run bags.
 
@@ -36,6 +20,7 @@ def cmd_train_prior(args: argparse.Namespace) -> int:
 
     from diffdesign_ros.bags.dataset import Dataset, DatasetFilter, build_dataset  # noqa: PLC0415
     from diffdesign_ros.bags.recorder import BagError  # noqa: PLC0415
+    from diffdesign_ros.diffusion.retrain import bag_dirs  # noqa: PLC0415
     from diffdesign_ros.diffusion.train import PriorTrainConfig, train_prior  # noqa: PLC0415
 
     if bool(args.data) == bool(args.bags):

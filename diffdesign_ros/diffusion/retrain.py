@@ -455,6 +455,22 @@ class ExampleCollector:
         return dataset_from_runs(self.runs(), flt)
 
 
+def bag_dirs(paths) -> list[Path]:
+    """Expand bag arguments: a bag directory as is, a folder of bags to its bags, sorted.
+
+    A folder without ``metadata.yaml`` stands for its subfolders that have one (a campaign's
+    ``--out``, a design server's ``bag_dir``; ``.partial/`` is skipped); anything else is
+    passed on as is, for the reader to report.
+    """
+    out = []
+    for arg in paths:
+        path = Path(arg)
+        inner = sorted(p for p in path.iterdir() if (p / 'metadata.yaml').is_file()) \
+            if path.is_dir() and not (path / 'metadata.yaml').exists() else []
+        out.extend(inner or [path])
+    return out
+
+
 def dataset_from_runs(logs: list[RunLog], flt: DatasetFilter | None = None) -> Dataset:
     """Make a Dataset of runs: rows, percentiles and filters as ``build_dataset`` makes them.
 

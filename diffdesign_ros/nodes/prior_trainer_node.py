@@ -80,6 +80,9 @@ class PriorTrainerNode(Node):
                                int_range=(1, 256)),
             'design_server': declare(self, 'design_server', '/design_server',
                                      "namespace of the design server's run topics"),
+            'bags': declare(self, 'bags', [''],
+                            'bags or folders of bags to learn from at start (the design '
+                            "server's bag_dir: what a restarted trainer heard before)"),
         }
         import torch  # noqa: PLC0415
 
@@ -113,6 +116,7 @@ class PriorTrainerNode(Node):
         self._requests: list = []   # (future, executor) of ~/retrain calls waiting for a round
         self._lock = threading.Lock()
         self._training = False
+        self._start_bags = [b for b in p['bags'] if b]
         self._worker = threading.Thread(target=self._work, name='prior-train', daemon=True)
         self._worker.start()
         if self.trainer.version is not None:
@@ -194,8 +198,27 @@ class PriorTrainerNode(Node):
         resp.path = str(version.path) if version else ''
         return resp
 
+    def _read_start_bags(self) -> None:
+        """Collect the runs of the ``bags`` parameter (each bad bag: one warning)."""
+        from diffdesign_ros.bags.recorder import BagError  # noqa: PLC0415
+        from diffdesign_ros.diffusion.retrain import RunRejected, bag_dirs  # noqa: PLC0415
+
+        if not self._start_bags:
+            return
+        added = 0
+        for bag in bag_dirs(self._start_bags):
+            if self._stop.is_set():
+                return
+            try:
+                added += self.trainer.collector.add_bag(bag)
+            except (BagError, RunRejected) as exc:
+                self.get_logger().warn(bounded(f'not learning from it: {exc}'))
+        self.get_logger().info(f'{added} examples collected from the bags of '
+                               f'{", ".join(self._start_bags)}')
+
     def _work(self) -> None:
         """Run the worker thread: expire stale runs, train the rounds due or asked for."""
+        self._read_start_bags()
         while not self._stop.is_set():
             self._wake.wait(timeout=1.0)
             self._wake.clear()
