@@ -5,8 +5,9 @@ Contain task, 16 uniform random designs (``task.random_design(16, seed=0)``), fu
 
 * ``ground_truth_forward``: ``GroundTruthSimulator().energy`` (Taichi, forward only);
 * ``ground_truth_grad``: ``GroundTruthSimulator().energy_and_grad`` (differentiable Warp
-  MLS-MPM: forward with per-frame checkpoints, then the frame-by-frame recompute and reverse
-  sweep, then the forward kinematics);
+  MLS-MPM with the default ``GradOptions``: the batch split over one thread per CPU, a forward
+  pass that keeps every substep's state, then per frame the recompute of the grids and the
+  reverse sweep, then the forward kinematics; ``workers`` in the record);
 * ``learned_grad``: ``LearnedSimulator().energy_and_grad`` (the GNS, shipped weights).
 
 Each subprocess first makes a one-frame call (kernel compile or load, solver buffers), then
@@ -72,6 +73,10 @@ def measure(name: str) -> dict:
     out = {'wall_s': wall, 'cpu_s': cpu,
            'peak_rss_gb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
            'energy_mean': float(np.mean(e))}
+    if name == 'ground_truth_grad':
+        from diffdesign_ros.physics.mpm_diff import default_workers  # noqa: PLC0415
+
+        out['workers'] = default_workers(BATCH)
     if g is not None:
         out['grad_norm_median'] = float(np.median(np.linalg.norm(g, axis=1)))
         out['finite'] = bool(np.isfinite(g).all())
