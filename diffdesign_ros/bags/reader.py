@@ -1,4 +1,4 @@
-"""Read a recorded optimisation run back from its bag (rosbags' AnyReader).
+"""Read a recorded optimisation run back from its bag (rosbags' rosbag2 reader).
 
 :func:`read_run` returns the run as arrays: the goal, and per completed iteration the
 candidate designs and their energies, plus the result if the run ended cleanly. It checks
@@ -11,6 +11,7 @@ truncated or corrupt MCAP file, a bag of other topics, a candidate batch without
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -127,15 +128,16 @@ def raw_messages(path: str | Path, *, require_run: bool = True):
     Raises BagError naming the bag for a missing metadata.yaml, a truncated or corrupt file
     or (``require_run``) a bag of other topics.
     """
-    for topic, msgtype, stamp, raw, _reader in _read(path, require_run):
+    for topic, msgtype, stamp, raw, _store in _read(path, require_run):
         yield topic, msgtype, stamp, raw
 
 
 def _read(path: str | Path, require_run: bool):
-    """:func:`raw_messages`, plus the open AnyReader (whose type store is the bag's own)."""
-    from rosbags.highlevel import AnyReader, AnyReaderError  # noqa: PLC0415
+    """:func:`raw_messages`, plus the type store of the bag's own message definitions."""
+    from rosbags.rosbag2 import Reader  # noqa: PLC0415
     from rosbags.rosbag2.errors import ReaderError  # noqa: PLC0415
     from rosbags.serde import SerdeError  # noqa: PLC0415
+    from rosbags.typesys import TypesysError  # noqa: PLC0415
 
     path = Path(path)
     if not path.is_dir():
@@ -144,20 +146,59 @@ def _read(path: str | Path, require_run: bool):
         raise BagError(f'{path}: no metadata.yaml; not a rosbag2 bag (or one whose writer '
                        'died before its first flush)')
     try:
-        with AnyReader([path]) as reader:
+        with Reader(path) as reader:
             types = {c.msgtype for c in reader.connections}
             if require_run and not {GOAL_TYPE, DESIGNS_TYPE} <= types:
                 raise BagError(f'{path}: not a diffdesign run (no {GOAL_TYPE} and '
                                f'{DESIGNS_TYPE} topics; it has: '
                                f'{", ".join(sorted(types)) or "none"})')
+            store = _typestore(frozenset(
+                (c.msgtype, c.msgdef.format.name, c.msgdef.data, c.digest)
+                for c in reader.connections))
             for conn, stamp, raw in reader.messages():
-                yield conn.topic, conn.msgtype, int(stamp), bytes(raw), reader
+                yield conn.topic, conn.msgtype, int(stamp), bytes(raw), store
     except BagError:
         raise
-    except (AnyReaderError, ReaderError, SerdeError, OSError, ValueError, KeyError,
+    except (ReaderError, SerdeError, TypesysError, OSError, ValueError, KeyError,
             AssertionError) as exc:  # rosbags asserts on some malformed records
         raise BagError(f'{path}: unreadable bag (truncated or corrupt?): '
                        f'{type(exc).__name__}: {exc}') from None
+
+
+@lru_cache(maxsize=32)
+def _typestore(definitions: frozenset[tuple[str, str, str, str]]):
+    """Return the rosbags type store of a bag's message definitions, shared by bags that agree.
+
+    ``definitions``: ``(msgtype, format, text, type hash)`` per connection, as the bag stores
+    them (its MCAP schemas). Bags of one interface version hold the same definitions, so a
+    dataset of thousands of bags parses them, and generates their CDR decoders, once. A stored
+    hash that disagrees with its definition is a corrupt bag (ValueError), as in AnyReader.
+    """
+    from rosbags.typesys import (  # noqa: PLC0415
+        Stores,
+        get_types_from_idl,
+        get_types_from_msg,
+        get_typestore,
+    )
+
+    typs: dict = {}
+    for msgtype, fmt, text, _digest in sorted(definitions):
+        if fmt == 'MSG':
+            typs.update(get_types_from_msg(text, msgtype))
+        elif fmt == 'IDL':
+            sep = '=' * 80 + '\n'
+            parts = ([p.split('\n', 1)[1] for p in text.split(sep)[1:]]
+                     if text.startswith(f'{sep}IDL: ') else [text])
+            for idl in parts:
+                typs.update(get_types_from_idl(idl))
+        # else: a topic registered without a definition (no message written): nothing to decode
+    store = get_typestore(Stores.EMPTY)
+    store.register(typs)
+    for msgtype, fmt, _text, digest in definitions:
+        if digest and fmt in ('MSG', 'IDL') and store.hash_rihs01(msgtype) != digest:
+            raise ValueError(f'message type {msgtype} hash mismatch: the bag says {digest}, '
+                             f'its definition hashes to {store.hash_rihs01(msgtype)}')
+    return store
 
 
 _RUN_TYPES = (GOAL_TYPE, TASK_TYPE, DESIGNS_TYPE, ENERGIES_TYPE, RESULT_TYPE)
@@ -170,10 +211,10 @@ def _messages(path: Path):
     this package's current ``msg_defs/``: a bag recorded before a field was added still reads,
     and the field is missing from its messages (read_run then uses the field's default).
     """
-    for _topic, msgtype, _t, raw, reader in _read(path, True):
+    for _topic, msgtype, _t, raw, store in _read(path, True):
         if msgtype in _RUN_TYPES:
             try:
-                yield msgtype, reader.typestore.deserialize_cdr(raw, msgtype)
+                yield msgtype, store.deserialize_cdr(raw, msgtype)
             except Exception as exc:  # noqa: BLE001 - any decode failure is a corrupt bag
                 raise BagError(f'{path}: cannot decode a {msgtype} message: {exc}') from None
 
