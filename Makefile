@@ -30,8 +30,12 @@ $(STAMP): requirements.txt requirements-dev.txt setup.py setup.cfg package.xml
 	$(PIP) install -q --no-deps --no-build-isolation -e .
 	touch $@
 
-test: setup  ## run the test suite (extra pytest args: PYTEST_ARGS=...)
-	$(PY) -m pytest -q test $(PYTEST_ARGS)
+# The suite runs on TEST_WORKERS processes (pytest-xdist; 0 runs it in this process), whole test
+# files per worker so that a file's ROS graph stays on one worker. The interface package is
+# built first, once, not by whichever worker's test needs it first.
+TEST_WORKERS ?= 2
+test: setup interfaces  ## run the test suite (TEST_WORKERS=2; extra pytest args: PYTEST_ARGS=...)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile test $(PYTEST_ARGS)
 
 lint: setup  ## ruff over the repo
 	$(VENV)/bin/ruff check .

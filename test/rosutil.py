@@ -51,5 +51,17 @@ def dds_env(tmp: Path, domain_id: int, **extra: str) -> dict[str, str]:
 
 
 def run_domain(offset: int) -> int:
-    """Pick a ROS_DOMAIN_ID for this test run: base + offset, the base from the pid."""
-    return 2 + (os.getpid() % 9) * 6 + offset
+    """Pick a ROS_DOMAIN_ID for this test process: a block of 6 per pytest worker, + offset.
+
+    Concurrent test runs on one host get different blocks from the pid of the run (of its
+    controller under pytest-xdist); the workers of one run always get different blocks from
+    their worker number (gw0 .. gw3). Domain ids stay below Fast DDS's limit of 232.
+    """
+    if not 0 <= offset < 6:
+        raise ValueError(f'domain offset {offset} outside 0..5')
+    worker = os.environ.get('PYTEST_XDIST_WORKER')
+    index = int(worker.removeprefix('gw')) if worker else 0
+    if not 0 <= index < 4:
+        raise RuntimeError(f'at most 4 pytest workers share the domain table, got {worker}')
+    run = os.getppid() if worker else os.getpid()
+    return 2 + ((run % 9) * 4 + index) * 6 + offset

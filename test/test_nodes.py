@@ -261,13 +261,14 @@ def test_gradients_over_dds_equal_in_process_and_adam_runs_on_them(graph):
     np.testing.assert_allclose(gt['energies'], e, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(np.reshape(gt['gradients'], xs.shape), g, rtol=1e-5, atol=1e-7)
 
-    goals = [{'method': 'adam', 'budget': 4, 'seed': 1, 'backend': 'learned',
+    # Adam over DDS on the ground truth's exact gradients (the learned ones are checked above)
+    goals = [{'method': 'adam', 'budget': 4, 'seed': 1, 'backend': 'ground_truth',
               'options_json': '{"batch": 2, "lr": 0.05}'}]
     res = run_child('goals', {'goals': goals}, graph.env)['results'][0]
     assert res['error_code'] == R_NONE, res
     assert res['calls_used'] == res['gradient_calls'] == 4 and res['iterations'] == 2
     log = read_run(res['bag_path'])
-    assert log.backend == 'learned' and log.method == 'adam'
+    assert log.backend == 'ground_truth' and log.method == 'adam'
     assert [it.gradient_calls for it in log.iterations] == [2, 2]
     # the second batch is the first after one projected Adam step: it moved
     assert not np.array_equal(log.iterations[0].designs, log.iterations[1].designs)
