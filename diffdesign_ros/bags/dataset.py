@@ -156,9 +156,23 @@ def build_dataset(bags: list[str | Path], flt: DatasetFilter | None = None) -> D
                                'allow_incomplete (--allow-incomplete) to use its '
                                f'{len(log.iterations)} completed iteration(s)')
         logs.append(log)
+    ds = dataset_from_runs(logs, flt)
+    ds.summary = {'bags': len(logs), 'incomplete_runs': len(incomplete), **ds.summary}
+    return ds
+
+
+def dataset_from_runs(logs: list[RunLog], flt: DatasetFilter | None = None) -> Dataset:
+    """Make a :class:`Dataset` of runs read back (:func:`build_dataset`, the prior trainer).
+
+    One row per evaluated design. Cost percentiles are within (task, c) over every design of
+    ``logs``, before filtering. ValueError for no evaluated design, mixed design sizes or
+    nothing left after the filters.
+    """
+    flt = flt or DatasetFilter()
+    flt.validate()
     dims = {log.designs().shape[1] for log in logs if log.iterations}
     if len(dims) > 1:
-        raise ValueError(f'bags mix design sizes {sorted(dims)}; build one dataset per design '
+        raise ValueError(f'runs mix design sizes {sorted(dims)}; build one dataset per design '
                          'space (filter the bags by task)')
     task_names = sorted({log.task for log in logs})
     rows = {k: [] for k in ('designs', 'energies', 'task', 'goal', 'run', 'iteration', 'key')}
@@ -175,11 +189,11 @@ def build_dataset(bags: list[str | Path], flt: DatasetFilter | None = None) -> D
             rows['iteration'].append(np.full(n, it.iteration))
             rows['key'].append(np.full(n, _group_key(log.task, log.goal)))
     if not rows['energies']:
-        raise ValueError('the bags hold no evaluated designs')
+        raise ValueError('the runs hold no evaluated designs')
     cat = {k: np.concatenate(v) for k, v in rows.items()}
     pct = cost_percentiles(cat['energies'], cat['key'])
     keep = np.ones(len(pct), bool)
-    summary = {'bags': len(logs), 'incomplete_runs': len(incomplete), 'read': int(len(pct))}
+    summary = {'read': int(len(pct))}
     if flt.tasks != 'both':
         is_target = np.asarray([task_names[t] == flt.target_task for t in cat['task']])
         task_keep = is_target if flt.tasks == 'matching' else ~is_target

@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from diffdesign_ros.bags.dataset import Dataset, DatasetFilter, _group_key, cost_percentiles
+from diffdesign_ros.bags.dataset import Dataset, DatasetFilter, dataset_from_runs
 from diffdesign_ros.bags.reader import IterationLog, RunLog, read_run
 from diffdesign_ros.diffusion.prior import Prior, PriorError, default_weights
 
@@ -451,8 +451,14 @@ class ExampleCollector:
 
     # ------------------------------------------------------------------ dataset
     def dataset(self, flt: DatasetFilter | None = None) -> Dataset:
-        """Every completed run as a :class:`Dataset` (see :func:`dataset_from_runs`)."""
-        return dataset_from_runs(self.runs(), flt)
+        """Return every completed run as a :class:`Dataset` (``bags.dataset.dataset_from_runs``).
+
+        ValueError until a run with an evaluated design has been collected.
+        """
+        runs = [log for log in self.runs() if log.iterations]
+        if not runs:
+            raise ValueError('no run with an evaluated design collected yet')
+        return dataset_from_runs(runs, flt)
 
 
 def bag_dirs(paths) -> list[Path]:
@@ -469,51 +475,6 @@ def bag_dirs(paths) -> list[Path]:
             if path.is_dir() and not (path / 'metadata.yaml').exists() else []
         out.extend(inner or [path])
     return out
-
-
-def dataset_from_runs(logs: list[RunLog], flt: DatasetFilter | None = None) -> Dataset:
-    """Make a Dataset of runs: rows, percentiles and filters as ``build_dataset`` makes them.
-
-    Cost percentiles are within (task, c) over every design of ``logs``, before filtering.
-    ValueError if nothing is left.
-    """
-    flt = flt or DatasetFilter()
-    flt.validate()
-    logs = [log for log in logs if log.iterations]
-    if not logs:
-        raise ValueError('no run with an evaluated design collected yet')
-    task_names = sorted({log.task for log in logs})
-    rows = {k: [] for k in ('designs', 'energies', 'task', 'goal', 'run', 'iteration', 'key')}
-    for r, log in enumerate(logs):
-        goal = np.full(2, np.nan)
-        goal[:len(log.goal)] = log.goal[:2]
-        for it in log.iterations:
-            n = len(it.energies)
-            rows['designs'].append(it.designs)
-            rows['energies'].append(it.energies)
-            rows['task'].append(np.full(n, task_names.index(log.task)))
-            rows['goal'].append(np.tile(goal, (n, 1)))
-            rows['run'].append(np.full(n, r))
-            rows['iteration'].append(np.full(n, it.iteration))
-            rows['key'].append(np.full(n, _group_key(log.task, log.goal)))
-    cat = {k: np.concatenate(v) for k, v in rows.items()}
-    pct = cost_percentiles(cat['energies'], cat['key'])
-    keep = np.ones(len(pct), bool)
-    if flt.tasks != 'both':
-        is_target = np.asarray([task_names[t] == flt.target_task for t in cat['task']])
-        keep &= is_target if flt.tasks == 'matching' else ~is_target
-    if flt.max_energy is not None:
-        keep &= cat['energies'] <= flt.max_energy
-    if flt.max_percentile is not None:
-        keep &= pct <= flt.max_percentile
-    if not keep.any():
-        raise ValueError(f'every one of the {len(pct)} collected examples was filtered out')
-    runs = [{'bag': str(log.path), 'run_id': log.run_id, 'method': log.method} for log in logs]
-    summary = {'runs': len(logs), 'read': int(len(pct)), 'kept': int(keep.sum())}
-    return Dataset(cat['designs'][keep], cat['energies'][keep], pct[keep],
-                   cat['task'][keep].astype(np.int64), cat['goal'][keep],
-                   cat['run'][keep].astype(np.int64), cat['iteration'][keep].astype(np.int64),
-                   task_names, runs, summary)
 
 
 # ---------------------------------------------------------------------------- fine-tuning
