@@ -140,7 +140,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     from diffdesign_ros.nodes.launcher import NodeGraph, run_until_interrupted  # noqa: PLC0415
 
     return run_until_interrupted(NodeGraph(args.params_file, log_dir=args.log_dir,
-                                           simulators=args.simulators))
+                                           simulators=args.simulators, trainer=args.trainer))
 
 
 def cmd_optimize(args: argparse.Namespace) -> int:
@@ -432,6 +432,10 @@ def _add_ros_parsers(sub) -> None:
     p.add_argument('--params-file', help='node parameters (default: config/nodes.yaml)')
     p.add_argument('--log-dir', help='also write each node\'s output to LOG_DIR/<node>.log')
     _add_simulators_arg(p)
+    p.add_argument('--trainer', action='store_true',
+                   help='also run the prior_trainer node: it learns from the design server\'s '
+                   'runs and writes new prior versions (parameters: prior_trainer in the params '
+                   'file)')
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser('optimize', help='run an optimisation through the design server',

@@ -461,3 +461,17 @@ def test_a_replayed_run_reaches_the_trainer_and_a_retrain_publishes_a_version(
             node.kill()
             code = node.wait()
     assert code == 0, log_path.read_text()[-4000:]
+
+
+def test_the_launcher_runs_the_trainer_only_when_asked():
+    """`diffdesign up --trainer` adds the prior_trainer process (the node module of its name)."""
+    import importlib.util
+
+    from diffdesign_ros.nodes.launcher import NodeGraph
+
+    assert 'prior_trainer' not in NodeGraph().names
+    graph = NodeGraph(trainer=True)
+    assert graph.names[-1] == 'prior_trainer'
+    module = graph.command('prior_trainer')[graph.command('prior_trainer').index('-m') + 1]
+    assert module == 'diffdesign_ros.nodes.prior_trainer_node'
+    assert importlib.util.find_spec(module) is not None

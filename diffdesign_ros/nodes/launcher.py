@@ -39,6 +39,8 @@ class NodeGraph:
         simulators: simulator processes; the k-th (k >= 2) runs in namespace
             ``/simulator_<k>`` (service ``/simulator_<k>/simulate``) and the evaluator
             spreads its batches over all of them.
+        trainer: also run the ``prior_trainer`` node (it learns from the design server's
+            runs and writes new prior versions).
 
     """
 
@@ -46,11 +48,13 @@ class NodeGraph:
                  extra_ros_args: dict[str, list[str]] | None = None,
                  log_dir: str | Path | None = None, echo: bool = True,
                  env: dict[str, str] | None = None, cwd: str | Path | None = None,
-                 simulators: int = 1) -> None:
+                 simulators: int = 1, trainer: bool = False) -> None:
         """Configure the graph; :meth:`start` starts it."""
         if simulators < 1:
             raise ValueError(f'simulators must be >= 1, got {simulators}')
         self.names = [pool_member(k) for k in range(1, simulators + 1)] + list(NODES[1:])
+        if trainer:
+            self.names.append('prior_trainer')
         from diffdesign_ros.nodes.common import default_params_file  # noqa: PLC0415
 
         self.params_file = Path(params_file) if params_file else default_params_file()
