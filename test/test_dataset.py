@@ -236,8 +236,8 @@ def test_replay_delivers_every_message_of_the_bag(campaign, install_prefix, tmp_
 def test_replay_keeps_the_recorded_spacing_divided_by_rate(install_prefix, tmp_path):
     """Messages 1, 1, 2, 4 s apart, replayed at --rate 4: gaps 0.25, 0.25, 0.5, 1 s.
 
-    Checked by ratios of the gaps (a loaded machine shifts every arrival alike), not by
-    absolute times.
+    Checked by ratios of the gaps (a loaded machine shifts every arrival alike), and the
+    whole span against the bag's 8 s within wide bounds (2 s wanted, 8 s without the rate).
     """
     from diffdesign_ros.bags.recorder import TASK_TYPE
 
@@ -256,6 +256,9 @@ def test_replay_keeps_the_recorded_spacing_divided_by_rate(install_prefix, tmp_p
     ratio = gaps / gaps.sum() / (want / want.sum())  # each gap's share of the span
     assert np.all((ratio > 0.5) & (ratio < 2.0)), (gaps, want)
     assert gaps[-1] > 2 * gaps[0], gaps  # 1 s against 0.25 s
+    # and the speed: 8 s of bag in 2 s. Due times are absolute, so a slow machine delays an
+    # arrival without delaying the ones after it; a replay that ignored --rate takes 8 s.
+    assert 1.0 < gaps.sum() < 4.8, gaps
 
 
 def test_gradient_methods_need_a_differentiable_backend(tmp_path):
