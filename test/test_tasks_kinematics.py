@@ -164,3 +164,28 @@ def test_kernel_mmd_is_a_permutation_invariant_bound_on_the_energy_error():
             assert (gap <= kernel_mmd2(x, y, t.sigma).sqrt() + 1e-12).all()
     # different particle counts compare too (the bound needs no pairing)
     assert kernel_mmd2(x, y[:, :40], 0.1).shape == (3,)
+
+
+#: Goals c drawn by the code that recorded the campaigns and held-out goals (pinned before the
+#: draw moved into one Task method; the same RNG calls in the same order must give these).
+PINNED_HELDOUT = {
+    'contain': [(0.5846754425769654, 0.21714867096990007),
+                (0.421214271041329, 0.16794613266160244),
+                (0.45398709968549267, 0.1652109989670376)],
+    'contain_shift': [(0.5846754425769654, 0.21714867096990007),
+                      (0.421214271041329, 0.16794613266160244)],
+}
+PINNED_CAMPAIGN = [('contain-c000-cem-s0', (0.541089, 0.176979)),
+                   ('contain-c001-cem-s0', (0.362292, 0.151653)),
+                   ('contain_shift-c000-cem-s0', (0.593981, 0.241276)),
+                   ('contain_shift-c001-cem-s0', (0.531991, 0.22295))]
+
+
+def test_drawn_goals_are_the_recorded_ones():
+    from diffdesign_ros.optim.baselines import heldout_goals
+    from diffdesign_ros.optim.campaign import CampaignConfig, plan_campaign
+
+    for name, goals in PINNED_HELDOUT.items():
+        assert heldout_goals(name, len(goals), 4242) == goals
+    plan = plan_campaign(CampaignConfig(goals_per_task=2))
+    assert [(r.run_id, r.spec.goal) for r in plan] == PINNED_CAMPAIGN
