@@ -30,9 +30,9 @@ import json
 import numpy as np
 import torch
 
+from diffdesign_ros.experiments.baselines import BaselineConfig, heldout_goals
 from diffdesign_ros.learned.model import closest_points
 from diffdesign_ros.learned.simulator import LearnedSimulator
-from diffdesign_ros.optim.baselines import BaselineConfig, heldout_goals
 from diffdesign_ros.optim.methods import AdamOptions, adam_init
 from diffdesign_ros.physics.simulator import GroundTruthSimulator
 from diffdesign_ros.physics.tasks import load_task

@@ -1,6 +1,6 @@
 """Adam on the ground truth's own gradients from random designs, on held-out Contain goals.
 
-The baselines' run loop and records (:mod:`diffdesign_ros.optim.baselines`): 8 held-out goals
+The baselines' run loop and records (:mod:`diffdesign_ros.experiments.baselines`): 8 held-out goals
 of seed 4242, Adam (batch 8, lr 0.03) on ``GroundTruthSimulator.energy_and_grad`` with a small
 budget, best designs re-scored on the learned model. Counts the runs whose ground-truth best
 fell below their random start (the best of the first batch), and by at least the baselines'
@@ -16,8 +16,8 @@ import json
 import sys
 from pathlib import Path
 
+from diffdesign_ros.experiments.baselines import BaselineConfig, run_baselines, save
 from diffdesign_ros.learned import LearnedSimulator
-from diffdesign_ros.optim.baselines import BaselineConfig, run_baselines, save
 from diffdesign_ros.physics.simulator import GroundTruthSimulator
 
 

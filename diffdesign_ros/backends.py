@@ -44,12 +44,18 @@ def backend_class(name: str) -> type:
     return LearnedSimulator
 
 
-def has_gradients(name: str) -> bool:
-    """Whether backend ``name`` computes ``energy_and_grad`` (without building it)."""
-    try:
-        return callable(getattr(backend_class(name), 'energy_and_grad', None))
-    except (ValueError, ImportError):
-        return False
+def has_gradients(backend) -> bool:
+    """Whether a backend computes ``energy_and_grad``: the one rule for gradient requests.
+
+    ``backend`` is a backend name (answered from its class, without building it) or a
+    simulator object (one passed in place of a named backend, e.g. a test's stub).
+    """
+    if isinstance(backend, str):
+        try:
+            backend = backend_class(backend)
+        except (ValueError, ImportError):
+            return False
+    return callable(getattr(backend, 'energy_and_grad', None))
 
 
 def _build(name: str, options: dict):

@@ -174,9 +174,9 @@ def cmd_optimize(args: argparse.Namespace) -> int:
         print(f'best design {np.array2string(np.asarray(result["best_design"]), precision=4)}')
         print(f'bag         {result["bag_path"] or "(not recorded)"}')
     if args.png and result['best_design']:
-        from diffdesign_ros.optim.run import resolve_task  # noqa: PLC0415
         from diffdesign_ros.physics.render import save_png  # noqa: PLC0415
         from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
+        from diffdesign_ros.physics.tasks import resolve_task  # noqa: PLC0415
 
         task = resolve_task(args.task, args.goal)
         roll = GroundTruthSimulator().rollout(task, np.asarray([result['best_design']]))
@@ -206,7 +206,7 @@ def cmd_bag(args: argparse.Namespace) -> int:
 def cmd_dataset(args: argparse.Namespace) -> int:
     """Generate run bags (campaign) or build a training set from bags."""
     if args.what == 'generate':
-        from diffdesign_ros.optim.campaign import CampaignConfig, run_campaign  # noqa: PLC0415
+        from diffdesign_ros.experiments.campaign import CampaignConfig, run_campaign  # noqa: PLC0415
 
         options = json.loads(args.options) if args.options else {'cem': {'population': 16}}
         cfg = CampaignConfig(tasks=tuple(args.tasks), methods=tuple(args.methods),
@@ -245,7 +245,7 @@ def _method_table(items: list[str] | None, kind, flag: str) -> dict:
 def cmd_baselines(args: argparse.Namespace) -> int:
     """Adam and CEM from random designs on held-out Contain tasks: curves, table, plot."""
     from diffdesign_ros.backends import make_simulator  # noqa: PLC0415
-    from diffdesign_ros.optim.baselines import BaselineConfig, run_baselines, save  # noqa: PLC0415
+    from diffdesign_ros.experiments.baselines import BaselineConfig, run_baselines, save  # noqa: PLC0415
 
     backends = _method_table(args.backends, str, '--backends')
     budgets = _method_table(args.budgets, int, '--budgets')

@@ -12,7 +12,7 @@ import textwrap
 
 import pytest
 
-from diffdesign_ros.optim.claims import claim, claim_path, holder
+from diffdesign_ros.experiments.claims import claim, claim_path, holder
 
 ME = {'host': socket.gethostname(), 'pid': os.getpid()}
 
@@ -36,7 +36,7 @@ def test_the_claim_of_a_killed_process_is_free(tmp_path):
     path = claim_path(tmp_path, 'run-b')
     code = textwrap.dedent(f"""
         import sys, time
-        from diffdesign_ros.optim.claims import claim
+        from diffdesign_ros.experiments.claims import claim
         with claim({str(path)!r}) as owner:
             print('held' if owner is None else 'refused', flush=True)
             time.sleep(600)

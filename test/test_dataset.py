@@ -13,7 +13,7 @@ import pytest
 from diffdesign_ros.bags import BagError, BagWriter, read_run
 from diffdesign_ros.bags.dataset import Dataset, DatasetFilter, build_dataset, cost_percentiles
 from diffdesign_ros.bags.reader import raw_messages
-from diffdesign_ros.optim.campaign import CampaignConfig, plan_campaign, run_campaign
+from diffdesign_ros.experiments.campaign import CampaignConfig, plan_campaign, run_campaign
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -146,7 +146,7 @@ def test_campaign_skips_runs_another_process_has_claimed(tmp_path):
     import os
     import socket
 
-    from diffdesign_ros.optim.claims import claim, claim_path
+    from diffdesign_ros.experiments.claims import claim, claim_path
 
     cfg = CampaignConfig(tasks=('contain',), methods=('cem',), goals_per_task=2, budget=16,
                          options={'cem': {'population': 8}})

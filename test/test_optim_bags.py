@@ -429,7 +429,12 @@ class StubModel:
 
 
 def test_baseline_curves_are_measured_monotone_and_saved(tmp_path):
-    from diffdesign_ros.optim.baselines import BaselineConfig, heldout_goals, run_baselines, save
+    from diffdesign_ros.experiments.baselines import (
+        BaselineConfig,
+        heldout_goals,
+        run_baselines,
+        save,
+    )
 
     cfg = BaselineConfig(n_tasks=2, budget=64, checkpoints=(16, 32, 64),
                          options={'adam': {'batch': 4, 'lr': 0.05}, 'cem': {'population': 8}})
@@ -466,7 +471,7 @@ class OffsetModel(StubModel):
 
 
 def test_baselines_per_method_backend_and_budget():
-    from diffdesign_ros.optim.baselines import BaselineConfig, run_baselines, table
+    from diffdesign_ros.experiments.baselines import BaselineConfig, run_baselines, table
 
     cfg = BaselineConfig(variants=('contain',), n_tasks=2, budget=64, checkpoints=(16, 32, 64),
                          options={'adam': {'batch': 4, 'lr': 0.05}, 'cem': {'population': 8}},
@@ -514,7 +519,7 @@ class CountingModel(StubModel):
 
 
 def test_baselines_resume_reuses_finished_runs_and_refuses_other_settings(tmp_path):
-    from diffdesign_ros.optim.baselines import BaselineConfig, run_baselines
+    from diffdesign_ros.experiments.baselines import BaselineConfig, run_baselines
 
     cfg = BaselineConfig(variants=('contain',), methods=('cem',), n_tasks=2, budget=32,
                          checkpoints=(16, 32), options={'cem': {'population': 8}})
@@ -564,7 +569,7 @@ def test_baselines_resume_reuses_finished_runs_and_refuses_other_settings(tmp_pa
 
 
 def test_baselines_report_only_summarises_finished_runs_and_names_the_missing(tmp_path):
-    from diffdesign_ros.optim.baselines import BaselineConfig, run_baselines, save, table
+    from diffdesign_ros.experiments.baselines import BaselineConfig, run_baselines, save, table
 
     cfg = BaselineConfig(variants=('contain',), methods=('adam', 'cem'), n_tasks=2, budget=32,
                          checkpoints=(16, 32), options={'adam': {'batch': 4, 'lr': 0.05},
@@ -601,7 +606,12 @@ def test_baselines_report_only_summarises_finished_runs_and_names_the_missing(tm
 def test_fisher_exact_one_sided_matches_hand_counts():
     from math import comb
 
-    from diffdesign_ros.optim.baselines import BaselineConfig, fisher_greater, summarise, table
+    from diffdesign_ros.experiments.baselines import (
+        BaselineConfig,
+        fisher_greater,
+        summarise,
+        table,
+    )
 
     # 3 of 8 fail against 1 of 8: P(X >= 3), X ~ Hypergeom(16 runs, 4 failed, 8 drawn)
     assert fisher_greater(3, 8, 1, 8) == pytest.approx(
@@ -622,7 +632,7 @@ def test_fisher_exact_one_sided_matches_hand_counts():
 
 def test_baselines_goal_selection_splits_a_campaign(tmp_path):
     """Two calls on disjoint goals fill one runs dir; together they equal the whole campaign."""
-    from diffdesign_ros.optim.baselines import BaselineConfig, run_baselines
+    from diffdesign_ros.experiments.baselines import BaselineConfig, run_baselines
 
     cfg = BaselineConfig(variants=('contain', 'contain_shift'), methods=('cem',), n_tasks=3,
                          budget=16, checkpoints=(16,), options={'cem': {'population': 8}})
@@ -665,8 +675,8 @@ def test_baselines_skip_a_run_another_process_has_claimed(tmp_path):
     """A run in progress elsewhere is neither repeated nor has its bag moved aside."""
     import socket
 
-    from diffdesign_ros.optim.baselines import BaselineConfig, run_baselines
-    from diffdesign_ros.optim.claims import claim, claim_path
+    from diffdesign_ros.experiments.baselines import BaselineConfig, run_baselines
+    from diffdesign_ros.experiments.claims import claim, claim_path
 
     cfg = BaselineConfig(variants=('contain',), methods=('cem',), n_tasks=2, budget=16,
                          checkpoints=(16,), options={'cem': {'population': 8}})

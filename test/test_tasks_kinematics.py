@@ -182,8 +182,8 @@ PINNED_CAMPAIGN = [('contain-c000-cem-s0', (0.541089, 0.176979)),
 
 
 def test_drawn_goals_are_the_recorded_ones():
-    from diffdesign_ros.optim.baselines import heldout_goals
-    from diffdesign_ros.optim.campaign import CampaignConfig, plan_campaign
+    from diffdesign_ros.experiments.baselines import heldout_goals
+    from diffdesign_ros.experiments.campaign import CampaignConfig, plan_campaign
 
     for name, goals in PINNED_HELDOUT.items():
         assert heldout_goals(name, len(goals), 4242) == goals

@@ -9,7 +9,7 @@ Held-out goals are drawn with seed 4242 from the in-distribution range (the trai
 campaign draws its c with seed 0, so they never coincide). Resumable: each finished run is a
 record ``<out>/runs/<run id>.json`` holding the settings it was measured under; the same
 command reuses it, a record made under other settings is an error, and a killed study loses
-only the run in progress. Runs are claimed while they run (:mod:`..optim.claims`), so two
+only the run in progress. Runs are claimed while they run (:mod:`.claims`), so two
 processes on one ``out`` split the work.
 """
 
@@ -23,9 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from diffdesign_ros.optim.baselines import _load_record, _save_record
-from diffdesign_ros.optim.baselines import heldout_goals as baseline_goals
-from diffdesign_ros.optim.claims import claim, claim_path
+from diffdesign_ros.experiments.baselines import _load_record, _save_record
+from diffdesign_ros.experiments.baselines import heldout_goals as baseline_goals
+from diffdesign_ros.experiments.claims import claim, claim_path
+from diffdesign_ros.experiments.in_process import evaluators
 from diffdesign_ros.optim.run import RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
 
@@ -34,7 +35,7 @@ HELDOUT_SEED = 4242
 
 
 def heldout_goals(task_name: str, n: int, seed: int = HELDOUT_SEED) -> list[tuple[float, float]]:
-    """Return the baselines' held-out goals (:func:`..optim.baselines.heldout_goals`)."""
+    """Return the baselines' held-out goals (:func:`.baselines.heldout_goals`)."""
     return baseline_goals(task_name, n, seed)
 
 
@@ -133,10 +134,7 @@ def _run_one(cfg: StudyConfig, settings: dict, gi: int, simulator) -> dict:
                    method=settings['method'], budget=settings['budget'], seed=gi,
                    options=settings['options'])
     curve = _Curve()
-
-    def evaluate(x, _i):
-        return simulator.energy(task, x), len(x)
-
+    evaluate, _ = evaluators(simulator, task)  # the study's methods ask energies only
     start = time.perf_counter()
     result = run_optimization(spec, task, evaluate, observers=(curve,))
     if result.status != 'succeeded':

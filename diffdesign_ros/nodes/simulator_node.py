@@ -43,9 +43,8 @@ def build_node():
 
     from diffdesign_ros.backends import BACKENDS, make_simulator  # noqa: PLC0415
     from diffdesign_ros.nodes import viz  # noqa: PLC0415
-    from diffdesign_ros.optim.run import resolve_task  # noqa: PLC0415
     from diffdesign_ros.physics.energy import energy  # noqa: PLC0415
-    from diffdesign_ros.physics.tasks import available_tasks  # noqa: PLC0415
+    from diffdesign_ros.physics.tasks import available_tasks, resolve_task  # noqa: PLC0415
 
     class _Node(Node):
         def __init__(self) -> None:

@@ -287,6 +287,18 @@ class Task:
         (xl, xh), (yl, yh) = self.goal_range
         return xl <= self.goal[0] <= xh and yl <= self.goal[1] <= yh
 
+    def draw_goals(self, n: int, rng: np.random.Generator) -> list[tuple[float, float]]:
+        """Draw ``n`` goals c uniformly from the in-distribution ``goal_range`` with ``rng``.
+
+        One ``rng.uniform`` call of shape ``[n, 2]``, so a generator shared by several draws
+        (the dataset campaign's, over its tasks) gives each draw the numbers after the last.
+        Raises ValueError for a task without a goal range.
+        """
+        if self.goal_range is None:
+            raise ValueError(f'task {self.name!r} has no goal range to draw goals c from')
+        (xl, xh), (yl, yh) = self.goal_range
+        return [(float(x), float(y)) for x, y in rng.uniform([xl, yl], [xh, yh], size=(n, 2))]
+
     def goal_points(self) -> np.ndarray:
         """Goal points x* drawn from the reward box(es) under the task seed, ``[G, 2]``.
 
@@ -435,3 +447,12 @@ def load_task(name: str, goal: tuple[float, float] | None = None, *,
     if goal is not None:
         task = task.with_goal(goal)
     return task
+
+
+def resolve_task(name: str, goal) -> Task:
+    """Load a task with an optional goal c (empty/None = the task's default).
+
+    The form of a goal in a message or on the command line: any sequence of numbers.
+    """
+    goal = None if goal is None or len(goal) == 0 else tuple(float(g) for g in goal)
+    return load_task(name, goal=goal)

@@ -7,7 +7,7 @@ directory, and runs the missing ones in process with the same run loop and recor
 design server. It is resumable: a run whose bag is complete is skipped; a run whose bag is
 incomplete (the campaign was killed) is moved aside to ``<out>/.partial/`` and run again.
 Processes that share one ``out`` split its runs: each run is claimed while it runs
-(:mod:`diffdesign_ros.optim.claims`), and a run claimed by another live process is skipped.
+(:mod:`diffdesign_ros.experiments.claims`), and a run claimed by another live process is skipped.
 """
 
 from __future__ import annotations
@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from diffdesign_ros.bags import BagError, RunRecorder, move_aside, read_run
-from diffdesign_ros.optim.claims import busy_label, claim, claim_path
+from diffdesign_ros.experiments.claims import busy_label, claim, claim_path
+from diffdesign_ros.experiments.in_process import evaluators, require_gradients
 from diffdesign_ros.optim.methods import get_method
 from diffdesign_ros.optim.run import RunResult, RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
@@ -76,9 +77,8 @@ def plan_campaign(cfg: CampaignConfig) -> list[PlannedRun]:
     for task_name in cfg.tasks:
         task = load_task(task_name)
         if task.goal_range is not None:
-            (xl, xh), (yl, yh) = task.goal_range
-            goals = [(round(float(x), 6), round(float(y), 6)) for x, y in
-                     rng.uniform([xl, yl], [xh, yh], size=(cfg.goals_per_task, 2))]
+            goals = [(round(x, 6), round(y, 6)) for x, y in
+                     task.draw_goals(cfg.goals_per_task, rng)]
         else:
             goals = [None]
         for gi, goal in enumerate(goals):
@@ -119,10 +119,7 @@ def run_campaign(cfg: CampaignConfig, out_dir: str | Path, *, progress: bool = T
     out.mkdir(parents=True, exist_ok=True)
     plan = plan_campaign(cfg)
     sim = simulator or make_simulator(cfg.backend)
-    grad_methods = [m for m in cfg.methods if get_method(m).needs_gradient]
-    if grad_methods and not hasattr(sim, 'energy_and_grad'):
-        raise ValueError(f'method(s) {", ".join(grad_methods)} need gradients; backend '
-                         f'{cfg.backend!r} has no energy_and_grad')
+    require_gradients(cfg.methods, sim, cfg.backend)
     summary = {'planned': len(plan), 'skipped_complete': 0, 'moved_partial': 0, 'ran': 0,
                'failed': 0, 'busy': [], 'bags': []}
     runs = plan
@@ -152,17 +149,9 @@ def _run_planned(item: PlannedRun, bag: Path, sim, summary: dict) -> RunResult |
         move_aside(bag)
         summary['moved_partial'] += 1
     task = load_task(item.spec.task, goal=item.spec.goal)
-
-    def evaluate(designs, _iteration):
-        return sim.energy(task, designs), len(designs)
-
-    def evaluate_grad(designs, _iteration):
-        e, g = sim.energy_and_grad(task, designs)
-        return e, g, len(designs)
-
+    evaluate, evaluate_grad = evaluators(sim, task)
     result: RunResult = run_optimization(
-        item.spec, task, evaluate, run_id=item.run_id,
-        evaluate_grad=evaluate_grad if hasattr(sim, 'energy_and_grad') else None,
+        item.spec, task, evaluate, run_id=item.run_id, evaluate_grad=evaluate_grad,
         observers=(RunRecorder(bag, item.spec, item.run_id),))
     summary['ran'] += 1
     summary['failed'] += result.status != 'succeeded'

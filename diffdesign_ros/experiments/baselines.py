@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from diffdesign_ros.optim.claims import busy_label, claim, claim_path, holder
-from diffdesign_ros.optim.methods import get_method
+from diffdesign_ros.experiments.claims import busy_label, claim, claim_path, holder
+from diffdesign_ros.experiments.in_process import evaluators, require_gradients
 from diffdesign_ros.optim.run import RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
 
@@ -112,10 +112,7 @@ class BaselineConfig:
 
 def heldout_goals(task_name: str, n: int, seed: int) -> list[tuple[float, float]]:
     """``n`` goals c drawn uniformly from the task's in-distribution range under ``seed``."""
-    task = load_task(task_name)
-    (xl, xh), (yl, yh) = task.goal_range
-    rng = np.random.default_rng(seed)
-    return [(float(x), float(y)) for x, y in rng.uniform([xl, yl], [xh, yh], size=(n, 2))]
+    return load_task(task_name).draw_goals(n, np.random.default_rng(seed))
 
 
 class _Tracker:
@@ -246,7 +243,7 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
     lists the others under ``missing_runs``. ``goals`` (indices into the ``n_tasks`` held-out
     goals of each variant; default all) restricts the call to those runs, so a campaign can be
     split over processes or machines that share ``runs_dir``; the summary then covers them only.
-    Each run is claimed in ``runs_dir`` (:mod:`diffdesign_ros.optim.claims`) while it runs; a
+    Each run is claimed in ``runs_dir`` (:mod:`diffdesign_ros.experiments.claims`) while it runs; a
     run another live process has claimed is skipped and named in ``busy_runs`` (with
     ``report_only``: the missing runs that are in progress).
     """
@@ -260,10 +257,7 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
         ground_truth = GroundTruthSimulator()
     models = {'learned': simulator, 'ground_truth': ground_truth}
     for m in cfg.methods if not report_only else ():
-        b = cfg.backend_of(m)
-        if get_method(m).needs_gradient and not callable(getattr(models[b], 'energy_and_grad',
-                                                                 None)):
-            raise ValueError(f'{m} needs gradients: its backend {b!r} has no energy_and_grad')
+        require_gradients((m,), models[cfg.backend_of(m)], cfg.backend_of(m))
     jobs = [(v, m, gi, g) for v in cfg.variants
             for gi, g in enumerate(heldout_goals(v, cfg.n_tasks, cfg.seed)) if gi in goals
             for m in cfg.methods]
@@ -346,13 +340,7 @@ def _run_one(cfg: BaselineConfig, models: dict, variant: str, method: str, gi: i
             move_aside(bag)
         observers.append(RunRecorder(bag, spec, run_id_of(variant, method, gi)))
 
-    def evaluate(x, _i):
-        return model.energy(task, x), len(x)
-
-    def evaluate_grad(x, _i):
-        e, g = model.energy_and_grad(task, x)
-        return e, g, len(x)
-
+    evaluate, evaluate_grad = evaluators(model, task)
     run_optimization(spec, task, evaluate, evaluate_grad=evaluate_grad,
                      observers=tuple(observers))
     idx = [tracker.at(c) if c <= spec.budget else -1 for c in cfg.checkpoints]
