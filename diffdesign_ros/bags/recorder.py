@@ -30,8 +30,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
+from diffdesign_ros.bags.fields import (
+    candidates_fields,
+    energies_fields,
+    goal_fields,
+    result_fields,
+    task_fields,
+)
 from diffdesign_ros.bags.typestore import PKG, default_typestore, make_message
 
 #: Message types of a recorded optimisation run.
@@ -385,51 +390,6 @@ class BagWriter:
 
 
 # ---------------------------------------------------------------------------- run recorder
-def task_fields(spec) -> dict:
-    """TaskSpec message fields of a :class:`~diffdesign_ros.optim.run.RunSpec`."""
-    return {'name': spec.task, 'goal': list(spec.goal or ()), 'backend': spec.backend}
-
-
-def _header(stamp_ns: int) -> dict:
-    return {'stamp': {'sec': stamp_ns // 1_000_000_000, 'nanosec': stamp_ns % 1_000_000_000},
-            'frame_id': ''}
-
-
-def candidates_fields(spec, batch) -> dict:
-    """DesignBatch fields of a :class:`~diffdesign_ros.optim.run.Candidates` event."""
-    b, d = batch.designs.shape
-    return {'header': _header(batch.stamp_ns), 'run_id': batch.run_id,
-            'iteration': batch.iteration, 'task': task_fields(spec), 'batch_size': b,
-            'dim': d, 'data': batch.designs.reshape(-1)}
-
-
-def energies_fields(spec, batch) -> dict:
-    """EnergyBatch fields of a :class:`~diffdesign_ros.optim.run.Energies` event."""
-    return {'header': _header(batch.stamp_ns), 'run_id': batch.run_id,
-            'iteration': batch.iteration, 'task': task_fields(spec),
-            'energies': batch.energies, 'simulator_calls': batch.simulator_calls,
-            'compute_seconds': batch.compute_seconds, 'gradient_calls': batch.gradient_calls}
-
-
-#: Optimize.Result error codes of the run statuses (msg_defs/action/Optimize.action).
-STATUS_CODES = {'succeeded': 0, 'simulation_failed': 5, 'canceled': 6}
-
-
-def result_fields(result, bag_path: str = '') -> dict:
-    """Optimize_Result fields of a :class:`~diffdesign_ros.optim.run.RunResult`."""
-    return {'error_code': STATUS_CODES[result.status], 'error_msg': result.message,
-            'best_design': np.asarray(result.best_design, np.float64),
-            'best_energy': float(result.best_energy), 'calls_used': result.calls_used,
-            'gradient_calls': result.gradient_calls, 'iterations': result.iterations,
-            'bag_path': bag_path}
-
-
-def goal_fields(spec) -> dict:
-    """Optimize_Goal fields of a :class:`~diffdesign_ros.optim.run.RunSpec`."""
-    return {'task': task_fields(spec), 'method': spec.method, 'budget': int(spec.budget),
-            'seed': int(spec.seed), 'options_json': spec.options_json()}
-
-
 class RunRecorder:
     """Record one optimisation run to a bag: a run observer (``optim.run.RunObserver``).
 

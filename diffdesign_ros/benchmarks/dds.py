@@ -37,6 +37,7 @@ def _child(repeats: int, batch: int) -> dict:
     import rclpy  # noqa: PLC0415
     from diffdesign_msgs.srv import Evaluate  # noqa: PLC0415
 
+    from diffdesign_ros.bags.fields import designs_fields  # noqa: PLC0415
     from diffdesign_ros.nodes.common import fill  # noqa: PLC0415
     from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
     from diffdesign_ros.physics.tasks import load_task  # noqa: PLC0415
@@ -50,8 +51,7 @@ def _child(repeats: int, batch: int) -> dict:
     designs = task.random_design(batch, seed=0)
     req = Evaluate.Request()
     req.task.name = 'contain'
-    fill(req.designs, {'batch_size': batch, 'dim': task.design_dim,
-                       'data': designs.reshape(-1)})
+    fill(req.designs, designs_fields(designs))
     sim = GroundTruthSimulator()
 
     def over_dds():

@@ -109,6 +109,7 @@ def _child(args) -> dict:
     ensure_ros_environment()
     import numpy as np  # noqa: PLC0415
 
+    from diffdesign_ros.bags.fields import designs_fields  # noqa: PLC0415
     from diffdesign_ros.nodes.common import fill  # noqa: PLC0415
     from diffdesign_ros.physics.tasks import load_task  # noqa: PLC0415
 
@@ -119,8 +120,7 @@ def _child(args) -> dict:
         task = load_task('contain')
         req = c.Evaluate.Request()
         req.task.name = 'contain'
-        fill(req.designs, {'batch_size': args.batch, 'dim': task.design_dim,
-                           'data': task.random_design(args.batch, seed=0).reshape(-1)})
+        fill(req.designs, designs_fields(task.random_design(args.batch, seed=0)))
         energies = {name: c.evaluate(name, req) for name in c.evaluators}  # warm-up
         times: dict[str, list[float]] = {name: [] for name in c.evaluators}
         for _ in range(args.repeats):

@@ -7,15 +7,16 @@ Ctrl-C cancels the goal (the server records the partial result) and waits for it
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from contextlib import contextmanager
 
 import numpy as np
 
+from diffdesign_ros.bags.fields import goal_fields, task_fields
 from diffdesign_ros.nodes.common import designs_array, fill
 from diffdesign_ros.nodes.rosenv import ensure_ros_environment
+from diffdesign_ros.optim.run import RunSpec
 
 DISCOVERY_GRACE_S = 1.0  # s spun between seeing the action server and sending a goal
 GOAL_RESEND_S = 5.0  # s without an answer to a goal request before it is sent again
@@ -95,9 +96,9 @@ def optimize(task: str, method: str = 'cem', budget: int = 256, *, seed: int = 0
             client = ActionClient(node, Optimize, action)
             _wait_for_server(executor, client.server_is_ready, f'action {action!r}',
                              server_timeout)
-            msg = Optimize.Goal(method=method, budget=int(budget), seed=int(seed),
-                                options_json=json.dumps(options) if options else '')
-            fill(msg.task, {'name': task, 'goal': list(goal or ()), 'backend': backend})
+            spec = RunSpec(task=task, goal=goal, backend=backend, method=method,
+                           budget=int(budget), seed=int(seed), options=options or {})
+            msg = fill(Optimize.Goal(), goal_fields(spec))
             feedback: list[dict] = []
             if progress:
                 from tqdm import tqdm  # noqa: PLC0415
@@ -180,7 +181,7 @@ def sample_designs(task: str, n: int = 16, *, goal: tuple[float, ...] | None = N
         req = SampleDesigns.Request(n=int(n), percentile=float(percentile),
                                     cfg_scale=float(cfg_scale), steps=int(steps),
                                     seed=int(seed), weights=str(weights))
-        fill(req.task, {'name': task, 'goal': [float(g) for g in goal or ()]})
+        fill(req.task, task_fields(RunSpec(task=task, goal=tuple(float(g) for g in goal or ()))))
         start = time.perf_counter()
         future = client.call_async(req)
         _spin_until(executor, future.done, deadline=time.monotonic() + call_timeout)

@@ -1,6 +1,6 @@
 """Shared pieces of the nodes: message <-> array conversion, parameters, process entry points.
 
-The field dicts come from :mod:`diffdesign_ros.bags.recorder` (``candidates_fields`` etc.), so
+The field dicts come from :mod:`diffdesign_ros.bags.fields` (``candidates_fields`` etc.), so
 a message a node publishes and the one the recorder writes are built from the same values.
 """
 
