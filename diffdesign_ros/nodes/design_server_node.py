@@ -40,6 +40,7 @@ diffusion prior (:meth:`diffdesign_ros.diffusion.prior.Prior.sample`), no simula
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 import threading
@@ -78,25 +79,35 @@ def build_node():
     from rclpy.task import Future  # noqa: PLC0415
 
     from diffdesign_ros.backends import BACKENDS  # noqa: PLC0415
+    from diffdesign_ros.bags import fields  # noqa: PLC0415
     from diffdesign_ros.bags import recorder as rec  # noqa: PLC0415
     from diffdesign_ros.diffusion.prior import PriorError, load_prior  # noqa: PLC0415
-    from diffdesign_ros.optim.methods import get_method, parse_options  # noqa: PLC0415
     from diffdesign_ros.optim.run import (  # noqa: PLC0415
         CANCELED,
         SIMULATION_FAILED,
         EvaluationCanceled,
         EvaluationError,
-        RunSpec,
+        InvalidBudget,
+        UnknownMethod,
+        UnknownTask,
+        check_goal,
+        check_task,
         new_run_id,
-        parse_options_json,
-        resolve_task,
         run_optimization,
-        validate_budget,
     )
-    from diffdesign_ros.physics.tasks import available_tasks  # noqa: PLC0415
 
     R = Optimize.Result
     S = SampleDesigns.Response
+    #: Error code of each refusal, by exception class: the first class the error is an
+    #: instance of answers (so the ValueError of a method's init is INVALID_OPTIONS).
+    GOAL_ERRORS = ((UnknownTask, R.UNKNOWN_TASK), (UnknownMethod, R.UNKNOWN_METHOD),
+                   (InvalidBudget, R.INVALID_BUDGET), (PriorError, R.INVALID_PRIOR),
+                   (ValueError, R.INVALID_OPTIONS))
+    SAMPLE_ERRORS = ((UnknownTask, S.UNKNOWN_TASK), (PriorError, S.INVALID_PRIOR),
+                     (ValueError, S.INVALID_REQUEST))
+
+    def _code(table, exc: Exception) -> int:
+        return next(code for cls, code in table if isinstance(exc, cls))
 
     class _Refused(Exception):
         """A goal or SampleDesigns request that gets an error code."""
@@ -113,11 +124,11 @@ def build_node():
 
         def on_candidates(self, batch) -> None:
             self.node.pubs['candidates'].publish(
-                fill(DesignBatch(), rec.candidates_fields(self.spec, batch)))
+                fill(DesignBatch(), fields.candidates_fields(self.spec, batch)))
 
         def on_energies(self, batch) -> None:
             self.node.pubs['energies'].publish(
-                fill(EnergyBatch(), rec.energies_fields(self.spec, batch)))
+                fill(EnergyBatch(), fields.energies_fields(self.spec, batch)))
 
         def on_iteration(self, p) -> None:
             self.goal_handle.publish_feedback(Optimize.Feedback(
@@ -188,8 +199,7 @@ def build_node():
 
         # ----------------------------------------------------------- evaluation
         def _evaluate(self, spec, should_stop):
-            task_msg = TaskSpec(name=spec.task, goal=list(spec.goal or ()),
-                                backend=spec.backend)
+            task_msg = fill(TaskSpec(), fields.task_fields(spec))
 
             def ask(req, retry: bool = True):
                 """Return the evaluator's response; ask again once if the evaluator came back."""
@@ -208,10 +218,8 @@ def build_node():
                     raise EvaluationError(str(exc)) from None
 
             def call(designs, iteration, want_gradient: bool):
-                b, d = designs.shape
                 req = Evaluate.Request(task=task_msg, want_gradient=want_gradient)
-                fill(req.designs, {'run_id': '', 'iteration': iteration, 'batch_size': b,
-                                   'dim': d, 'data': designs.reshape(-1)})
+                fill(req.designs, fields.designs_fields(designs, iteration=iteration))
                 req.designs.task = task_msg
                 resp = ask(req)
                 if resp.error_code != Evaluate.Response.NONE:
@@ -263,50 +271,18 @@ def build_node():
             return R(error_code=code, error_msg=message)
 
         def _check(self, g):
-            """Check a goal (the table of the module docstring); ``(spec, task, method)``."""
+            """Check a goal (the table of the module docstring); ``(spec, task)``."""
             if self._stopping.is_set():
                 raise _Refused(R.INTERNAL, 'design_server is shutting down')
-            if g.task.name not in available_tasks():
-                raise _Refused(R.UNKNOWN_TASK, f'unknown task {g.task.name!r}; known: '
-                               f'{", ".join(available_tasks())}')
             try:
-                task = resolve_task(g.task.name, tuple(g.task.goal))
+                spec, task = check_goal(
+                    g.task.name, tuple(g.task.goal), g.task.backend, g.method, g.budget,
+                    g.options_json, g.seed, max_budget=self.max_budget,
+                    max_batch=self.max_batch)
             except ValueError as exc:
-                raise _Refused(R.UNKNOWN_TASK, str(exc)) from None
-            if g.task.backend and g.task.backend not in BACKENDS:
-                raise _Refused(R.UNKNOWN_TASK, f'unknown backend {g.task.backend!r}; known: '
-                               f'{", ".join(BACKENDS)}')
-            try:
-                method = get_method(g.method)
-            except ValueError as exc:
-                raise _Refused(R.UNKNOWN_METHOD, str(exc)) from None
-            try:
-                validate_budget(g.budget, self.max_budget)
-            except ValueError as exc:
-                raise _Refused(R.INVALID_BUDGET, str(exc)) from None
-            try:
-                options = parse_options_json(g.options_json)
-                parsed = parse_options(method, options)
-            except ValueError as exc:
-                raise _Refused(R.INVALID_OPTIONS, str(exc)) from None
-            if method.batch_size(parsed) > self.max_batch:
-                raise _Refused(R.INVALID_OPTIONS, f'{g.method} asks batches of '
-                               f'{method.batch_size(parsed)} designs; max_batch is '
-                               f'{self.max_batch}')
-            # Refuse what the method's init refuses (a missing or mismatched diffusion prior,
-            # a goal outside its range) before the run has a bag. The run loop inits again;
-            # the prior is cached.
-            try:
-                method.init(task, parsed, int(g.seed))
-            except PriorError as exc:
-                raise _Refused(R.INVALID_PRIOR, str(exc)) from None
-            except ValueError as exc:
-                raise _Refused(R.INVALID_OPTIONS, str(exc)) from None
-            backend = g.task.backend or self.default_backend
-            spec = RunSpec(task=task.name, goal=task.goal if len(g.task.goal) else None,
-                           backend=backend, method=g.method,
-                           budget=int(g.budget), seed=int(g.seed), options=options)
-            return spec, task
+                raise _Refused(_code(GOAL_ERRORS, exc), str(exc)) from None
+            backend = spec.backend or self.default_backend
+            return dataclasses.replace(spec, backend=backend), task
 
         def _execute(self, goal_handle):
             """Check and run a goal (in its thread); ``(result, final state)``."""
@@ -336,8 +312,8 @@ def build_node():
                 recorder = rec.RunRecorder(self.bag_dir / run_id, spec, run_id, topics)
                 observers.insert(0, recorder)  # durable before it is published
                 bag_path = str(recorder.path.resolve())
-            self.pubs['goal'].publish(fill(Optimize.Goal(), rec.goal_fields(spec)))
-            self.pubs['task'].publish(fill(TaskSpec(), rec.task_fields(spec)))
+            self.pubs['goal'].publish(fill(Optimize.Goal(), fields.goal_fields(spec)))
+            self.pubs['task'].publish(fill(TaskSpec(), fields.task_fields(spec)))
             self.get_logger().info(f'run {run_id}: {spec.method} on {spec.task}, budget '
                                    f'{spec.budget}, seed {spec.seed}')
             start = time.monotonic()
@@ -349,7 +325,7 @@ def build_node():
             result = run_optimization(
                 spec, task, evaluate, evaluate_grad=evaluate_grad, observers=tuple(observers),
                 run_id=run_id, should_stop=should_stop, max_budget=self.max_budget)
-            out = fill(R(), rec.result_fields(result, bag_path))
+            out = fill(R(), fields.result_fields(result, bag_path))
             out.error_msg = bounded(out.error_msg)
             self.pubs['result'].publish(out)
             self.get_logger().info(
@@ -376,9 +352,7 @@ def build_node():
                 resp.error_msg = bounded(f'sampling failed: {type(exc).__name__}: {exc}')
                 self.get_logger().error(resp.error_msg)
             else:
-                n, d = designs.shape
-                fill(resp.designs, {'run_id': '', 'iteration': 0, 'batch_size': n, 'dim': d,
-                                    'data': designs.reshape(-1)})
+                fill(resp.designs, fields.designs_fields(designs))
                 resp.designs.header.stamp = self.get_clock().now().to_msg()
                 resp.designs.task = req.task
                 resp.error_code, resp.error_msg = S.NONE, ''
@@ -387,36 +361,24 @@ def build_node():
 
         def _sample(self, req):
             """Check the request, load the prior, sample; raises _Refused with a code."""
-            name = req.task.name
-            if name not in available_tasks():
-                raise _Refused(S.UNKNOWN_TASK, f'unknown task {name!r}; known: '
-                               f'{", ".join(available_tasks())}')
             try:
-                task = resolve_task(name, tuple(req.task.goal))
-            except ValueError as exc:
-                raise _Refused(S.UNKNOWN_TASK, str(exc)) from None
-            n, steps = int(req.n), int(req.steps) or DEFAULT_STEPS
-            percentile, cfg_scale = float(req.percentile), float(req.cfg_scale)
-            if not 1 <= n <= MAX_SAMPLES:
-                raise _Refused(S.INVALID_REQUEST, f'n must be in [1, {MAX_SAMPLES}], got {n}')
-            if not 0.0 <= percentile <= 1.0:
-                raise _Refused(S.INVALID_REQUEST,
-                               f'percentile must be in [0, 1], got {percentile}')
-            if not (math.isfinite(cfg_scale) and cfg_scale >= 0.0):
-                raise _Refused(S.INVALID_REQUEST,
-                               f'cfg_scale must be finite and >= 0, got {cfg_scale}')
-            if steps > MAX_STEPS:
-                raise _Refused(S.INVALID_REQUEST,
-                               f'steps must be in [0, {MAX_STEPS}] (0 = {DEFAULT_STEPS}), '
-                               f'got {steps}')
-            try:
+                task = check_task(req.task.name, tuple(req.task.goal))
+                n, steps = int(req.n), int(req.steps) or DEFAULT_STEPS
+                percentile, cfg_scale = float(req.percentile), float(req.cfg_scale)
+                if not 1 <= n <= MAX_SAMPLES:
+                    raise ValueError(f'n must be in [1, {MAX_SAMPLES}], got {n}')
+                if not 0.0 <= percentile <= 1.0:
+                    raise ValueError(f'percentile must be in [0, 1], got {percentile}')
+                if not (math.isfinite(cfg_scale) and cfg_scale >= 0.0):
+                    raise ValueError(f'cfg_scale must be finite and >= 0, got {cfg_scale}')
+                if steps > MAX_STEPS:
+                    raise ValueError(f'steps must be in [0, {MAX_STEPS}] (0 = {DEFAULT_STEPS}), '
+                                     f'got {steps}')
                 prior = load_prior(req.weights, task.name)
                 return prior.sample(task, n, percentile=percentile, cfg_scale=cfg_scale,
                                     steps=steps, seed=int(req.seed))
-            except PriorError as exc:
-                raise _Refused(S.INVALID_PRIOR, str(exc)) from None
             except ValueError as exc:
-                raise _Refused(S.INVALID_REQUEST, str(exc)) from None
+                raise _Refused(_code(SAMPLE_ERRORS, exc), str(exc)) from None
 
     return _Node()
 

@@ -79,8 +79,8 @@ def build_node():
         has_gradients,
         make_simulator,
     )
-    from diffdesign_ros.optim.run import resolve_task  # noqa: PLC0415
-    from diffdesign_ros.physics.tasks import available_tasks  # noqa: PLC0415
+    from diffdesign_ros.bags.fields import designs_fields  # noqa: PLC0415
+    from diffdesign_ros.physics.tasks import available_tasks, resolve_task  # noqa: PLC0415
 
     codes = Evaluate.Response
 
@@ -147,9 +147,7 @@ def build_node():
         def _remote_call(self, client):
             def call(payload, designs):
                 req = Simulate.Request(task=payload.task_msg, return_frames=False)
-                b, d = designs.shape
-                fill(req.designs, {'run_id': '', 'iteration': 0, 'batch_size': b, 'dim': d,
-                                   'data': designs.reshape(-1)})
+                fill(req.designs, designs_fields(designs))
                 try:
                     resp = call_service(client, req, self.timeout, wait_for_server=0.0)
                 except ServiceCallError as exc:  # gone, not available, timed out: elsewhere

@@ -21,11 +21,32 @@ from typing import Protocol
 
 import numpy as np
 
+from diffdesign_ros.backends import BACKENDS
 from diffdesign_ros.optim.methods import get_method, parse_options
-from diffdesign_ros.physics.tasks import Task, load_task
+from diffdesign_ros.physics.tasks import Task, available_tasks, resolve_task
 
 #: Largest budget a run accepts unless the caller passes another ``max_budget``.
 DEFAULT_MAX_BUDGET = 100_000
+
+
+class GoalError(ValueError):
+    """A goal (a :class:`RunSpec`) that cannot run; the subclass names the check it failed."""
+
+
+class UnknownTask(GoalError):
+    """The task name, its goal c or its backend is not one the system knows."""
+
+
+class UnknownMethod(GoalError):
+    """The method is not one of ``METHODS``."""
+
+
+class InvalidBudget(GoalError):
+    """The budget is not an integer in ``[1, max_budget]``."""
+
+
+class InvalidOptions(GoalError):
+    """The method options are not a JSON object of the method's options with valid values."""
 
 
 class EvaluationError(RuntimeError):
@@ -65,24 +86,19 @@ class RunSpec:
 
 
 def parse_options_json(text: str) -> dict:
-    """Parse an ``options_json`` goal field; ValueError unless it is empty or a JSON object."""
+    """Parse an ``options_json`` goal field; InvalidOptions unless empty or a JSON object."""
     if not text.strip():
         return {}
     try:
         value = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise ValueError(f'options_json is not valid JSON: {exc}') from None
+        raise InvalidOptions(f'options_json is not valid JSON: {exc}') from None
     except RecursionError:
-        raise ValueError('options_json is nested too deeply') from None
+        raise InvalidOptions('options_json is nested too deeply') from None
     if not isinstance(value, dict):
-        raise ValueError(f'options_json must be a JSON object, got {type(value).__name__}')
+        raise InvalidOptions(f'options_json must be a JSON object, '
+                             f'got {type(value).__name__}')
     return value
-
-
-def resolve_task(name: str, goal) -> Task:
-    """Load a task with an optional goal c (empty/None = the task's default)."""
-    goal = None if goal is None or len(goal) == 0 else tuple(float(g) for g in goal)
-    return load_task(name, goal=goal)
 
 
 @dataclass(frozen=True)
@@ -192,13 +208,67 @@ EvaluateGrad = Callable[[np.ndarray, int], tuple[np.ndarray, np.ndarray, int]]
 
 
 def validate_budget(budget: int, max_budget: int = DEFAULT_MAX_BUDGET) -> int:
-    """Return the budget as int; ValueError unless ``1 <= budget <= max_budget``."""
+    """Return the budget as int; InvalidBudget unless ``1 <= budget <= max_budget``."""
     if isinstance(budget, bool) or int(budget) != budget:
-        raise ValueError(f'budget must be an integer number of simulator calls, got {budget!r}')
+        raise InvalidBudget(f'budget must be an integer number of simulator calls, '
+                            f'got {budget!r}')
     if not 1 <= int(budget) <= max_budget:
-        raise ValueError(f'budget must be between 1 and {max_budget} simulator calls, '
-                         f'got {budget}')
+        raise InvalidBudget(f'budget must be between 1 and {max_budget} simulator calls, '
+                            f'got {budget}')
     return int(budget)
+
+
+def _method_of(name: str):
+    try:
+        return get_method(name)
+    except ValueError as exc:
+        raise UnknownMethod(str(exc)) from None
+
+
+def _options_of(method, options: dict):
+    try:
+        return parse_options(method, options)
+    except ValueError as exc:
+        raise InvalidOptions(str(exc)) from None
+
+
+def check_task(name: str, goal) -> Task:
+    """Return the task ``name`` with goal c ``goal`` (empty = its default); else UnknownTask."""
+    if name not in available_tasks():
+        raise UnknownTask(f'unknown task {name!r}; known: {", ".join(available_tasks())}')
+    try:
+        return resolve_task(name, goal)
+    except ValueError as exc:
+        raise UnknownTask(str(exc)) from None
+
+
+def check_goal(task: str, goal, backend: str, method: str, budget: int, options_json: str,
+               seed: int, *, max_budget: int = DEFAULT_MAX_BUDGET,
+               max_batch: int | None = None) -> tuple[RunSpec, Task]:
+    """Check the fields of an ``Optimize`` goal before anything runs; ``(spec, task)``.
+
+    The checks of the design server's table, in its order, the first failure raising: the
+    task, its goal c and its backend (UnknownTask), the method (UnknownMethod), the budget
+    (InvalidBudget), the options and the method's batch against ``max_batch``
+    (InvalidOptions), then the method's init on the task, whose own errors pass through (a
+    diffusion prior that does not load or fit: ``PriorError``; any other ValueError: bad
+    options). The run loop inits again; the prior is cached.
+    """
+    the_task = check_task(task, goal)
+    if backend and backend not in BACKENDS:
+        raise UnknownTask(f'unknown backend {backend!r}; known: {", ".join(BACKENDS)}')
+    the_method = _method_of(method)
+    validate_budget(budget, max_budget)
+    options = parse_options_json(options_json)
+    parsed = _options_of(the_method, options)
+    if max_batch is not None and the_method.batch_size(parsed) > max_batch:
+        raise InvalidOptions(f'{method} asks batches of {the_method.batch_size(parsed)} '
+                             f'designs; max_batch is {max_batch}')
+    the_method.init(the_task, parsed, int(seed))
+    spec = RunSpec(task=the_task.name, goal=the_task.goal if len(goal) else None,
+                   backend=backend, method=method, budget=int(budget), seed=int(seed),
+                   options=options)
+    return spec, the_task
 
 
 def new_run_id(method: str, task: str) -> str:
@@ -243,9 +313,9 @@ def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate | None, *,
     ``EvaluationCanceled`` end it with ``'canceled'``. Either way
     the result holds the best design so far, and observers get ``on_result``.
     """
-    method = get_method(spec.method)
-    options = parse_options(method, spec.options)
+    method = _method_of(spec.method)
     budget = validate_budget(spec.budget, max_budget)
+    options = _options_of(method, spec.options)
     if method.uses_gradient(options) and evaluate_grad is None:
         raise ValueError(f'method {method.name!r} needs gradients: give evaluate_grad (a '
                          f'backend with energy_and_grad)')
