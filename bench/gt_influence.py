@@ -22,17 +22,18 @@ import json
 import numpy as np
 
 from diffdesign_ros.physics.kinematics import collider_segments
-from diffdesign_ros.physics.mpm_numpy import NumpyMPMSolver, NumpyMPMState
+from diffdesign_ros.physics.mpm_common import MPMState
+from diffdesign_ros.physics.mpm_numpy import NumpyMPMSolver
 from diffdesign_ros.physics.tasks import load_task
 
 PHASES = {'free fall': 6, 'impact': 18, 'spreading': 40, 'late': 100}
 
 
-def _copy(state: NumpyMPMState, reps: int) -> NumpyMPMState:
+def _copy(state: MPMState, reps: int) -> MPMState:
     """``reps`` copies of scene 0 of ``state`` as a new batch."""
     def rep(a):
         return np.repeat(a[:1], reps, axis=0).copy()
-    return NumpyMPMState(x=rep(state.x), v=rep(state.v), C=rep(state.C), J=rep(state.J))
+    return MPMState(x=rep(state.x), v=rep(state.v), C=rep(state.C), J=rep(state.J))
 
 
 def influence(task, design: np.ndarray, frame: int, probes: int, dv: float, frames: int,

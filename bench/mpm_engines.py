@@ -1,8 +1,8 @@
 """Warp vs Taichi on the real solver: full Contain rollouts, ``MPMSolver`` vs ``TaichiMPMSolver``.
 
-Both solvers (:mod:`diffdesign_ros.physics.mpm`, Warp; :mod:`diffdesign_ros.physics.mpm_taichi`,
-Taichi) run the ground-truth rollout of the Contain task as
-:class:`~diffdesign_ros.physics.simulator.GroundTruthSimulator` does: ``B`` random designs
+Both solvers (:mod:`diffdesign_ros.physics.mpm_warp`, Warp;
+:mod:`diffdesign_ros.physics.mpm_taichi`, Taichi) run the ground-truth rollout of the Contain task
+as :class:`~diffdesign_ros.physics.simulator.GroundTruthSimulator` does: ``B`` random designs
 (``task.random_design(B, seed=0)``), tools and obstacles from
 :func:`~diffdesign_ros.physics.kinematics.collider_segments`, ``frames`` frames of
 ``substeps_per_frame`` substeps, one ``advance`` call per frame, at B = 1 and B = 16, in the
@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> dict:
 
     from diffdesign_ros.physics import mpm_taichi
     from diffdesign_ros.physics.kinematics import collider_segments
-    from diffdesign_ros.physics.mpm import MPMSolver
+    from diffdesign_ros.physics.mpm_warp import MPMSolver
     from diffdesign_ros.physics.tasks import load_task
 
     task = load_task('contain')

@@ -23,7 +23,8 @@ import time
 import numpy as np
 
 from diffdesign_ros.physics.kinematics import collider_segments
-from diffdesign_ros.physics.mpm_numpy import NumpyMPMSolver, NumpyMPMState
+from diffdesign_ros.physics.mpm_common import MPMState
+from diffdesign_ros.physics.mpm_numpy import NumpyMPMSolver
 from diffdesign_ros.physics.mpm_taichi import TaichiMPMSolver, stdout_to_stderr
 from diffdesign_ros.physics.tasks import load_task
 
@@ -64,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
         best = {'taichi': [np.inf, np.inf], 'numpy': [np.inf, np.inf]}
         for _ in range(args.repeats):
             t_state = tai.state_from_arrays(*arrays)
-            r_state = NumpyMPMState(*(a.copy() for a in arrays))
+            r_state = MPMState(*(a.copy() for a in arrays))
             for key, solver, state, col in (('taichi', tai, t_state, t_col),
                                             ('numpy', ref, r_state, r_col)):
                 took = _timed(lambda s=solver, st=state, c=col: s.advance(st, c, args.substeps))

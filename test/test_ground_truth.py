@@ -9,7 +9,7 @@ import pytest
 from diffdesign_ros.physics import GroundTruthSimulator, available_tasks, load_task
 from diffdesign_ros.physics.designs import cup_design
 from diffdesign_ros.physics.energy import energy
-from diffdesign_ros.physics.mpm import MPMSolver
+from diffdesign_ros.physics.mpm_warp import MPMSolver
 
 
 @pytest.fixture(scope='module')

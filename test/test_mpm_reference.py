@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 from diffdesign_ros.physics.kinematics import collider_segments
-from diffdesign_ros.physics.mpm import MPMSolver
-from diffdesign_ros.physics.mpm_numpy import NumpyMPMSolver, NumpyMPMState, closest_on_segment
+from diffdesign_ros.physics.mpm_numpy import NumpyMPMSolver, closest_on_segment
+from diffdesign_ros.physics.mpm_warp import MPMSolver
 from diffdesign_ros.physics.tasks import load_task
 
 B = 2
@@ -37,11 +37,6 @@ def _solvers(task, designs=None, n=None):
     warp = MPMSolver(task.sim, B, n, task.particle_volume())
     ref = NumpyMPMSolver(task.sim, B, n, task.particle_volume())
     return warp, warp.colliders(seg), ref, ref.colliders(seg)
-
-
-def _copy(state) -> NumpyMPMState:
-    return NumpyMPMState(x=state.x.numpy().copy(), v=state.v.numpy().copy(),
-                         C=state.C.numpy().copy(), J=state.J.numpy().copy())
 
 
 def _assert_agree(w_state, r_state, atol, what):
@@ -72,7 +67,7 @@ def test_solvers_agree_with_fluid_on_the_tool(name, design):
     w_state = warp.init_state(task.initial_positions())
     warp.advance(w_state, w_col, LEAD)
     start = w_state.positions()
-    r_state = _copy(w_state)
+    r_state = w_state.to_numpy()
     _compare(warp, w_col, w_state, ref, r_col, r_state, f'{name}/{design}')
     assert np.abs(r_state.x - start).max() > 0.1  # the fluid really moved over the horizon
 

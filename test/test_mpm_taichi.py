@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from diffdesign_ros.physics.kinematics import collider_segments
-from diffdesign_ros.physics.mpm import MPMSolver
+from diffdesign_ros.physics.mpm_warp import MPMSolver
 from diffdesign_ros.physics.tasks import load_task
 
 pytest.importorskip('taichi')

@@ -32,8 +32,9 @@ import time
 import numpy as np
 
 from diffdesign_ros.physics.kinematics import collider_segments
-from diffdesign_ros.physics.mpm import COLLIDER_PASSES, MPMSolver, MPMState
-from diffdesign_ros.physics.mpm_numpy import NumpyMPMSolver, NumpyMPMState
+from diffdesign_ros.physics.mpm_common import COLLIDER_PASSES
+from diffdesign_ros.physics.mpm_numpy import NumpyMPMSolver
+from diffdesign_ros.physics.mpm_warp import MPMSolver
 from diffdesign_ros.physics.simulator import DEFAULT_ENGINE, ENGINES, GroundTruthSimulator
 from diffdesign_ros.physics.tasks import Task, load_task
 
@@ -93,15 +94,6 @@ def _rollouts(task: Task, designs: np.ndarray, repeats: int, engine: str) -> dic
             'particle_substeps_per_s': b * n * substeps / best}
 
 
-def _as_numpy_state(state: MPMState) -> NumpyMPMState:
-    return NumpyMPMState(x=state.x.numpy().copy(), v=state.v.numpy().copy(),
-                         C=state.C.numpy().copy(), J=state.J.numpy().copy())
-
-
-def _copy(state: NumpyMPMState) -> NumpyMPMState:
-    return NumpyMPMState(x=state.x.copy(), v=state.v.copy(), C=state.C.copy(), J=state.J.copy())
-
-
 def _numpy_reference(task: Task, designs: np.ndarray, substeps: int, repeats: int) -> dict:
     """Time ``substeps`` NumPy substeps of ``designs`` in ``PHASES`` chunks over the rollout."""
     b, pos0 = len(designs), task.initial_positions()
@@ -118,16 +110,16 @@ def _numpy_reference(task: Task, designs: np.ndarray, substeps: int, repeats: in
     for start, chunk in zip(starts, chunks, strict=True):
         start = max(int(start), done)
         warp.advance(w_state, w_col, start - done)
-        first = _as_numpy_state(w_state)
+        first = w_state.to_numpy()
         warp.advance(w_state, w_col, chunk)
         plan.append((start, chunk, first, w_state.positions()))
         done = start + chunk
-    ref.advance(_copy(plan[0][2]), r_col, 2)  # warm-up
+    ref.advance(plan[0][2].to_numpy(), r_col, 2)  # warm-up
     times, max_dx = [], 0.0
     for _ in range(repeats):
         elapsed = 0.0
         for _start, chunk, first, warp_end in plan:
-            state = _copy(first)
+            state = first.to_numpy()
             t0 = time.perf_counter()
             ref.advance(state, r_col, chunk)
             elapsed += time.perf_counter() - t0

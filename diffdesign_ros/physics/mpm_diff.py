@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from diffdesign_ros.physics.mpm import COLLIDER_PASSES
+from diffdesign_ros.physics.mpm_common import COLLIDER_PASSES
 from diffdesign_ros.physics.tasks import SimConfig
 
 wp.config.log_level = wp.LOG_ERROR  # no banner / CUDA-driver notice on CPU-only hosts

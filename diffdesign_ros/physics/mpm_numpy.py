@@ -1,4 +1,4 @@
-"""Plain NumPy reference of the batched MLS-MPM water solver (:mod:`.mpm`).
+"""Plain NumPy reference of the batched MLS-MPM water solver (:mod:`.mpm_warp`).
 
 Same scene, same algorithm, same float32 arithmetic as the Warp kernels, vectorised over all
 ``B`` scenes and ``N`` particles at once (``M = B * N`` particles in flat arrays, node ``(s, i,
@@ -25,61 +25,13 @@ to rounding at first and drift apart slowly, as any chaotic system does.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from diffdesign_ros.physics.mpm import COLLIDER_PASSES
+from diffdesign_ros.physics.mpm_common import COLLIDER_PASSES, Colliders, MPMScenes, MPMState
 from diffdesign_ros.physics.tasks import SimConfig
 
 f32 = np.float32
 OFFSETS = np.arange(3, dtype=f32)  # node offsets 0, 1, 2 of the 3 x 3 stencil
-
-
-@dataclass
-class NumpyMPMState:
-    """Particle state of ``B`` scenes of ``N`` particles (float32 arrays, updated in place).
-
-    Attributes:
-        x: positions ``[B, N, 2]``.
-        v: velocities ``[B, N, 2]``.
-        C: APIC affine velocity matrices ``[B, N, 2, 2]`` (row, column).
-        J: volume ratios ``[B, N]``.
-
-    """
-
-    x: np.ndarray
-    v: np.ndarray
-    C: np.ndarray
-    J: np.ndarray
-
-    def positions(self) -> np.ndarray:
-        """Copy of the positions as float32 ``[B, N, 2]``."""
-        return self.x.copy()
-
-
-@dataclass
-class NumpyColliders:
-    """Static capsule colliders of ``B`` scenes: ``K`` segments each plus a node field.
-
-    Attributes:
-        seg_a: first end points ``[B, K, 2]``.
-        seg_b: second end points ``[B, K, 2]``.
-        node_d: distance of every grid node to the nearest segment ``[B, G, G]``.
-        node_n: unit normal from the nearest segment to the node ``[B, G, G, 2]`` (zero on a
-            segment's centre line).
-
-    """
-
-    seg_a: np.ndarray
-    seg_b: np.ndarray
-    node_d: np.ndarray
-    node_n: np.ndarray
-
-    @property
-    def n_segments(self) -> int:
-        """Number of segments K per scene."""
-        return self.seg_a.shape[1]
 
 
 def closest_on_segment(px, py, ax, ay, bx, by):
@@ -112,58 +64,48 @@ def _seq_sum(terms: np.ndarray) -> np.ndarray:
     return acc
 
 
-class NumpyMPMSolver:
+class NumpyMPMSolver(MPMScenes):
     """NumPy MLS-MPM water for ``batch`` scenes of ``n_particles`` particles with ``SimConfig``.
 
-    Drop-in counterpart of :class:`diffdesign_ros.physics.mpm.MPMSolver`: same constructor,
-    :meth:`init_state`, :meth:`colliders` and :meth:`advance`, on NumPy arrays.
+    Drop-in counterpart of :class:`diffdesign_ros.physics.mpm_warp.MPMSolver`: same
+    constructor, :meth:`init_state`, :meth:`colliders` and :meth:`advance`, on NumPy arrays.
     """
 
     def __init__(self, sim: SimConfig, batch: int, n_particles: int, particle_volume: float):
         """Set up ``batch`` scenes; ``particle_volume`` is the area per particle."""
-        sim.validate()
-        if batch < 1 or n_particles < 1:
-            raise ValueError(f'need batch >= 1 and n_particles >= 1, got {batch}, {n_particles}')
-        self.sim = sim
-        self.batch = batch
-        self.n_particles = n_particles
+        super().__init__(sim, batch, n_particles, particle_volume)
         g = sim.n_grid
         # Every kernel argument of the Warp solver is a float32; so are these.
         self.inv_dx = f32(g)
         self.dt = f32(sim.dt)
-        self.p_vol = f32(particle_volume)
-        self.p_mass = f32(float(particle_volume) * 1.0)  # water density 1
+        self.p_vol = f32(self.p_vol)
+        self.p_mass = f32(self.p_mass)
         self.bulk = f32(sim.bulk_modulus)
         self.gravity = f32(sim.gravity)
         self.radius = f32(sim.tool_radius)
         self.friction = f32(sim.tool_friction)
         self.band = f32(sim.tool_radius + sim.dx)
-        self.lo, self.hi = (f32(b) for b in sim.particle_bounds)
-        self.vmax = f32(sim.max_particle_speed)
+        self.lo, self.hi = f32(self.lo), f32(self.hi)
+        self.vmax = f32(self.vmax)
         # Flat node index of every particle's stencil node (i, j) relative to its base node.
         self._stencil = (np.arange(3)[:, None] * g + np.arange(3)[None, :]).astype(np.int64)
         self._scene_base = np.repeat(np.arange(batch, dtype=np.int64) * g * g, n_particles)
 
     # ------------------------------------------------------------------ state and colliders
-    def init_state(self, positions: np.ndarray) -> NumpyMPMState:
+    def init_state(self, positions: np.ndarray) -> MPMState:
         """State at rest at ``positions`` (``[N, 2]`` shared or ``[B, N, 2]``)."""
         shape = (self.batch, self.n_particles)
         pos = self.sim.initial_state_positions(positions, *shape)
-        return NumpyMPMState(x=pos, v=np.zeros((*shape, 2), f32),
+        return MPMState(x=pos, v=np.zeros((*shape, 2), f32),
                              C=np.zeros((*shape, 2, 2), f32), J=np.ones(shape, f32))
 
-    def colliders(self, segments: np.ndarray) -> NumpyColliders:
+    def colliders(self, segments: np.ndarray) -> Colliders:
         """Build the colliders of every scene from segments ``[B, K, 2, 2]`` (K may be 0)."""
-        seg = np.asarray(segments, f32)
-        if seg.ndim != 4 or seg.shape[0] != self.batch or seg.shape[2:] != (2, 2):
-            raise ValueError(f'segments must have shape [{self.batch}, K, 2, 2], '
-                             f'got {seg.shape}')
-        if seg.shape[1] == 0:  # one far-away degenerate segment, as the Warp solver does
-            seg = np.full((self.batch, 1, 2, 2), 1.0e3, f32)
+        seg = self.segment_array(segments)
         a = np.ascontiguousarray(seg[:, :, 0])
         b = np.ascontiguousarray(seg[:, :, 1])
         node_d, node_n = self._node_field(a, b)
-        return NumpyColliders(seg_a=a, seg_b=b, node_d=node_d, node_n=node_n)
+        return Colliders(seg_a=a, seg_b=b, node_d=node_d, node_n=node_n)
 
     def _node_field(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest-segment distance ``[B, G, G]`` and normal ``[B, G, G, 2]`` of every node."""
@@ -189,8 +131,8 @@ class NumpyMPMSolver:
         return best, np.stack([nx, ny], axis=-1)
 
     # ------------------------------------------------------------------ time stepping
-    def advance(self, state: NumpyMPMState, col: NumpyColliders,
-                n_substeps: int) -> NumpyMPMState:
+    def advance(self, state: MPMState, col: Colliders,
+                n_substeps: int) -> MPMState:
         """Run ``n_substeps`` MLS-MPM substeps on ``state`` in place and return it."""
         m = self.batch * self.n_particles
         # Work on flat, contiguous per-component arrays [M]; written back at the end.
@@ -212,7 +154,7 @@ class NumpyMPMSolver:
         state.J[...] = p['J'].reshape(shape)
         return state
 
-    def _segment_table(self, col: NumpyColliders) -> list[tuple[np.ndarray, ...]]:
+    def _segment_table(self, col: Colliders) -> list[tuple[np.ndarray, ...]]:
         """Per segment k: ``(ax, ay, bx, by, nx, ny)`` of every scene, each ``[B]``.
 
         ``(nx, ny)`` is the normalised left normal ``(a_y - b_y, b_x - a_x)`` used for a

@@ -1,10 +1,10 @@
 """Batched 2D MLS-MPM water with rigid capsule colliders, on Taichi (CPU).
 
-A drop-in alternative to :class:`diffdesign_ros.physics.mpm.MPMSolver` (Warp): the same public
+A drop-in alternative to :class:`diffdesign_ros.physics.mpm_warp.MPMSolver` (Warp): the same public
 API, the same algorithm step for step and the same float32 arithmetic in the same order (grid
 band slip with Coulomb friction, speed cap, two particle projection sweeps over all segments,
 wall clamp), so both engines agree to rounding; on x86-64 they agree bit for bit (neither
-engine fuses multiply-adds). See :mod:`diffdesign_ros.physics.mpm` for the physics.
+engine fuses multiply-adds). See :mod:`diffdesign_ros.physics.mpm_warp` for the physics.
 
 Speed comes from these Taichi patterns, measured on this code (``bench/mpm_engines.py``,
 ``bench/taichi_vs_numpy.py``):
@@ -48,9 +48,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from diffdesign_ros.physics.mpm_common import COLLIDER_PASSES, MPMScenes
 from diffdesign_ros.physics.tasks import SimConfig
 
-COLLIDER_PASSES = 2  # projection sweeps over all segments, as in the Warp solver
 # A node's segment bitmask lists the segments within radius + MASK_CELLS dx of it; the sweep
 # relies on it while the particle is within SKIP_CELLS dx of the node. MASK_CELLS - SKIP_CELLS
 # (a quarter cell) is the margin that makes every skipped segment a certain miss.
@@ -685,26 +685,19 @@ class TaichiColliders:
         return self.node_n.to_numpy().astype(np.float32).reshape(self.batch, g, g, 2)
 
 
-class TaichiMPMSolver:
+class TaichiMPMSolver(MPMScenes):
     """MLS-MPM water for ``batch`` scenes of ``n_particles`` particles with ``SimConfig``.
 
     Same API and results (to rounding; bit for bit on x86-64) as
-    :class:`diffdesign_ros.physics.mpm.MPMSolver`; grid buffers are allocated once,
+    :class:`diffdesign_ros.physics.mpm_warp.MPMSolver`; grid buffers are allocated once,
     :meth:`advance` runs all its substeps in one kernel launch.
     """
 
     def __init__(self, sim: SimConfig, batch: int, n_particles: int, particle_volume: float):
         """Allocate grids for ``batch`` scenes; ``particle_volume`` is the area per particle."""
-        sim.validate()
-        if batch < 1 or n_particles < 1:
-            raise ValueError(f'need batch >= 1 and n_particles >= 1, got {batch}, {n_particles}')
+        super().__init__(sim, batch, n_particles, particle_volume)
         self._k = _kernels()
         self._prog = _program()
-        self.sim = sim
-        self.batch = batch
-        self.n_particles = n_particles
-        self.p_vol = float(particle_volume)
-        self.p_mass = self.p_vol * 1.0  # water density 1
         g = sim.n_grid
         # One vec4 per node: momentum (velocity after the grid update) x, y, mass, padding;
         # node (s, i, j) at (s * G + i) * G + j, then 2 G + 3 spare nodes that take the P2G
@@ -716,8 +709,6 @@ class TaichiMPMSolver:
         self.box = _ndarray(np.tile(np.array([g, -1], np.int32), batch), 'i')
         self.n_cw = (g + 63) // 64
         self.occ = _ndarray(np.zeros(batch * g * self.n_cw, np.uint64), 'u')
-        self.lo, self.hi = sim.particle_bounds
-        self.vmax = sim.max_particle_speed
         self._pow2 = g & (g - 1) == 0  # then r * dx == r / n_grid exactly
 
     def grid_mass(self) -> np.ndarray:
@@ -763,15 +754,10 @@ class TaichiMPMSolver:
 
     def colliders(self, segments: np.ndarray) -> TaichiColliders:
         """Build the colliders of every scene from segments ``[B, K, 2, 2]`` (K may be 0)."""
-        seg = np.asarray(segments, np.float32)
-        if seg.ndim != 4 or seg.shape[0] != self.batch or seg.shape[2:] != (2, 2):
-            raise ValueError(f'segments must have shape [{self.batch}, K, 2, 2], '
-                             f'got {seg.shape}')
+        seg = self.segment_array(segments)
         if _program() is not self._prog:
             raise RuntimeError('Taichi was re-initialised since this solver was made')
         g = self.sim.n_grid
-        if seg.shape[1] == 0:  # one far-away degenerate segment, as in the Warp solver
-            seg = np.full((self.batch, 1, 2, 2), 1.0e3, np.float32)
         n_words = (seg.shape[1] + 31) // 32
         col = TaichiColliders(
             seg_a=_ndarray(seg[:, :, 0], 'v'), seg_b=_ndarray(seg[:, :, 1], 'v'),

@@ -1,7 +1,7 @@
 """Ground-truth simulator: ``rollout(task, designs[B, D]) -> Rollout``.
 
 Wraps a batched MLS-MPM solver (Taichi by default, :mod:`diffdesign_ros.physics.mpm_taichi`;
-Warp in :mod:`diffdesign_ros.physics.mpm`): validates the designs,
+Warp in :mod:`diffdesign_ros.physics.mpm_warp`): validates the designs,
 places tools by forward kinematics, runs ``frames x substeps_per_frame`` substeps for all B
 designs in single kernel launches, and returns final (optionally every frame's) positions.
 
@@ -63,7 +63,7 @@ def make_solver(engine: str, sim, batch: int, n_particles: int, particle_volume:
 
         return TaichiMPMSolver(sim, batch, n_particles, particle_volume)
     if engine == 'warp':
-        from diffdesign_ros.physics.mpm import MPMSolver  # noqa: PLC0415
+        from diffdesign_ros.physics.mpm_warp import MPMSolver  # noqa: PLC0415
 
         return MPMSolver(sim, batch, n_particles, particle_volume)
     raise ValueError(f'unknown MPM engine {engine!r}; known engines: {", ".join(ENGINES)}')

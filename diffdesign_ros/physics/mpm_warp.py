@@ -15,68 +15,21 @@ static during a rollout. They act twice per substep:
   centre line: it is always pushed back to the side it came from. This is what makes thin
   tools and joints leak-proof.
 
-State is explicit (:class:`MPMState`); :meth:`MPMSolver.advance` updates it in place.
+State is explicit (:class:`~.mpm_common.MPMState` of Warp arrays); :meth:`MPMSolver.advance`
+updates it in place.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import warp as wp
 
+from diffdesign_ros.physics.mpm_common import COLLIDER_PASSES, Colliders, MPMScenes, MPMState
 from diffdesign_ros.physics.tasks import SimConfig
 
 wp.config.log_level = wp.LOG_ERROR  # no banner / CUDA-driver notice on CPU-only hosts
 wp.set_module_options({'enable_backward': False})  # forward only: faster compile
 DEVICE = 'cpu'
-COLLIDER_PASSES = 2  # projection sweeps over all segments (resolves concave joints)
-
-
-@dataclass
-class MPMState:
-    """Particle state of ``B`` scenes of ``N`` particles (Warp arrays, updated in place).
-
-    Attributes:
-        x: positions ``[B, N]`` of vec2.
-        v: velocities ``[B, N]`` of vec2.
-        C: APIC affine velocity matrices ``[B, N]`` of mat22.
-        J: volume ratios ``[B, N]``.
-
-    """
-
-    x: wp.array
-    v: wp.array
-    C: wp.array
-    J: wp.array
-
-    def positions(self) -> np.ndarray:
-        """Copy of the positions as float32 ``[B, N, 2]``."""
-        return self.x.numpy().copy()
-
-
-@dataclass
-class Colliders:
-    """Static capsule colliders of ``B`` scenes: ``K`` segments each plus a node field.
-
-    Attributes:
-        seg_a: first end points ``[B, K]`` of vec2.
-        seg_b: second end points ``[B, K]`` of vec2.
-        node_d: distance of every grid node to the nearest segment ``[B, G, G]``.
-        node_n: unit normal from the nearest segment to the node ``[B, G, G]`` (zero on a
-            segment's centre line).
-
-    """
-
-    seg_a: wp.array
-    seg_b: wp.array
-    node_d: wp.array
-    node_n: wp.array
-
-    @property
-    def n_segments(self) -> int:
-        """Number of segment slots per scene (1 far-away placeholder when K = 0)."""
-        return self.seg_a.shape[1]
 
 
 @wp.func
@@ -242,29 +195,20 @@ def _g2p(x: wp.array2d(dtype=wp.vec2), v: wp.array2d(dtype=wp.vec2),
     C[s, p] = new_c
 
 
-class MPMSolver:
+class MPMSolver(MPMScenes):
     """MLS-MPM water for ``batch`` scenes of ``n_particles`` particles with ``SimConfig``.
 
     Grid buffers are allocated once; :meth:`advance` runs substeps on an :class:`MPMState`
-    against :class:`Colliders`. Every kernel covers all scenes at once.
+    against :class:`Colliders` (of Warp arrays). Every kernel covers all scenes at once.
     """
 
     def __init__(self, sim: SimConfig, batch: int, n_particles: int, particle_volume: float):
         """Allocate grids for ``batch`` scenes; ``particle_volume`` is the area per particle."""
-        sim.validate()
-        if batch < 1 or n_particles < 1:
-            raise ValueError(f'need batch >= 1 and n_particles >= 1, got {batch}, {n_particles}')
+        super().__init__(sim, batch, n_particles, particle_volume)
         wp.init()
-        self.sim = sim
-        self.batch = batch
-        self.n_particles = n_particles
-        self.p_vol = float(particle_volume)
-        self.p_mass = self.p_vol * 1.0  # water density 1
         g = sim.n_grid
         self.grid_v = wp.zeros((batch, g, g), dtype=wp.vec2, device=DEVICE)
         self.grid_m = wp.zeros((batch, g, g), dtype=float, device=DEVICE)
-        self.lo, self.hi = sim.particle_bounds
-        self.vmax = sim.max_particle_speed
 
     def init_state(self, positions: np.ndarray) -> MPMState:
         """State at rest at ``positions`` (``[N, 2]`` shared or ``[B, N, 2]``)."""
@@ -279,14 +223,8 @@ class MPMSolver:
 
     def colliders(self, segments: np.ndarray) -> Colliders:
         """Build the colliders of every scene from segments ``[B, K, 2, 2]`` (K may be 0)."""
-        seg = np.asarray(segments, np.float32)
-        if seg.ndim != 4 or seg.shape[0] != self.batch or seg.shape[2:] != (2, 2):
-            raise ValueError(f'segments must have shape [{self.batch}, K, 2, 2], '
-                             f'got {seg.shape}')
-        k = seg.shape[1]
+        seg = self.segment_array(segments)
         g = self.sim.n_grid
-        if k == 0:  # keep one far-away degenerate segment so array shapes stay non-empty
-            seg = np.full((self.batch, 1, 2, 2), 1.0e3, np.float32)
         col = Colliders(
             seg_a=wp.array(np.ascontiguousarray(seg[:, :, 0]), dtype=wp.vec2, device=DEVICE),
             seg_b=wp.array(np.ascontiguousarray(seg[:, :, 1]), dtype=wp.vec2, device=DEVICE),
