@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diffdesign_ros.learned.bench import print_result
+from diffdesign_ros.benchmarks.gns import print_result
 
 METHODS = ('checkpoint+glibc', 'sweep+glibc', 'sweep+retained')
 
@@ -45,7 +45,7 @@ def measure(method: str, weights: str | None, threads: int, out: Path) -> None:
 
     import torch  # noqa: PLC0415
 
-    from diffdesign_ros.learned.bench import BATCH, TASK, _PeakRss  # noqa: PLC0415
+    from diffdesign_ros.benchmarks.gns import BATCH, TASK, _PeakRss  # noqa: PLC0415
     from diffdesign_ros.learned.simulator import (  # noqa: PLC0415
         LearnedSimulator,
         rollout_final,

@@ -1,13 +1,9 @@
-"""bench/gt_hidden_state.py: its estimate is exact where it should be, and a reset matters."""
-
-import sys
-from pathlib import Path
+"""experiments/hidden_state.py: its estimate is exact where it should be, and a reset matters."""
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'bench'))
-import gt_hidden_state as ghs  # noqa: E402
+from diffdesign_ros.experiments import hidden_state as ghs
 
 
 @pytest.fixture(scope='module')

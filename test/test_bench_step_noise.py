@@ -1,13 +1,9 @@
-"""bench/gt_step_noise.py: its perturbed ground truth is the ground truth plus the errors."""
-
-import sys
-from pathlib import Path
+"""experiments/step_noise.py: its perturbed ground truth is the ground truth plus the errors."""
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'bench'))
-import gt_step_noise as gsn  # noqa: E402
+from diffdesign_ros.experiments import step_noise as gsn
 
 
 @pytest.fixture(scope='module')

@@ -78,8 +78,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    """Benchmark the GNS against the ground truth on one batch (see learned/bench.py)."""
-    from diffdesign_ros.learned.bench import main as bench_main  # noqa: PLC0415
+    """Benchmark the GNS against the ground truth on one batch (see benchmarks/gns.py)."""
+    from diffdesign_ros.benchmarks.gns import main as bench_main  # noqa: PLC0415
 
     argv = ['--json'] if args.json else []
     if getattr(args, 'weights', None):

@@ -15,7 +15,7 @@ Contain task, 16 uniform random designs (``task.random_design(16, seed=0)``), fu
   products only; gathers, scatters and element-wise ops are not counted), and the achieved
   GFLOP/s of the timed forward rollout.
 
-Usage: ``python -m diffdesign_ros.learned.bench [--json] [--weights W] [--repeats R]``.
+Usage: ``python -m diffdesign_ros.benchmarks.gns [--json] [--weights W] [--repeats R]``.
 """
 
 from __future__ import annotations
