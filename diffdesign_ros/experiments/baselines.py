@@ -35,6 +35,8 @@ import numpy as np
 
 from diffdesign_ros.experiments.claims import busy_label, claim, claim_path, holder
 from diffdesign_ros.experiments.in_process import evaluators, require_gradients
+from diffdesign_ros.experiments.records import load_record, save_record
+from diffdesign_ros.experiments.reports import save_figure
 from diffdesign_ros.optim.run import RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
 
@@ -194,40 +196,6 @@ def run_settings(cfg: BaselineConfig, variant: str, method: str, goal, model_tag
         'checkpoints': list(cfg.checkpoints), 'model': model_tag}))
 
 
-def _model_key(tag):
-    """Return the part of a model tag naming the weights: from ``sha256:`` on, if present."""
-    return tag[tag.index('sha256:'):] if isinstance(tag, str) and 'sha256:' in tag else tag
-
-
-def _load_record(path: Path, settings: dict) -> dict | None:
-    """Return the run stored at ``path`` if measured under ``settings``; None if absent.
-
-    The learned model is compared by its weights' hash, so a copy of the same file under
-    another name or path is the same model.
-    """
-    if not path.is_file():
-        return None
-    try:
-        blob = json.loads(path.read_text())
-        stored, run = blob['settings'], blob['run']
-        stored = {**stored, 'model': _model_key(stored.get('model'))}
-    except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
-        raise ValueError(f'{path}: not a baseline run record ({exc}); remove it') from None
-    settings = {**settings, 'model': _model_key(settings.get('model'))}
-    if stored != settings:
-        diff = sorted(k for k in set(stored) | set(settings) if stored.get(k) != settings.get(k))
-        raise ValueError(f'{path} was measured with other settings (differ: {", ".join(diff)});'
-                         ' use another output directory or remove the old records')
-    return run
-
-
-def _save_record(path: Path, settings: dict, run: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix('.tmp')
-    tmp.write_text(json.dumps({'settings': settings, 'run': run}, indent=1))
-    tmp.replace(path)
-
-
 def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=None,
                   runs_dir=None, model_tag: str = '', progress: bool = True,
                   report_only: bool = False, goals=None) -> dict:
@@ -271,7 +239,7 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
         run_id = run_id_of(variant, method, gi)
         settings = run_settings(cfg, variant, method, goal, model_tag)
         record = Path(runs_dir) / f'{run_id}.json' if runs_dir is not None else None
-        run = _load_record(record, settings) if record is not None else None
+        run = load_record(record, settings) if record is not None else None
         if run is not None:
             reused += 1
         elif report_only:
@@ -286,14 +254,14 @@ def run_baselines(cfg: BaselineConfig, simulator, ground_truth=None, *, bag_dir=
                 if owner is not None:  # another process of a split campaign is running it
                     busy.append(busy_label(run_id, owner))
                     continue
-                run = _load_record(record, settings) if record is not None else None
+                run = load_record(record, settings) if record is not None else None
                 if run is not None:  # it finished in another process since the first look
                     reused += 1
                 else:
                     bag = Path(bag_dir) / run_id if bag_dir is not None else None
                     run = _run_one(cfg, models, variant, method, gi, goal, bag, progress)
                     if record is not None:
-                        _save_record(record, settings, run)
+                        save_record(record, settings, run)
         runs.append(run)
         if progress:
             last = [x for x in run['ground_truth'] if x is not None]
@@ -462,12 +430,7 @@ def plot(summary: dict, path: str | Path) -> Path:
             ax.legend(fontsize=8)
         else:
             ax.text(0.5, 0.5, 'no finished run yet', ha='center', transform=ax.transAxes)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def table(summary: dict, at: tuple[int, ...] = (100, 250, 500, 1000)) -> str:

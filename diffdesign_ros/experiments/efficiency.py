@@ -23,10 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from diffdesign_ros.experiments.baselines import _load_record, _save_record
 from diffdesign_ros.experiments.baselines import heldout_goals as baseline_goals
 from diffdesign_ros.experiments.claims import claim, claim_path
 from diffdesign_ros.experiments.in_process import evaluators
+from diffdesign_ros.experiments.records import load_record, save_record
+from diffdesign_ros.experiments.reports import save_figure
 from diffdesign_ros.optim.run import RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
 
@@ -168,7 +169,7 @@ def run_study(cfg: StudyConfig, out: str | Path, *, simulator=None, progress: bo
         run_id = run_id_of(variant, label, gi)
         settings = run_settings(cfg, variant, label, goal)
         path = runs_dir / f'{run_id}.json'
-        run = _load_record(path, settings)
+        run = load_record(path, settings)
         if run is None and report_only:
             missing.append(run_id)
             continue
@@ -177,8 +178,8 @@ def run_study(cfg: StudyConfig, out: str | Path, *, simulator=None, progress: bo
                 if owner is not None:
                     busy.append(run_id)
                     continue
-                run = _load_record(path, settings) or _run_one(cfg, settings, gi, simulator)
-                _save_record(path, settings, run)
+                run = load_record(path, settings) or _run_one(cfg, settings, gi, simulator)
+                save_record(path, settings, run)
         runs.append({**settings, 'goal_index': gi, **run})
         if progress:
             it.set_postfix(run=run_id, best=f'{run["best"][-1]:.3f}')
@@ -234,12 +235,7 @@ def plot(runs: list[dict], path: str | Path, checkpoints: tuple[int, ...]) -> Pa
         ax.set_ylabel('best energy so far (lower is better)')
         ax.grid(alpha=0.3, which='both')
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def table(runs: list[dict], at: tuple[int, ...]) -> str:

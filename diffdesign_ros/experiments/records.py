@@ -1,0 +1,46 @@
+"""Resumable experiment records: one JSON file per finished run, with its settings.
+
+A study that takes longer than one sitting (baselines, the efficiency study) stores each
+finished run as ``{'settings': ..., 'run': ...}``; a later call with the same settings reuses
+it, and a record measured under other settings is an error, never silently mixed in.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def model_key(tag):
+    """Return the part of a model tag naming the weights: from ``sha256:`` on, if present."""
+    return tag[tag.index('sha256:'):] if isinstance(tag, str) and 'sha256:' in tag else tag
+
+
+def load_record(path: Path, settings: dict) -> dict | None:
+    """Return the run stored at ``path`` if measured under ``settings``; None if absent.
+
+    The learned model is compared by its weights' hash, so a copy of the same file under
+    another name or path is the same model.
+    """
+    if not path.is_file():
+        return None
+    try:
+        blob = json.loads(path.read_text())
+        stored, run = blob['settings'], blob['run']
+        stored = {**stored, 'model': model_key(stored.get('model'))}
+    except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f'{path}: not a baseline run record ({exc}); remove it') from None
+    settings = {**settings, 'model': model_key(settings.get('model'))}
+    if stored != settings:
+        diff = sorted(k for k in set(stored) | set(settings) if stored.get(k) != settings.get(k))
+        raise ValueError(f'{path} was measured with other settings (differ: {", ".join(diff)});'
+                         ' use another output directory or remove the old records')
+    return run
+
+
+def save_record(path: Path, settings: dict, run: dict) -> None:
+    """Write the run and its settings to ``path`` atomically (temporary file, rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix('.tmp')
+    tmp.write_text(json.dumps({'settings': settings, 'run': run}, indent=1))
+    tmp.replace(path)
