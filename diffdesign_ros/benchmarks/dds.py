@@ -19,13 +19,16 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
-import tempfile
-import time
-from pathlib import Path
 
-RESULT_MARK = '__RESULT__ '
+from diffdesign_ros.benchmarks.over_dds import (
+    call,
+    connect,
+    disconnect,
+    print_result,
+    run_client,
+    time_alternately,
+)
 
 
 def _child(repeats: int, batch: int) -> dict:
@@ -34,7 +37,6 @@ def _child(repeats: int, batch: int) -> dict:
 
     ensure_ros_environment()
     import numpy as np  # noqa: PLC0415
-    import rclpy  # noqa: PLC0415
     from diffdesign_msgs.srv import Evaluate  # noqa: PLC0415
 
     from diffdesign_ros.bags.fields import designs_fields  # noqa: PLC0415
@@ -42,11 +44,7 @@ def _child(repeats: int, batch: int) -> dict:
     from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
     from diffdesign_ros.physics.tasks import load_task  # noqa: PLC0415
 
-    rclpy.init()
-    node = rclpy.create_node('bench_dds_client')
-    client = node.create_client(Evaluate, 'evaluate')
-    if not client.wait_for_service(timeout_sec=120):
-        raise RuntimeError('no evaluate service')
+    node, client = connect('bench_dds_client', Evaluate, 'evaluate')
     task = load_task('contain')
     designs = task.random_design(batch, seed=0)
     req = Evaluate.Request()
@@ -55,44 +53,20 @@ def _child(repeats: int, batch: int) -> dict:
     sim = GroundTruthSimulator()
 
     def over_dds():
-        future = client.call_async(req)
-        rclpy.spin_until_future_complete(node, future, timeout_sec=600)
-        resp = future.result()
-        if resp is None or resp.error_code != 0:
-            raise RuntimeError(f'evaluate failed: {resp}')
-        return np.asarray(resp.energies)
+        return np.asarray(call(node, client, req, 600, 'evaluate').energies)
 
     e_dds, e_local = over_dds(), sim.energy(task, designs)  # warm-up (compile) both
-    times: dict[str, list[float]] = {'dds': [], 'in_process': []}
-    for _ in range(repeats):
-        for name, fn in (('dds', over_dds), ('in_process', lambda: sim.energy(task, designs))):
-            start = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - start)
-    node.destroy_node()
-    rclpy.try_shutdown()
+    times = time_alternately({'dds': over_dds,
+                              'in_process': lambda: sim.energy(task, designs)}, repeats)
+    disconnect(node)
     return {'times': times, 'energies_equal': bool(np.array_equal(e_dds, e_local))}
 
 
 def run(repeats: int = 5, batch: int = 16) -> dict:
     """Bring the graph up, run the client, return the figures."""
-    from diffdesign_ros.nodes.launcher import NodeGraph  # noqa: PLC0415
-
-    tmp = Path(tempfile.mkdtemp(prefix='bench_dds_'))
-    env = {k: v for k, v in os.environ.items() if k not in ('_ROS_WHEELS_BOOTSTRAP_COMPLETE',)}
-    env.update(ROS_DOMAIN_ID=env.get('BENCH_ROS_DOMAIN_ID', '97'),
-               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_LOG_DIR=str(tmp / 'log'))
-    graph = NodeGraph(echo=False, env=env, cwd=tmp, log_dir=tmp / 'logs',
-                      extra_ros_args={'simulator': ['-p', 'publish_states:=false']})
-    with graph:
-        proc = subprocess.run(
-            [sys.executable, '-m', 'diffdesign_ros.benchmarks.dds', '--child',
-             '--repeats', str(repeats), '--batch', str(batch)],
-            env=env, capture_output=True, text=True, timeout=1800)
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(RESULT_MARK)]
-    if proc.returncode != 0 or not lines:
-        raise RuntimeError(f'benchmark client failed:\n{proc.stdout[-3000:]}{proc.stderr[-3000:]}')
-    child = json.loads(lines[-1][len(RESULT_MARK):])
+    child = run_client('diffdesign_ros.benchmarks.dds',
+                       ['--repeats', str(repeats), '--batch', str(batch)],
+                       prefix='bench_dds_', domain='97')
     med = {k: statistics.median(v) for k, v in child['times'].items()}
     return {'task': 'contain', 'batch': batch, 'repeats': repeats,
             'median_seconds': med, 'all_seconds': child['times'],
@@ -111,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--child', action='store_true', help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
-        print(RESULT_MARK + json.dumps(_child(args.repeats, args.batch)), flush=True)
+        print_result(_child(args.repeats, args.batch))
         return 0
     out = run(args.repeats, args.batch)
     if args.json:

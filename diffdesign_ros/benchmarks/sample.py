@@ -22,13 +22,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
-import tempfile
-import time
 from pathlib import Path
 
-RESULT_MARK = '__RESULT__ '
+from diffdesign_ros.benchmarks.over_dds import (
+    call,
+    connect,
+    disconnect,
+    print_result,
+    run_client,
+    time_alternately,
+)
 
 
 def _child(args: argparse.Namespace) -> dict:
@@ -37,7 +41,6 @@ def _child(args: argparse.Namespace) -> dict:
 
     ensure_ros_environment()
     import numpy as np  # noqa: PLC0415
-    import rclpy  # noqa: PLC0415
     import torch  # noqa: PLC0415
     from diffdesign_msgs.srv import SampleDesigns  # noqa: PLC0415
 
@@ -46,11 +49,7 @@ def _child(args: argparse.Namespace) -> dict:
     from diffdesign_ros.physics.tasks import load_task  # noqa: PLC0415
 
     torch.set_num_threads(args.threads)
-    rclpy.init()
-    node = rclpy.create_node('bench_sample_client')
-    client = node.create_client(SampleDesigns, 'sample_designs')
-    if not client.wait_for_service(timeout_sec=120):
-        raise RuntimeError('no sample_designs service')
+    node, client = connect('bench_sample_client', SampleDesigns, 'sample_designs')
     task = load_task(args.task)
     req = SampleDesigns.Request(n=args.n, percentile=args.percentile, cfg_scale=args.cfg_scale,
                                 steps=args.steps, seed=args.seed, weights=args.weights)
@@ -61,11 +60,7 @@ def _child(args: argparse.Namespace) -> dict:
     server: list[float] = []
 
     def over_dds():
-        future = client.call_async(req)
-        rclpy.spin_until_future_complete(node, future, timeout_sec=120)
-        resp = future.result()
-        if resp is None or resp.error_code != 0:
-            raise RuntimeError(f'sample_designs failed: {resp}')
+        resp = call(node, client, req, 120, 'sample_designs')
         server.append(float(resp.seconds))
         return designs_array(resp.designs)
 
@@ -75,14 +70,8 @@ def _child(args: argparse.Namespace) -> dict:
     for _ in range(3):  # warm-up: discovery settling, prior loading, first torch calls
         d_dds, d_local = over_dds(), in_process()
     server.clear()
-    times: dict[str, list[float]] = {'dds': [], 'in_process': []}
-    for _ in range(args.repeats):
-        for name, fn in (('dds', over_dds), ('in_process', in_process)):
-            start = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - start)
-    node.destroy_node()
-    rclpy.try_shutdown()
+    times = time_alternately({'dds': over_dds, 'in_process': in_process}, args.repeats)
+    disconnect(node)
     return {'times': times, 'server_seconds': server, 'shape': list(d_dds.shape),
             'designs_allclose': bool(np.allclose(d_dds, d_local, atol=1e-9))}
 
@@ -97,26 +86,12 @@ def _stats_ms(values: list[float]) -> dict:
 
 def run(args: argparse.Namespace) -> dict:
     """Bring the graph up, run the client, return the figures."""
-    from diffdesign_ros.nodes.launcher import NodeGraph  # noqa: PLC0415
-
-    tmp = Path(tempfile.mkdtemp(prefix='bench_sample_'))
-    env = {k: v for k, v in os.environ.items() if k not in ('_ROS_WHEELS_BOOTSTRAP_COMPLETE',)}
-    env.update(ROS_DOMAIN_ID=env.get('BENCH_ROS_DOMAIN_ID', '96'),
-               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_LOG_DIR=str(tmp / 'log'),
-               OMP_NUM_THREADS=str(args.threads))
-    graph = NodeGraph(echo=False, env=env, cwd=tmp, log_dir=tmp / 'logs',
-                      extra_ros_args={'simulator': ['-p', 'publish_states:=false']})
-    cmd = [sys.executable, '-m', 'diffdesign_ros.benchmarks.sample', '--child',
-           '--weights', args.weights, '--task', args.task, '--n', str(args.n),
-           '--repeats', str(args.repeats), '--steps', str(args.steps),
-           '--percentile', str(args.percentile), '--cfg-scale', str(args.cfg_scale),
-           '--seed', str(args.seed), '--threads', str(args.threads)]
-    with graph:
-        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800)
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(RESULT_MARK)]
-    if proc.returncode != 0 or not lines:
-        raise RuntimeError(f'benchmark client failed:\n{proc.stdout[-3000:]}{proc.stderr[-3000:]}')
-    child = json.loads(lines[-1][len(RESULT_MARK):])
+    child = run_client('diffdesign_ros.benchmarks.sample', [
+        '--weights', args.weights, '--task', args.task, '--n', str(args.n),
+        '--repeats', str(args.repeats), '--steps', str(args.steps),
+        '--percentile', str(args.percentile), '--cfg-scale', str(args.cfg_scale),
+        '--seed', str(args.seed), '--threads', str(args.threads)],
+        prefix='bench_sample_', domain='96', env_extra={'OMP_NUM_THREADS': str(args.threads)})
     dds, local = _stats_ms(child['times']['dds']), _stats_ms(child['times']['in_process'])
     return {'task': args.task, 'n': args.n, 'steps': args.steps, 'repeats': args.repeats,
             'threads': args.threads,
@@ -148,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.n < 1 or args.repeats < 1 or args.threads < 1:
         parser.error('--n, --repeats and --threads must be >= 1')
     if args.child:
-        print(RESULT_MARK + json.dumps(_child(args)), flush=True)
+        print_result(_child(args))
         return 0
     out = run(args)
     if args.json:
