@@ -33,7 +33,7 @@ from diffdesign_ros.diffusion.retrain import (
     pointer_path,
     write_version,
 )
-from diffdesign_ros.optim.campaign import CampaignConfig, run_campaign
+from diffdesign_ros.experiments.campaign import CampaignConfig, run_campaign
 from diffdesign_ros.optim.run import RunSpec, new_run_id, run_optimization
 from diffdesign_ros.physics.tasks import load_task
 
