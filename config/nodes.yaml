@@ -38,6 +38,7 @@ design_server:
     max_concurrent_goals: 64      # goals over this many running get BUSY at once
     max_batch: 256                # largest batch a method may ask (the evaluator's max_batch)
     unavailable_timeout: 5.0      # s to wait for an evaluator that disappeared mid-call
+    prior_dir: ''                 # prior_trainer weights_dir: newest version for goals without weights
 
 prior_trainer:
   ros__parameters:

@@ -2,8 +2,8 @@
 
 Core tests need no ROS: bags come from a small campaign on a stub simulator, the prior is a
 tiny one trained here. The weight-write tests kill a forked writer with SIGKILL at each file
-step. One module graph over real DDS (``run_domain(4)``): a prior_trainer node, a replay of a
-recorded run, a ``~/retrain`` call.
+step. Over real DDS (``run_domain(4)``): a prior_trainer node beside the node graph, a replay
+of a recorded run, a ``~/retrain`` call, then a diffusion goal on the new version.
 """
 
 from __future__ import annotations
@@ -409,13 +409,26 @@ def test_train_prior_bags_reads_like_dataset_build_and_bad_bags_exit_2(
 
 
 # -------------------------------------------------------------------------------- over DDS
-def test_a_replayed_run_reaches_the_trainer_and_a_retrain_publishes_a_version(
+def test_a_replayed_run_reaches_the_trainer_and_the_next_goal_uses_its_new_version(
         install_prefix, bags, prior_file, tmp_path):
+    """Replay -> prior_trainer -> ``~/retrain`` -> version 1 -> a diffusion goal's bag names it.
+
+    The design server (``prior_dir`` = the trainer's ``weights_dir``) runs beside the trainer
+    and is never restarted.
+    """
+    import yaml
     from rosutil import dds_env, run_domain
+    from test_nodes import run_child
+
+    from diffdesign_ros.nodes.launcher import NodeGraph
 
     env = dds_env(tmp_path, run_domain(4), OMP_NUM_THREADS='1')
     weights = tmp_path / 'weights'
     log_path = tmp_path / 'prior_trainer.log'
+    graph = NodeGraph(log_dir=tmp_path / 'logs', echo=False, env=env, cwd=tmp_path,
+                      extra_ros_args={'design_server': ['-p', f'prior_dir:={weights}',
+                                                        '-p', f'bag_dir:={tmp_path / "runs"}'],
+                                      'evaluator': ['-p', 'mode:=in_process']}).start()
     exe = Path(sys.executable).with_name('prior_trainer')  # what `ros2 run` runs (setup.py)
     assert exe.is_file(), f'{exe} missing: `make setup` installs the entry points'
     with open(log_path, 'w') as log:
@@ -453,6 +466,15 @@ def test_a_replayed_run_reaches_the_trainer_and_a_retrain_publishes_a_version(
         assert latest_version(weights, 'contain').path == Path(resp['path'])
         assert Prior.load(resp['path']).meta['finetune'][-1]['examples'] == 32
         assert log_path.read_text().count('examples collected (') == 1  # the replay: once
+
+        goal = {'method': 'diffusion', 'budget': 4, 'options_json': '{"batch": 4, "steps": 4}'}
+        (res,) = run_child('goals', {'goals': [goal]}, env)['results']
+        assert res['error_code'] == 0 and res['calls_used'] == 4, res
+        meta = yaml.safe_load((Path(res['bag_path']) / 'metadata.yaml').read_text())
+        custom = meta['rosbag2_bagfile_information']['custom_data']
+        assert custom['diffdesign.prior_version'] == '1', custom
+        assert custom['diffdesign.prior_path'] == resp['path']
+        assert json.loads(read_run(res['bag_path']).options_json)['weights'] == resp['path']
     finally:
         node.send_signal(signal.SIGINT)
         try:
@@ -460,7 +482,9 @@ def test_a_replayed_run_reaches_the_trainer_and_a_retrain_publishes_a_version(
         except subprocess.TimeoutExpired:
             node.kill()
             code = node.wait()
+        codes = graph.stop()
     assert code == 0, log_path.read_text()[-4000:]
+    assert all(c == 0 for c in codes.values()), codes
 
 
 def test_the_launcher_runs_the_trainer_only_when_asked():

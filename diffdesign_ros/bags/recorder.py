@@ -404,15 +404,19 @@ class RunRecorder:
         topics: topic names by role (``goal task candidates energies result``), default
             :data:`DEFAULT_TOPICS`.
         store: rosbags type store of the messages (default: this package's ``msg_defs/``).
+        custom_data: more ``custom_data`` entries (e.g. the prior version that proposed the
+            run's designs).
 
     """
 
     def __init__(self, path: str | Path, spec, run_id: str,
-                 topics: dict[str, str] | None = None, store=None) -> None:
+                 topics: dict[str, str] | None = None, store=None,
+                 custom_data: dict[str, str] | None = None) -> None:
         """Create the bag and write the goal and the task spec (flushed at once)."""
         self.spec = spec
         self.topics = {**DEFAULT_TOPICS, **(topics or {})}
         self.bag = BagWriter(path, store=store, custom_data={
+            **(custom_data or {}),
             'diffdesign.run_id': run_id, 'diffdesign.method': spec.method,
             'diffdesign.task': spec.task, 'diffdesign.budget': str(spec.budget),
             'diffdesign.seed': str(spec.seed)})

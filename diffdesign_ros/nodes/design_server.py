@@ -36,11 +36,19 @@ run ends ``SIMULATION_FAILED`` with every completed iteration in the bag.
 
 Service ``sample_designs`` (diffdesign_msgs/srv/SampleDesigns): ``n`` designs from the task's
 diffusion prior (:meth:`diffdesign_ros.diffusion.prior.Prior.sample`), no simulator call.
+
+With ``prior_dir`` set (the prior_trainer's ``weights_dir``), a diffusion goal or a sample
+request that names no ``weights`` uses the newest committed version of its task's prior there
+(:func:`diffdesign_ros.diffusion.retrain.latest_version`, read at each goal: a new version is
+taken without a restart), and the run's bag records it (``custom_data``:
+``diffdesign.prior_version``, ``diffdesign.prior_path``, ``diffdesign.prior_sha256``). Until
+the folder holds a version, the shipped prior is used.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import threading
 import time
@@ -58,6 +66,7 @@ from diffdesign_ros.backends import BACKENDS
 from diffdesign_ros.bags import fields
 from diffdesign_ros.bags import recorder as rec
 from diffdesign_ros.diffusion.prior import PriorError, load_prior
+from diffdesign_ros.diffusion.retrain import latest_version
 from diffdesign_ros.nodes.common import (
     ServiceCallCanceled,
     ServiceCallError,
@@ -69,6 +78,7 @@ from diffdesign_ros.nodes.common import (
     qos_profile,
     service_qos,
 )
+from diffdesign_ros.optim.methods import METHODS
 from diffdesign_ros.optim.run import (
     CANCELED,
     SIMULATION_FAILED,
@@ -166,6 +176,9 @@ class DesignServerNode(Node):
         self.unavailable = declare(self, 'unavailable_timeout', 5.0,
                                    'seconds to wait for an evaluator that disappeared '
                                    'before the run fails', float_range=(0.1, 3600.0))
+        self.prior_dir = declare(self, 'prior_dir', '',
+                                 "folder of prior versions (the prior_trainer's weights_dir): "
+                                 "goals without a 'weights' option use its newest ('' = off)")
         if self.default_backend and self.default_backend not in BACKENDS:
             raise ValueError(f'default_backend must be empty or one of {BACKENDS}')
         group = ReentrantCallbackGroup()
@@ -275,30 +288,54 @@ class DesignServerNode(Node):
         return R(error_code=code, error_msg=message)
 
     def _check(self, g):
-        """Check a goal (the table of the module docstring); ``(spec, task)``."""
+        """Check a goal (the table of the module docstring); ``(spec, task, prior version)``."""
         if self._stopping.is_set():
             raise _Refused(R.INTERNAL, 'design_server is shutting down')
         try:
+            options_json, version = self._with_latest_prior(g.method, g.task.name,
+                                                            g.options_json)
             spec, task = check_goal(
                 g.task.name, tuple(g.task.goal), g.task.backend, g.method, g.budget,
-                g.options_json, g.seed, max_budget=self.max_budget,
+                options_json, g.seed, max_budget=self.max_budget,
                 max_batch=self.max_batch)
         except ValueError as exc:
             raise _Refused(_code(GOAL_ERRORS, exc), str(exc)) from None
         backend = spec.backend or self.default_backend
-        return dataclasses.replace(spec, backend=backend), task
+        return dataclasses.replace(spec, backend=backend), task, version
+
+    def _with_latest_prior(self, method: str, task: str, options_json: str):
+        """``(options_json, version)``: ``weights`` set to ``prior_dir``'s newest version.
+
+        Only for a method with a ``weights`` option that the goal leaves empty, once
+        ``prior_dir`` holds a version of the task's prior; otherwise the goal's options as
+        they are and None. A pointer that names a damaged file raises PriorError.
+        """
+        takes = method in METHODS and any(
+            f.name == 'weights' for f in dataclasses.fields(METHODS[method].options_type))
+        if not (self.prior_dir and takes):
+            return options_json, None
+        try:
+            options = json.loads(options_json or '{}')
+        except ValueError:
+            return options_json, None  # check_goal answers it
+        if not isinstance(options, dict) or options.get('weights'):
+            return options_json, None
+        version = latest_version(self.prior_dir, task)
+        if version is None:
+            return options_json, None
+        return json.dumps({**options, 'weights': str(version.path)}), version
 
     def _execute(self, goal_handle):
         """Check and run a goal (in its thread); ``(result, final state)``."""
         try:
-            spec, task = self._check(goal_handle.request)
+            spec, task, version = self._check(goal_handle.request)
         except _Refused as exc:
             return self._refuse(exc.code, str(exc)), 'abort'
         run_id = new_run_id(spec.method, spec.task)
         with self._active_lock:
             self._active.add(run_id)
         try:
-            return self._run(goal_handle, spec, task, run_id)
+            return self._run(goal_handle, spec, task, run_id, version)
         except PriorError as exc:  # the prior file changed between the check and the run
             return self._refuse(R.INVALID_PRIOR, str(exc)), 'abort'
         except Exception as exc:  # noqa: BLE001 - the goal gets a result, the node lives
@@ -308,18 +345,24 @@ class DesignServerNode(Node):
             with self._active_lock:
                 self._active.discard(run_id)
 
-    def _run(self, goal_handle, spec, task, run_id: str):
+    def _run(self, goal_handle, spec, task, run_id: str, version=None):
         topics = {role: pub.topic_name for role, pub in self.pubs.items()}
         observers = [_Publisher(self, spec, goal_handle)]
         bag_path = ''
         if self.record:
-            recorder = rec.RunRecorder(self.bag_dir / run_id, spec, run_id, topics)
+            prior = {} if version is None else {
+                'diffdesign.prior_version': str(version.version),
+                'diffdesign.prior_path': str(version.path),
+                'diffdesign.prior_sha256': version.sha256}
+            recorder = rec.RunRecorder(self.bag_dir / run_id, spec, run_id, topics,
+                                       custom_data=prior)
             observers.insert(0, recorder)  # durable before it is published
             bag_path = str(recorder.path.resolve())
         self.pubs['goal'].publish(fill(Optimize.Goal(), fields.goal_fields(spec)))
         self.pubs['task'].publish(fill(TaskSpec(), fields.task_fields(spec)))
         self.get_logger().info(f'run {run_id}: {spec.method} on {spec.task}, budget '
-                               f'{spec.budget}, seed {spec.seed}')
+                               f'{spec.budget}, seed {spec.seed}'
+                               + (f', prior version {version.version}' if version else ''))
         start = time.monotonic()
 
         def should_stop() -> bool:
@@ -378,7 +421,11 @@ class DesignServerNode(Node):
             if steps > MAX_STEPS:
                 raise ValueError(f'steps must be in [0, {MAX_STEPS}] (0 = {DEFAULT_STEPS}), '
                                  f'got {steps}')
-            prior = load_prior(req.weights, task.name)
+            weights = req.weights
+            if not weights and self.prior_dir:
+                version = latest_version(self.prior_dir, task.name)
+                weights = str(version.path) if version else ''
+            prior = load_prior(weights, task.name)
             return prior.sample(task, n, percentile=percentile, cfg_scale=cfg_scale,
                                 steps=steps, seed=int(req.seed))
         except ValueError as exc:
