@@ -372,10 +372,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def cmd_study(args: argparse.Namespace) -> int:
     """Run (or report) a study: best ground-truth energy against simulator calls."""
+    if args.what == 'retrain-loop':
+        return _study_retrain_loop(args)
     from diffdesign_ros.experiments import efficiency as ef  # noqa: PLC0415
 
-    cfg = ef.study_config(args.methods, args.budget, args.options, args.variants, args.goals)
-    out = Path(args.out)
+    methods = args.methods or ['cem', 'random', 'diffusion', 'diffusion_ps']
+    cfg = ef.study_config(methods, args.budget, args.options, args.variants, args.goals)
+    out = Path(args.out or 'out/efficiency')
     result = ef.run_study(cfg, out, progress=not args.quiet, report_only=args.report)
     if result['missing']:
         print(f'{len(result["missing"])} run(s) not finished yet, left out: '
@@ -390,23 +393,52 @@ def cmd_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def _study_retrain_loop(args: argparse.Namespace) -> int:
+    from diffdesign_ros.experiments import retrain_loop as rl  # noqa: PLC0415
+
+    if args.report:
+        raise ValueError('--report: retrain-loop resumes from its records; a finished loop '
+                         'reruns nothing, so run it again instead')
+    options = json.loads(args.options) if args.options else {}
+    if not isinstance(options, dict):
+        raise ValueError('--options: expected a JSON object of the method\'s options')
+    cfg = rl.LoopConfig(task=args.variants[0] if args.variants else 'contain',
+                        rounds=args.rounds, goals=args.goals, budget=args.calls,
+                        method=args.methods[0] if args.methods else 'diffusion_ps',
+                        options=options)
+    cfg.validate()
+    out = Path(args.out or 'out/retrain_loop')
+    paths = rl.save(rl.run_loop(cfg, out, progress=not args.quiet), out)
+    print(paths['md'].read_text(), end='')
+    for kind, path in paths.items():
+        print(f'wrote {kind}: {path}')
+    return 0
+
+
 def _add_study_parser(sub) -> None:
     p = sub.add_parser('study', help='studies of the methods on held-out goals (ground truth)',
                        description='efficiency: every method on held-out Contain goals c (with '
                        'and without shift; seed 4242, never training goals), on the ground '
                        'truth, best energy against simulator calls: <out>/efficiency.{json,md,'
                        'png}. Each finished run is kept in <out>/runs/ and reused, so a killed '
-                       'study resumes; --report runs nothing.')
-    p.add_argument('what', choices=['efficiency'])
-    p.add_argument('--methods', nargs='+', default=['cem', 'random', 'diffusion', 'diffusion_ps'],
-                   help='methods (LABEL=METHOD for a second setting of one method)')
+                       'study resumes; --report runs nothing. retrain-loop: a prior trained on '
+                       'a small campaign, then --rounds rounds of the diffusion method (first '
+                       'of --methods, default diffusion_ps) on the held-out goals of the first '
+                       'of --variants, each round retraining the prior on every bag so far: '
+                       '<out>/retrain_loop.{json,md,png}; resumable.')
+    p.add_argument('what', choices=['efficiency', 'retrain-loop'])
+    p.add_argument('--methods', nargs='+',
+                   help='methods (LABEL=METHOD for a second setting of one method; default '
+                   'cem random diffusion diffusion_ps)')
     p.add_argument('--budget', nargs='+', metavar='LABEL=CALLS',
                    help='calls per run by label (default: cem, random, adam 1000; others 64)')
     p.add_argument('--options', help='options by label as JSON, e.g. '
                    '\'{"diffusion_ps": {"particles": 16}}\'')
     p.add_argument('--variants', nargs='+', default=['contain', 'contain_shift'])
     p.add_argument('--goals', type=int, default=8, help='held-out goals per variant')
-    p.add_argument('--out', default='out/efficiency')
+    p.add_argument('--rounds', type=int, default=4, help='retrain-loop: priors evaluated')
+    p.add_argument('--calls', type=int, default=64, help='retrain-loop: calls per run')
+    p.add_argument('--out', help='output folder (default out/efficiency, out/retrain_loop)')
     p.add_argument('--report', action='store_true', help='run nothing; report finished runs')
     p.add_argument('--quiet', action='store_true')
     p.set_defaults(func=cmd_study)

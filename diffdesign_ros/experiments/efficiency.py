@@ -103,18 +103,21 @@ def run_settings(cfg: StudyConfig, variant: str, label: str, goal) -> dict:
     return json.loads(json.dumps(settings))
 
 
-class _Curve:
+class Curve:
     """Run observer: best energy so far after every batch, against calls."""
 
     def __init__(self) -> None:
+        """Start with no batch."""
         self.calls, self.best, self.energies = [], [], []
         self.best_design = None
         self._pending, self._best = None, np.inf
 
     def on_candidates(self, b) -> None:
+        """Keep the batch's designs (for the best design)."""
         self._pending = b.designs
 
     def on_energies(self, b) -> None:
+        """Add the batch's calls and the best energy so far."""
         i = int(np.argmin(b.energies))
         if b.energies[i] < self._best:
             self._best, self.best_design = float(b.energies[i]), self._pending[i].tolist()
@@ -123,10 +126,10 @@ class _Curve:
         self.energies.extend(float(e) for e in b.energies)
 
     def on_iteration(self, p) -> None:
-        pass
+        """Nothing to track."""
 
     def on_result(self, r) -> None:
-        pass
+        """Nothing to track."""
 
 
 def _run_one(cfg: StudyConfig, settings: dict, gi: int, simulator) -> dict:
@@ -134,7 +137,7 @@ def _run_one(cfg: StudyConfig, settings: dict, gi: int, simulator) -> dict:
     spec = RunSpec(task=task.name, goal=task.goal, backend='ground_truth',
                    method=settings['method'], budget=settings['budget'], seed=gi,
                    options=settings['options'])
-    curve = _Curve()
+    curve = Curve()
     evaluate, _ = evaluators(simulator, task)  # the study's methods ask energies only
     start = time.perf_counter()
     result = run_optimization(spec, task, evaluate, observers=(curve,))
