@@ -18,12 +18,18 @@ def energy_of(designs: np.ndarray) -> np.ndarray:
     return designs[:, 0] * 10.0
 
 
-def worker(log: list, name: str, delay: float = 0.0, fail=None):
-    """Make a worker call that records what it ran and optionally fails."""
+def worker(log: list, name: str, delay: float = 0.0, fail=None, barrier=None):
+    """Make a worker call that records what it ran and optionally fails.
+
+    With ``barrier`` a call returns only once every party holds a shard: no worker can take a
+    second shard before the others took theirs, however the threads are scheduled.
+    """
     def call(_payload, designs):
         log.append((name, len(designs)))
         if fail is not None:
             fail(designs)
+        if barrier is not None:
+            barrier.wait(timeout=30)
         time.sleep(delay)
         return {'energies': energy_of(designs), 'rows': designs.copy()}
     return call
@@ -66,8 +72,9 @@ def designs(n: int, d: int = 3) -> np.ndarray:
 def test_a_batch_is_spread_over_the_workers_and_comes_back_in_design_order():
     log: list = []
     pool = Pool(failed_code=FAILED, shard_size=64)
+    barrier = threading.Barrier(3)  # a pool that left a worker idle breaks it (time out)
     for name, delay in (('a', 0.05), ('b', 0.0), ('c', 0.02)):
-        pool.add_worker(name, worker(log, name, delay))
+        pool.add_worker(name, worker(log, name, delay, barrier=barrier))
     done = Waiter()
     x = designs(32)
     pool.submit('task', x, done)
