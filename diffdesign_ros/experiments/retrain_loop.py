@@ -217,7 +217,8 @@ def summarise(record: dict) -> list[dict]:
     """Summarise each round: best energy at the checkpoints, calls to the reference level.
 
     Mean and std over goals of the best energy at each checkpoint; per goal the calls to its
-    reference level (None: not within the budget), and how many goals reached it.
+    reference level (None: not within the budget), and how many goals reached it; the final
+    best energy's difference from round 1's, paired by goal (mean, standard error).
     """
     rows = []
     for rd in record['rounds']:
@@ -231,6 +232,11 @@ def summarise(record: dict) -> list[dict]:
             row[f'best@{c}'] = [float(np.nanmean(vals)), float(np.nanstd(vals))]
         got = [c for c in reach if c is not None]
         row['median_calls_reached'] = float(np.median(got)) if got else None
+        # paired by goal against round 1: mean difference of the final best and its std error
+        diff = np.asarray([run['best'][-1] - first['best'][-1] for run, first
+                           in zip(rd['runs'], record['rounds'][0]['runs'], strict=True)])
+        row['vs_round_1'] = [float(diff.mean()), float(diff.std(ddof=1) / np.sqrt(len(diff)))
+                             if len(diff) > 1 else 0.0]
         rows.append(row)
     return rows
 
@@ -249,14 +255,16 @@ def save(record: dict, out: str | Path) -> dict[str, Path]:
              f'{cfg["budget"]} calls a run; reference level per goal: random search\'s best in '
              f'{cfg["budget"]} calls (mean {np.mean(record["reference"]):.4f}).', '',
              '| round | prior version | ' + ' | '.join(f'best@{c}' for c in CHECKPOINTS)
-             + ' | reached | calls to reach (per goal) |',
-             '| ---: | ---: | ' + ' | '.join('---:' for _ in CHECKPOINTS) + ' | ---: | --- |']
+             + ' | final - round 1 (paired) | reached | calls to reach (per goal) |',
+             '| ---: | ---: | ' + ' | '.join('---:' for _ in CHECKPOINTS)
+             + ' | ---: | ---: | --- |']
     for row in rows:
         cells = ' | '.join(f'{row[f"best@{c}"][0]:.4f} +- {row[f"best@{c}"][1]:.4f}'
                            for c in CHECKPOINTS)
         calls = ', '.join('-' if c is None else str(c) for c in row['calls_to_reference'])
+        d, se = row['vs_round_1']
         lines.append(f'| {row["round"]} | {row["prior_version"]} | {cells} | '
-                     f'{row["reached"]}/{row["goals"]} | {calls} |')
+                     f'{d:+.4f} +- {se:.4f} | {row["reached"]}/{row["goals"]} | {calls} |')
     md = out / 'retrain_loop.md'
     md.parent.mkdir(parents=True, exist_ok=True)
     md.write_text('\n'.join(lines) + '\n')
