@@ -499,3 +499,9 @@ def test_the_launcher_runs_the_trainer_only_when_asked():
     module = graph.command('prior_trainer')[graph.command('prior_trainer').index('-m') + 1]
     assert module == 'diffdesign_ros.nodes.prior_trainer_node'
     assert importlib.util.find_spec(module) is not None
+    # the design server reads the trainer's versions: the shipped weights_dir, or a -p one
+    ds = graph.command('design_server')
+    assert ds[ds.index('prior_dir:=priors') - 1] == '-p'
+    own = NodeGraph(trainer=True, extra_ros_args={'prior_trainer': ['-p', 'weights_dir:=/w']})
+    assert 'prior_dir:=/w' in own.command('design_server')
+    assert not any(a.startswith('prior_dir') for a in NodeGraph().command('design_server'))

@@ -40,7 +40,9 @@ class NodeGraph:
             ``/simulator_<k>`` (service ``/simulator_<k>/simulate``) and the evaluator
             spreads its batches over all of them.
         trainer: also run the ``prior_trainer`` node (it learns from the design server's
-            runs and writes new prior versions).
+            runs and writes new prior versions); the design server's ``prior_dir`` is then
+            the trainer's ``weights_dir`` (unless its own ``-p prior_dir:=...`` says otherwise),
+            so each goal takes the newest version.
 
     """
 
@@ -58,7 +60,10 @@ class NodeGraph:
         from diffdesign_ros.nodes.common import default_params_file  # noqa: PLC0415
 
         self.params_file = Path(params_file) if params_file else default_params_file()
-        self.extra = extra_ros_args or {}
+        self.extra = dict(extra_ros_args or {})
+        if trainer:  # first, so that the caller's own -p prior_dir wins
+            self.extra['design_server'] = ['-p', f'prior_dir:={self.trainer_weights_dir()}',
+                                           *self.extra.get('design_server', [])]
         self.log_dir = Path(log_dir) if log_dir else None
         self.echo = echo
         self.env = dict(os.environ if env is None else env)
@@ -67,6 +72,21 @@ class NodeGraph:
         self.cwd = cwd
         self.procs: dict[str, subprocess.Popen] = {}
         self._threads: list[threading.Thread] = []
+
+    def trainer_weights_dir(self) -> str:
+        """Return the prior_trainer's ``weights_dir``: its ``-p``, the params file's, 'priors'."""
+        given = [a.split(':=', 1)[1] for a in self.extra.get('prior_trainer', [])
+                 if a.startswith('weights_dir:=')]
+        if given:
+            return given[-1]
+        import yaml  # noqa: PLC0415
+
+        table = yaml.safe_load(self.params_file.read_text()) if self.params_file else {}
+        for key in ('prior_trainer', '/prior_trainer', '/**/prior_trainer'):
+            params = ((table or {}).get(key) or {}).get('ros__parameters') or {}
+            if params.get('weights_dir'):
+                return str(params['weights_dir'])
+        return 'priors'
 
     def command(self, name: str) -> list[str]:
         """Return the command line of process ``name`` (a node, or a pool member)."""
