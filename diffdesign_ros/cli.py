@@ -374,6 +374,17 @@ def cmd_study(args: argparse.Namespace) -> int:
     """Run (or report) a study: best ground-truth energy against simulator calls."""
     if args.what == 'retrain-loop':
         return _study_retrain_loop(args)
+    if args.what == 'conditioning':
+        from diffdesign_ros.experiments import conditioning  # noqa: PLC0415
+
+        done = conditioning.run(args.variants, args.goals, args.out or 'docs/figures/conditioning',
+                                progress=not args.quiet, report_only=args.report)
+        if done['missing']:
+            print(f'{len(done["missing"])} run(s) not finished yet, left out')
+        print(done['paths']['md'].read_text(), end='')
+        for kind, path in done['paths'].items():
+            print(f'wrote {kind}: {path}')
+        return 0
     from diffdesign_ros.experiments import efficiency as ef  # noqa: PLC0415
 
     methods = args.methods or ['cem', 'random', 'diffusion', 'diffusion_ps']
@@ -425,8 +436,11 @@ def _add_study_parser(sub) -> None:
                        'a small campaign, then --rounds rounds of the diffusion method (first '
                        'of --methods, default diffusion_ps) on the held-out goals of the first '
                        'of --variants, each round retraining the prior on every bag so far: '
-                       '<out>/retrain_loop.{json,md,png}; resumable.')
-    p.add_argument('what', choices=['efficiency', 'retrain-loop'])
+                       '<out>/retrain_loop.{json,md,png}; resumable. conditioning: the '
+                       'shipped prior\'s classifier-free guidance scale and cost percentile '
+                       'swept (16 samples a goal): <out>/conditioning.{json,md,png}, default '
+                       'out docs/figures/conditioning.')
+    p.add_argument('what', choices=['efficiency', 'retrain-loop', 'conditioning'])
     p.add_argument('--methods', nargs='+',
                    help='methods (LABEL=METHOD for a second setting of one method; default '
                    'cem random diffusion diffusion_ps)')
