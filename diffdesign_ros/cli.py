@@ -408,8 +408,10 @@ def _study_retrain_loop(args: argparse.Namespace) -> int:
     from diffdesign_ros.experiments import retrain_loop as rl  # noqa: PLC0415
 
     if args.report:
-        raise ValueError('--report: retrain-loop resumes from its records; a finished loop '
-                         'reruns nothing, so run it again instead')
+        out = Path(args.out or 'out/retrain_loop')
+        paths = rl.save(rl.report(out), out)
+        print(paths['md'].read_text(), end='')
+        return 0
     options = json.loads(args.options) if args.options else {}
     if not isinstance(options, dict):
         raise ValueError('--options: expected a JSON object of the method\'s options')

@@ -14,7 +14,13 @@ import pytest
 from diffdesign_ros.bags import read_run
 from diffdesign_ros.diffusion.prior import Prior
 from diffdesign_ros.diffusion.retrain import latest_version, version_path
-from diffdesign_ros.experiments.retrain_loop import LoopConfig, run_loop, save, summarise
+from diffdesign_ros.experiments.retrain_loop import (
+    LoopConfig,
+    report,
+    run_loop,
+    save,
+    summarise,
+)
 
 
 class Bowl:
@@ -59,8 +65,13 @@ def test_each_round_runs_on_the_last_version_and_retrains_on_every_bag_so_far(tm
             assert log.energies().min() == run['best'][-1]
     rows = summarise(record)
     assert [r['round'] for r in rows] == [1, 2, 3] and all(r['goals'] == 2 for r in rows)
-    paths = save(record, tmp_path / 'report')
+    paths = save(record, tmp_path)
     assert paths['png'].stat().st_size > 1000 and '| 3 | 3 |' in paths['md'].read_text()
+    # the report rebuilds the same record from the run records alone
+    md = paths['md'].read_text()
+    assert report(tmp_path) == json.loads(json.dumps(record))
+    save(report(tmp_path), tmp_path)
+    assert paths['md'].read_text() == md
 
 
 def test_a_killed_loop_resumes_and_loses_only_the_run_in_progress(tmp_path):

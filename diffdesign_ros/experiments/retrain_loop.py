@@ -207,6 +207,34 @@ def run_loop(cfg: LoopConfig, out: str | Path, *, simulator=None,
             'reference': reference, 'rounds': rounds}
 
 
+def report(out: str | Path) -> dict:
+    """Rebuild the loop's record from its run records in ``out``, running nothing.
+
+    The settings come from ``<out>/retrain_loop.json`` (written by :func:`save`), the curves
+    from the records (``reference/``, ``round_<r>/runs/``); ValueError if one is missing.
+    """
+    out = Path(out)
+    try:
+        old = json.loads((out / 'retrain_loop.json').read_text())
+        cfg, goals = old['config'], old['goals']
+    except (OSError, ValueError, KeyError) as exc:
+        raise ValueError(f'{out}: no finished loop to report ({exc})') from None
+
+    def curve(path: Path) -> dict:
+        try:
+            run = json.loads(path.read_text())['run']
+        except (OSError, ValueError, KeyError) as exc:
+            raise ValueError(f'{path}: missing or unreadable run record ({exc})') from None
+        return {'calls': run['calls'], 'best': run['best']}
+
+    reference = [curve(out / 'reference' / f'c{gi}.json')['best'][-1]
+                 for gi in range(len(goals))]
+    rounds = [{**{k: v for k, v in rd.items() if k != 'runs'},
+               'runs': [curve(out / f'round_{rd["round"]}' / 'runs' / f'c{gi}.json')
+                        for gi in range(len(goals))]} for rd in old['rounds']]
+    return {'config': cfg, 'goals': goals, 'reference': reference, 'rounds': rounds}
+
+
 def calls_to_reach(run: dict, level: float) -> int | None:
     """Return the calls after which the run's best energy is <= ``level`` (None: never)."""
     hit = [c for c, b in zip(run['calls'], run['best'], strict=True) if b <= level + 1e-12]
