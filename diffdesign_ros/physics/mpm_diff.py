@@ -1,6 +1,6 @@
 """Differentiable batched 2D MLS-MPM water with capsule colliders, on Warp (CPU).
 
-The physics of :mod:`diffdesign_ros.physics.mpm` (and so of the Taichi engine, which is bit
+The physics of :mod:`diffdesign_ros.physics.mpm_warp` (and so of the Taichi engine, which is bit
 for bit the same): quadratic B-spline MLS-MPM of weakly compressible water, the collider band
 on the grid (slip with Coulomb friction, stop on a centre line), the walls, the speed cap,
 ``COLLIDER_PASSES`` capsule projection sweeps over the segments in order and the wall clamp,
