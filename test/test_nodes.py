@@ -109,10 +109,11 @@ def test_cem_over_dds_beats_flat_and_bag_equals_published(graph):
         stamp = c['header']['stamp']
         assert stamp['sec'] * 10**9 + stamp['nanosec'] == it.stamp_ns
     assert min(float(it.energies.min()) for it in log.iterations) == res['best_energy']
-    # it learned: the best is not from the first population (all near the flat tool), and the
-    # last population is better on average than the first
+    # it learned: the last population as a whole beats the first population's best design
+    # (measured in process on this goal: -0.342 against -0.154; a CEM that never moves its
+    # mean gets -0.107, more samples around the flat tool, and fails here)
     assert res['best_energy'] < float(log.iterations[0].energies.min())
-    assert log.iterations[-1].energies.mean() < log.iterations[0].energies.mean()
+    assert log.iterations[-1].energies.mean() < float(log.iterations[0].energies.min())
     # the recorded type hashes are the ones rclpy reports for the live publisher
     meta = (Path(res['bag_path']) / 'metadata.yaml').read_text()
     assert out['candidate_hashes'] == [build_typestore().hash_rihs01(
