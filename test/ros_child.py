@@ -96,7 +96,11 @@ def mode_goals(payload: dict) -> dict:
     from rclpy.action import ActionClient
 
     spin = Spinner('test_goals')
-    client = ActionClient(spin.node, Optimize, 'optimize')
+    from diffdesign_ros.nodes.common import service_qos
+
+    deep = service_qos()  # 20 goal responses at once: rclpy's default reader keeps 10
+    client = ActionClient(spin.node, Optimize, 'optimize', goal_service_qos_profile=deep,
+                          result_service_qos_profile=deep, cancel_service_qos_profile=deep)
     if not client.wait_for_server(timeout_sec=90):
         raise TimeoutError('no optimize action server')
     futures = []

@@ -14,7 +14,7 @@ from contextlib import contextmanager
 import numpy as np
 
 from diffdesign_ros.bags.fields import goal_fields, task_fields
-from diffdesign_ros.nodes.common import designs_array, fill
+from diffdesign_ros.nodes.common import designs_array, fill, service_qos
 from diffdesign_ros.nodes.rosenv import ensure_ros_environment
 from diffdesign_ros.optim.run import RunSpec
 
@@ -93,7 +93,10 @@ def optimize(task: str, method: str = 'cem', budget: int = 256, *, seed: int = 0
     bar = None
     with _client_node('diffdesign_client') as (node, executor):
         try:
-            client = ActionClient(node, Optimize, action)
+            deep = service_qos()  # the server's queue depth, for replies that come in bursts
+            client = ActionClient(node, Optimize, action, goal_service_qos_profile=deep,
+                                  result_service_qos_profile=deep,
+                                  cancel_service_qos_profile=deep)
             _wait_for_server(executor, client.server_is_ready, f'action {action!r}',
                              server_timeout)
             spec = RunSpec(task=task, goal=goal, backend=backend, method=method,

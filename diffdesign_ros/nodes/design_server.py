@@ -182,8 +182,10 @@ class DesignServerNode(Node):
         if self.default_backend and self.default_backend not in BACKENDS:
             raise ValueError(f'default_backend must be empty or one of {BACKENDS}')
         group = ReentrantCallbackGroup()
+        # responses to many goals' evaluate calls arrive in bursts: a reader that keeps the
+        # default 10 would drop some, and their goals would wait out evaluate_timeout
         self.evaluate = self.create_client(Evaluate, self.service_name,
-                                           callback_group=group)
+                                           callback_group=group, qos_profile=service_qos())
         # The QoS the bag records for each role is the QoS of its publisher here.
         types = {'goal': Optimize.Goal, 'task': TaskSpec, 'candidates': DesignBatch,
                  'energies': EnergyBatch, 'result': Optimize.Result}

@@ -136,7 +136,8 @@ class EvaluatorNode(Node):
         for name, types in self.get_service_names_and_types():
             if SIMULATE_TYPE in types and name not in self._simulators \
                     and matches(name, self.patterns):
-                client = self.create_client(Simulate, name, callback_group=self.group)
+                client = self.create_client(Simulate, name, callback_group=self.group,
+                                            qos_profile=service_qos())
                 self._simulators[name] = client
                 self.pool.add_worker(name, self._remote_call(client),
                                      client.service_is_ready)
