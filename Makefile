@@ -15,7 +15,7 @@ MSG_SRCS := $(wildcard msg_defs/msg/*.msg msg_defs/srv/*.srv msg_defs/action/*.a
 	msg_defs/CMakeLists.txt msg_defs/package.xml
 VENV_ABS = $(abspath $(VENV))
 
-.PHONY: help setup test lint run demo-sim bench bench-dds clean ros interfaces
+.PHONY: help setup test lint run demo-sim bench bench-dds figures clean ros interfaces
 
 help:  ## list targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-10s %s\n", $$1, $$2}'
@@ -52,6 +52,11 @@ demo-sim: setup  ## simulate Contain with the flat tool -> out/contain_flat.{gif
 
 bench: setup  ## simulator benchmark, JSON output
 	$(VENV)/bin/diffdesign bench sim --json
+
+figures: setup  ## rebuild every study's tables and figures from its committed records (runs nothing)
+	$(VENV)/bin/diffdesign study efficiency --report --out docs/efficiency --quiet
+	$(VENV)/bin/diffdesign study conditioning --report --out docs/figures/conditioning --quiet
+	$(VENV)/bin/diffdesign study retrain-loop --report --out docs/retrain_loop --quiet
 
 bench-dds: interfaces  ## evaluate over DDS vs in process, 16 Contain designs, JSON output
 	$(VENV)/bin/diffdesign bench dds --json

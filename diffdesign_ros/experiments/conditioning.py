@@ -1,9 +1,10 @@
 """Conditioning study: classifier-free guidance scale and cost percentile, swept.
 
 The prior is conditioned on the task, its goal c and a cost percentile (0 = the best designs
-of the training runs, 1 = the worst), and classifier-free guidance (Eq. 10) scales how much
-the condition counts (0 = the unconditional model). Does asking for a lower percentile give a
-lower ground-truth energy, and how does the guidance scale change that?
+of the training runs, 1 = the worst), and classifier-free guidance (Eq. 10,
+``(1 + w) eps(x, c) - w eps(x)``) pushes the samples further from the unconditional model as
+its scale w grows (w = 0: the conditional model alone). Does asking for a lower percentile
+give a lower ground-truth energy, and how does the guidance scale change that?
 
 For every (scale, percentile) pair the shipped prior draws ``samples`` designs (one batch, 32
 DDIM steps) on each held-out goal c of the efficiency study (seed 4242) and the ground truth
