@@ -454,7 +454,9 @@ def test_retained_memory_is_reused_without_page_faults():
         applied, faults = res.stdout.split()
         out[mode] = (applied, int(faults))
     assert out['on'][0] == 'True'
-    assert out['on'][1] < 0.05 * 20 * (32 << 20) // 4096  # pages the 20 steps touch
+    # the 20 steps touch 20 x 8192 pages; retained, at most a step's worth is faulted in again
+    # (one CI run, with another test file on the other core, faulted exactly one step: 8192)
+    assert out['on'][1] <= (32 << 20) // 4096, out
     assert out['opt-out'][0] == 'False'  # DIFFDESIGN_RETAIN_MEMORY=0 leaves glibc alone
     for bad in ({'trim_mb': 0}, {'mmap_mb': 4096}):
         with pytest.raises(ValueError, match='MiB'):
