@@ -192,8 +192,12 @@ class ExampleCollector:
         return exc
 
     def _run_for(self, run_id: str, task: TaskKey, now: float) -> _Run | None:
-        """Return the open run of a batch (made on its first batch); None: ignore the batch."""
+        """Return the open run of a batch (made on its first batch); None: ignore the batch.
+
+        An ignored batch is counted: a duplicate if its run is done, else ignored (rejected).
+        """
         if run_id in self._rejected or run_id in self._done:
+            self.stats['duplicates' if run_id in self._done else 'ignored'] += 1
             return None
         run = self._open.get(run_id)
         if run is not None:
@@ -238,7 +242,6 @@ class ExampleCollector:
         with self._lock:
             run = self._run_for(run_id, task, now)
             if run is None:
-                self.stats['duplicates' if run_id in self._done else 'ignored'] += 1
                 return 0
             designs = np.asarray(designs, np.float64)
             if designs.ndim != 2 or designs.shape[0] == 0:
@@ -267,7 +270,6 @@ class ExampleCollector:
         with self._lock:
             run = self._run_for(run_id, task, now)
             if run is None:
-                self.stats['duplicates' if run_id in self._done else 'ignored'] += 1
                 return 0
             it = int(iteration)
             if it in run.iterations or it in run.early:
