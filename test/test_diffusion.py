@@ -9,7 +9,15 @@ from diffdesign_ros.diffusion.guidance import classifier_free, combine, energy_g
 from diffdesign_ros.diffusion.normalize import DesignScaler, goal_features
 from diffdesign_ros.diffusion.particles import Archive, particle_sampling, ps_resample, ps_weights
 from diffdesign_ros.diffusion.prior import Prior, PriorError
-from diffdesign_ros.diffusion.sampling import ddim_sample, one_step, time_grid
+from diffdesign_ros.diffusion.sampling import (
+    SAMPLERS,
+    ddim_sample,
+    dpm_solver_sample,
+    get_sampler,
+    lambda_grid,
+    one_step,
+    time_grid,
+)
 from diffdesign_ros.diffusion.sde import VPSDE, eps_from_score, predict_x0, score_from_eps
 from diffdesign_ros.physics.tasks import load_task
 
@@ -78,6 +86,38 @@ def test_ddim_with_the_exact_score_reproduces_a_gaussian_data_set():
     # too few steps is measurably worse: the test can fail
     x0_coarse = ddim_sample(_GaussianEps(mu, cov), SDE, x1, _cond(20000), steps=2)
     assert not torch.allclose(torch.cov(x0_coarse.T), cov, atol=0.006)
+
+
+def test_dpm_solver_reproduces_a_gaussian_data_set_and_converges_faster_than_ddim():
+    mu = torch.tensor([0.7, -0.3, 0.2], dtype=torch.float64)
+    a = torch.tensor([[0.3, 0.1, 0.0], [0.0, 0.2, -0.1], [0.05, 0.0, 0.1]], dtype=torch.float64)
+    cov = a @ a.T + 0.01 * torch.eye(3, dtype=torch.float64)
+    eps = _GaussianEps(mu, cov)
+    x1 = torch.randn((20000, 3), generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    x0 = dpm_solver_sample(eps, SDE, x1, _cond(20000), steps=12)
+    assert torch.allclose(x0.mean(0), mu, atol=0.01)
+    assert torch.allclose(torch.cov(x0.T), cov, atol=0.006)
+    # a second-order solver: at equal model evaluations it lands nearer the exact ODE solution
+    exact = ddim_sample(eps, SDE, x1[:500], _cond(500), steps=2000)
+    for steps in (8, 12):
+        err_dpm = (dpm_solver_sample(eps, SDE, x1[:500], _cond(500), steps) - exact).norm(dim=1)
+        err_ddim = (ddim_sample(eps, SDE, x1[:500], _cond(500), steps) - exact).norm(dim=1)
+        assert err_dpm.mean() < 0.5 * err_ddim.mean(), (steps, err_dpm.mean(), err_ddim.mean())
+    assert SAMPLERS['dpm2m'] is dpm_solver_sample and get_sampler('ddim') is ddim_sample
+    with pytest.raises(ValueError, match="unknown sampler 'euler'"):
+        get_sampler('euler')
+
+
+def test_the_log_snr_grid_is_uniform_in_lambda_and_ends_at_zero():
+    grid = lambda_grid(SDE, 6, 0.005)
+    assert len(grid) == 7 and grid[0] == 1.0 and grid[-1] == 0.0
+    assert abs(grid[-2] - 0.005) < 1e-9
+    lam = -torch.log(SDE.sigma(torch.tensor(grid[:-1], dtype=torch.float64)))
+    assert torch.allclose(lam.diff(), lam.diff()[:1].expand(5), rtol=1e-9)
+    assert lambda_grid(SDE, 1, 0.005) == [1.0, 0.0]
+    for bad in ((0, 0.005), (3, 0.0), (3, 1.0), (2.5, 0.005)):
+        with pytest.raises(ValueError):
+            lambda_grid(SDE, *bad)
 
 
 def test_one_step_prediction_inverts_the_noising():

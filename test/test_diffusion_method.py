@@ -63,6 +63,22 @@ def test_diffusion_spends_exactly_its_budget_with_valid_designs(two_mode_prior_f
     assert all(np.array_equal(a, b) for a, b in zip(log.batches, log2.batches, strict=True))
 
 
+def test_the_sampler_option_decodes_with_that_sampler(two_mode_prior_file):
+    from diffdesign_ros.diffusion.prior import Prior
+
+    task = load_task('contain')
+    prior = Prior.load(two_mode_prior_file)
+    for sampler in ('ddim', 'dpm2m'):
+        _, log = _run('diffusion', 6, {'batch': 6, 'steps': 8, 'sampler': sampler},
+                      two_mode_prior_file)
+        want = prior.sample(task, 6, steps=8, sampler=sampler, seed=0)
+        np.testing.assert_allclose(log.batches[0], want, atol=1e-9)
+    with pytest.raises(ValueError, match='ddim'):
+        parse_options(get_method('diffusion'), {'sampler': 'dpm2m', 'guidance': 'linear'})
+    with pytest.raises(ValueError, match='unknown sampler'):
+        parse_options(get_method('diffusion_ps'), {'sampler': 'heun'})
+
+
 def test_particle_sampling_rounds_resample_the_archive(two_mode_prior_file):
     opts = {'particles': 8, 'steps': 8, 'sigma': 0.2, 'tau': 0.05}
     result, log = _run('diffusion_ps', 48, opts, two_mode_prior_file)

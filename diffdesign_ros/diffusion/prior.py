@@ -22,7 +22,7 @@ import torch
 from diffdesign_ros.diffusion.denoiser import Cond, MLPConfig, MLPDenoiser
 from diffdesign_ros.diffusion.guidance import classifier_free
 from diffdesign_ros.diffusion.normalize import DesignScaler, goal_features
-from diffdesign_ros.diffusion.sampling import ddim_sample
+from diffdesign_ros.diffusion.sampling import get_sampler
 from diffdesign_ros.diffusion.sde import VPSDE
 from diffdesign_ros.physics.tasks import Task
 
@@ -128,23 +128,29 @@ class Prior:
 
     @torch.no_grad()
     def sample_unit(self, task: Task, x1: np.ndarray, *, percentile: float = 0.0,
-                    cfg_scale: float = 2.0, steps: int = 32) -> np.ndarray:
-        """Decode base points ``x1 [n, D]`` to designs in ``[-1, 1]`` units (unclipped)."""
+                    cfg_scale: float = 2.0, steps: int = 32,
+                    sampler: str = 'ddim') -> np.ndarray:
+        """Decode base points ``x1 [n, D]`` to designs in ``[-1, 1]`` units (unclipped).
+
+        ``sampler``: a name of :data:`~.sampling.SAMPLERS`; ``steps``: its model evaluations.
+        """
         x1 = np.asarray(x1, np.float64)
         if x1.ndim != 2 or x1.shape[1] != self.dim:
             raise ValueError(f'base points must have shape [n, {self.dim}], got {x1.shape}')
+        solve = get_sampler(sampler)
         cond = self.cond(task, percentile, len(x1))
         model = classifier_free(self.model, cfg_scale)
         x = torch.as_tensor(x1, dtype=torch.float32)
-        return ddim_sample(model, self.sde, x, cond, steps).double().numpy()
+        return solve(model, self.sde, x, cond, steps).double().numpy()
 
     def sample(self, task: Task, n: int, *, percentile: float = 0.0, cfg_scale: float = 2.0,
-               steps: int = 32, seed: int = 0) -> np.ndarray:
+               steps: int = 32, seed: int = 0, sampler: str = 'ddim') -> np.ndarray:
         """``n`` designs ``[n, D]`` for ``task``, within its bounds (no simulator call)."""
         if isinstance(n, bool) or int(n) != n or not 1 <= int(n) <= 100_000:
             raise ValueError(f'n must be an integer in [1, 100000], got {n!r}')
         x1 = np.random.default_rng(seed).standard_normal((int(n), self.dim))
-        u = self.sample_unit(task, x1, percentile=percentile, cfg_scale=cfg_scale, steps=steps)
+        u = self.sample_unit(task, x1, percentile=percentile, cfg_scale=cfg_scale, steps=steps,
+                             sampler=sampler)
         return self.scaler.from_unit(u)
 
     # ------------------------------------------------------------------ files

@@ -26,7 +26,7 @@ import torch
 from diffdesign_ros.diffusion.guidance import GUIDANCE_VARIANTS, classifier_free, energy_guided
 from diffdesign_ros.diffusion.particles import Archive, ps_resample
 from diffdesign_ros.diffusion.prior import Prior, load_prior
-from diffdesign_ros.diffusion.sampling import ddim_sample, ddim_step, time_grid
+from diffdesign_ros.diffusion.sampling import ddim_step, get_sampler, time_grid
 from diffdesign_ros.diffusion.sde import predict_x0
 from diffdesign_ros.physics.tasks import Task
 
@@ -39,7 +39,9 @@ class DiffusionOptions:
         weights: prior file ('' = the shipped prior of the task).
         cfg_scale: classifier-free guidance scale lambda of Eq. 10 (0 = the conditional model).
         percentile: cost percentile to condition on, in [0, 1] (0 = the best designs).
-        steps: DDIM steps from t = 1 to 0.
+        steps: model evaluations of the sampler from t = 1 to 0.
+        sampler: ``'ddim'`` (Eq. 7's Euler step; energy guidance steps it) or ``'dpm2m'``
+            (DPM-Solver++(2M), unguided sampling only).
         batch: designs sampled per iteration.
         guidance: energy guidance, ``'none'`` or one of linear, linear-unit, cvx, linear-norm.
         guidance_scale: lambda of Eq. 9 (cvx: the weight of the gradient, in [0, 1]).
@@ -51,6 +53,7 @@ class DiffusionOptions:
     cfg_scale: float = 2.0
     percentile: float = 0.0
     steps: int = 32
+    sampler: str = 'ddim'
     batch: int = 16
     guidance: str = 'none'
     guidance_scale: float = 0.1
@@ -66,6 +69,10 @@ class DiffusionOptions:
             raise ValueError(f'steps must be in [1, 1000], got {self.steps}')
         if not 1 <= self.batch <= 4096:
             raise ValueError(f'batch must be in [1, 4096], got {self.batch}')
+        get_sampler(self.sampler)
+        if self.sampler != 'ddim' and self.guidance != 'none':
+            raise ValueError(f'energy guidance steps the ddim sampler; sampler '
+                             f'{self.sampler!r} samples unguided only')
         if self.guidance not in ('none', *GUIDANCE_VARIANTS):
             raise ValueError(f'guidance must be none or one of {", ".join(GUIDANCE_VARIANTS)}, '
                              f'got {self.guidance!r}')
@@ -198,7 +205,7 @@ def diffusion_ask(state: DiffusionState, n: int) -> np.ndarray:
         u = state.x_hat.double().numpy()
     else:
         if not state.guided:
-            state.x = ddim_sample(_model(state), sde, state.x, cond, o.steps)
+            state.x = get_sampler(o.sampler)(_model(state), sde, state.x, cond, o.steps)
         state.pending = 'final'
         u = state.x.double().numpy()
     return state.prior.scaler.from_unit(u)[:n]
