@@ -168,7 +168,8 @@ def mode_sample(payload: dict) -> dict:
     for r in payload['requests']:
         req = SampleDesigns.Request(
             n=r.get('n', 16), percentile=float(r.get('percentile', 0.0)),
-            cfg_scale=float(r.get('cfg_scale', 2.0)), steps=r.get('steps', 0),
+            cfg_scale=float(r.get('cfg_scale', 2.0)), sampler=r.get('sampler', ''),
+            steps=r.get('steps', 0),
             seed=r.get('seed', 0), weights=r.get('weights', ''))
         req.task.name = r.get('task', 'contain')
         req.task.goal = [float(x) for x in r.get('goal', [])]

@@ -111,19 +111,21 @@ def test_sample_designs_equals_the_prior_in_process(graph, two_mode_prior_file, 
     from diffdesign_ros.physics.tasks import load_task
 
     task = load_task('contain')
-    args = {'percentile': 0.1, 'cfg_scale': 1.5, 'steps': 8, 'seed': 7}
+    args = {'percentile': 0.1, 'cfg_scale': 1.5, 'sampler': 'ddim', 'steps': 8, 'seed': 7}
     good = {'task': 'contain', 'n': 12, 'weights': str(two_mode_prior_file), **args}
     reqs = [
         good,
         good,                                                   # same seed: same designs
         {**good, 'seed': 8},
-        {**good, 'steps': 0, 'n': 2},                           # default steps (32)
+        {**good, 'sampler': '', 'steps': 0, 'n': 2},            # default: dpm2m, 12 steps
+        {**good, 'sampler': 'dpm2m', 'steps': 6, 'n': 2},
         {**good, 'n': 0},
         {**good, 'n': 5000},
         {**good, 'percentile': 2.0},
         {**good, 'cfg_scale': float('nan')},
         {**good, 'cfg_scale': -1.0},
         {**good, 'steps': 1001},
+        {**good, 'sampler': 'euler'},
         {**good, 'task': 'no_such_task'},
         {**good, 'goal': [5.0, 5.0]},                           # not a goal of the task
         {**good, 'weights': str(tmp_path / 'missing.pt')},
@@ -134,10 +136,11 @@ def test_sample_designs_equals_the_prior_in_process(graph, two_mode_prior_file, 
     via = {'task': 'contain', 'n': 3, 'weights': str(two_mode_prior_file), **args}
     out = run_child('sample', {'requests': reqs, 'via_client': via}, graph.env)
     got = out['responses']
-    assert [r['error_code'] for r in got] == [S_NONE] * 4 + [S_INVALID_REQUEST] * 6 + [
+    assert [r['error_code'] for r in got] == [S_NONE] * 5 + [S_INVALID_REQUEST] * 7 + [
         S_UNKNOWN_TASK] * 2 + [S_INVALID_PRIOR] * 3 + [S_NONE], (got, graph.logs())
-    assert all(0 < len(r['error_msg']) <= 500 for r in got[4:-1])
-    assert all(r['error_msg'] == '' for r in got[:4] + got[-1:])
+    assert all(0 < len(r['error_msg']) <= 500 for r in got[5:-1])
+    assert all(r['error_msg'] == '' for r in got[:5] + got[-1:])
+    assert "unknown sampler 'euler'" in got[11]['error_msg']
 
     def designs(r) -> np.ndarray:
         d = r['designs']
@@ -152,10 +155,13 @@ def test_sample_designs_equals_the_prior_in_process(graph, two_mode_prior_file, 
     np.testing.assert_array_equal(designs(got[1]), first)       # repeats exactly
     np.testing.assert_array_equal(designs(got[-1]), first)
     assert not np.allclose(designs(got[2]), first)
-    np.testing.assert_allclose(designs(got[3]), prior.sample(task, 2, **{**args, 'steps': 32}),
-                               atol=1e-9)
+    dpm12 = prior.sample(task, 2, **{**args, 'sampler': 'dpm2m', 'steps': 12})
+    np.testing.assert_allclose(designs(got[3]), dpm12, atol=1e-9)
+    dpm6 = prior.sample(task, 2, **{**args, 'sampler': 'dpm2m', 'steps': 6})
+    np.testing.assert_allclose(designs(got[4]), dpm6, atol=1e-9)
+    assert not np.allclose(dpm6, dpm12)
     assert all(r['seconds'] > 0 for r in got)
-    assert 'no diffusion prior' in got[12]['error_msg']
+    assert 'no diffusion prior' in got[14]['error_msg']
     # the Python client function
     via_out = out['via_client']
     assert via_out['error_code'] == S_NONE and via_out['round_trip_seconds'] > 0

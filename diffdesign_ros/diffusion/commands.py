@@ -70,12 +70,14 @@ def _parse_goal(goal):
 def cmd_sample(args: argparse.Namespace) -> int:
     """Sample designs from the prior (no simulator call unless --png / --simulate)."""
     from diffdesign_ros.diffusion.prior import load_prior  # noqa: PLC0415
+    from diffdesign_ros.diffusion.sampling import DEFAULT_STEPS  # noqa: PLC0415
     from diffdesign_ros.physics.tasks import load_task  # noqa: PLC0415
 
     task = load_task(args.task, goal=_parse_goal(args.goal))
     prior = load_prior(args.weights or '', task.name)
     designs = prior.sample(task, args.n, percentile=args.percentile, cfg_scale=args.cfg_scale,
-                           steps=args.steps, seed=args.seed)
+                           steps=args.steps or DEFAULT_STEPS[args.sampler], seed=args.seed,
+                           sampler=args.sampler)
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -153,7 +155,10 @@ def add_sample_parser(sub) -> None:
     p.add_argument('--n', type=int, default=16, help='designs to sample')
     p.add_argument('--percentile', type=float, default=0.0, help='cost percentile (0 = best)')
     p.add_argument('--cfg-scale', type=float, default=2.0, help='classifier-free guidance scale')
-    p.add_argument('--steps', type=int, default=32, help='DDIM steps')
+    p.add_argument('--sampler', default='dpm2m', choices=['dpm2m', 'ddim'],
+                   help='ODE sampler: DPM-Solver++(2M) (default) or DDIM (Eq. 7)')
+    p.add_argument('--steps', type=int, default=0,
+                   help="model evaluations (default 0: the sampler's, dpm2m 12, ddim 32)")
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--weights', help="prior file (default: the task's shipped prior)")
     p.add_argument('--out', help='write the designs to this .npy (default: text on stdout)')

@@ -155,15 +155,17 @@ def optimize(task: str, method: str = 'cem', budget: int = 256, *, seed: int = 0
 
 
 def sample_designs(task: str, n: int = 16, *, goal: tuple[float, ...] | None = None,
-                   percentile: float = 0.0, cfg_scale: float = 2.0, steps: int = 0,
-                   seed: int = 0, weights: str = '', service: str = 'sample_designs',
+                   percentile: float = 0.0, cfg_scale: float = 2.0, sampler: str = '',
+                   steps: int = 0, seed: int = 0, weights: str = '',
+                   service: str = 'sample_designs',
                    server_timeout: float = 60.0, call_timeout: float = 120.0) -> dict:
     """Ask the design server for ``n`` designs from the diffusion prior; return a dict.
 
     Args:
         task: task name; goal: its goal c (None = the task's default).
         n: designs to sample; percentile: cost percentile conditioned on, in [0, 1].
-        cfg_scale: classifier-free guidance scale; steps: DDIM steps (0 = the server's 32).
+        cfg_scale: classifier-free guidance scale; sampler: 'dpm2m' or 'ddim' ('' = the
+            server's, dpm2m); steps: model evaluations (0 = the sampler's default).
         seed: seed of the base points; weights: prior file on the server's host
             ('' = the task's shipped prior).
         service: service name of the design server.
@@ -182,7 +184,8 @@ def sample_designs(task: str, n: int = 16, *, goal: tuple[float, ...] | None = N
         _wait_for_server(executor, client.service_is_ready, f'service {service!r}',
                          server_timeout)
         req = SampleDesigns.Request(n=int(n), percentile=float(percentile),
-                                    cfg_scale=float(cfg_scale), steps=int(steps),
+                                    cfg_scale=float(cfg_scale), sampler=str(sampler),
+                                    steps=int(steps),
                                     seed=int(seed), weights=str(weights))
         fill(req.task, task_fields(RunSpec(task=task, goal=tuple(float(g) for g in goal or ()))))
         start = time.perf_counter()

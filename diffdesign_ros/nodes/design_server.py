@@ -67,6 +67,8 @@ from diffdesign_ros.bags import fields
 from diffdesign_ros.bags import recorder as rec
 from diffdesign_ros.diffusion.prior import PriorError, load_prior
 from diffdesign_ros.diffusion.retrain import latest_version
+from diffdesign_ros.diffusion.sampling import DEFAULT_STEPS as SAMPLER_STEPS
+from diffdesign_ros.diffusion.sampling import get_sampler
 from diffdesign_ros.nodes.common import (
     ServiceCallCanceled,
     ServiceCallError,
@@ -95,10 +97,11 @@ from diffdesign_ros.optim.run import (
 
 #: Largest ``n`` a SampleDesigns request may ask for.
 MAX_SAMPLES = 4096
-#: Most DDIM steps a SampleDesigns request may ask for.
+#: Most sampler steps a SampleDesigns request may ask for.
 MAX_STEPS = 1000
-#: DDIM steps of a SampleDesigns request that leaves ``steps`` at 0.
-DEFAULT_STEPS = 32
+#: Sampler of a SampleDesigns request that leaves ``sampler`` empty: DPM-Solver++(2M), whose
+#: 12 default steps lie closer to the ODE's solution than DDIM's 32 at 0.4x the time.
+DEFAULT_SAMPLER = 'dpm2m'
 
 
 R = Optimize.Result
@@ -412,7 +415,9 @@ class DesignServerNode(Node):
         """Check the request, load the prior, sample; raises _Refused with a code."""
         try:
             task = check_task(req.task.name, tuple(req.task.goal))
-            n, steps = int(req.n), int(req.steps) or DEFAULT_STEPS
+            sampler = req.sampler or DEFAULT_SAMPLER
+            get_sampler(sampler)
+            n, steps = int(req.n), int(req.steps) or SAMPLER_STEPS[sampler]
             percentile, cfg_scale = float(req.percentile), float(req.cfg_scale)
             if not 1 <= n <= MAX_SAMPLES:
                 raise ValueError(f'n must be in [1, {MAX_SAMPLES}], got {n}')
@@ -421,14 +426,14 @@ class DesignServerNode(Node):
             if not (math.isfinite(cfg_scale) and cfg_scale >= 0.0):
                 raise ValueError(f'cfg_scale must be finite and >= 0, got {cfg_scale}')
             if steps > MAX_STEPS:
-                raise ValueError(f'steps must be in [0, {MAX_STEPS}] (0 = {DEFAULT_STEPS}), '
-                                 f'got {steps}')
+                raise ValueError(f'steps must be in [0, {MAX_STEPS}] (0 = the sampler\'s '
+                                 f'default), got {steps}')
             weights = req.weights
             if not weights and self.prior_dir:
                 version = latest_version(self.prior_dir, task.name)
                 weights = str(version.path) if version else ''
             prior = load_prior(weights, task.name)
             return prior.sample(task, n, percentile=percentile, cfg_scale=cfg_scale,
-                                steps=steps, seed=int(req.seed))
+                                steps=steps, seed=int(req.seed), sampler=sampler)
         except ValueError as exc:
             raise _Refused(_code(SAMPLE_ERRORS, exc), str(exc)) from None
