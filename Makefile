@@ -54,7 +54,7 @@ bench: setup  ## simulator benchmark, JSON output
 	$(VENV)/bin/diffdesign bench sim --json
 
 figures: setup  ## rebuild every study's tables and figures from its committed records (runs nothing)
-	$(VENV)/bin/diffdesign study efficiency --report --out docs/efficiency --quiet
+	bash bench/cost_vs_calls.sh report
 	$(VENV)/bin/diffdesign study conditioning --report --out docs/figures/conditioning --quiet
 	$(VENV)/bin/diffdesign study retrain-loop --report --out docs/retrain_loop --quiet
 

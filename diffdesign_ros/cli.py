@@ -377,7 +377,8 @@ def cmd_study(args: argparse.Namespace) -> int:
     if args.what == 'conditioning':
         from diffdesign_ros.experiments import conditioning  # noqa: PLC0415
 
-        done = conditioning.run(args.variants, args.goals, args.out or 'docs/figures/conditioning',
+        variants = args.variants or ['contain', 'contain_shift']
+        done = conditioning.run(variants, args.goals, args.out or 'docs/figures/conditioning',
                                 progress=not args.quiet, report_only=args.report)
         if done['missing']:
             print(f'{len(done["missing"])} run(s) not finished yet, left out')
@@ -387,9 +388,13 @@ def cmd_study(args: argparse.Namespace) -> int:
         return 0
     from diffdesign_ros.experiments import efficiency as ef  # noqa: PLC0415
 
-    methods = args.methods or ['cem', 'random', 'diffusion', 'diffusion_ps']
-    cfg = ef.study_config(methods, args.budget, args.options, args.variants, args.goals)
-    out = Path(args.out or 'out/efficiency')
+    every = args.what == 'cost-vs-calls'
+    methods = args.methods or ['cem', 'random', 'diffusion', 'diffusion_ps'] + ['adam'] * every
+    variants = args.variants or list(ef.EVERY_TASK if every else ('contain', 'contain_shift'))
+    budgets = ([f'adam={ef.ADAM_STUDY_BUDGET}'] if every and 'adam' in methods else []) + (
+        args.budget or [])
+    cfg = ef.study_config(methods, budgets, args.options, variants, args.goals)
+    out = Path(args.out or ('docs/figures/cost_vs_calls' if every else 'out/efficiency'))
     result = ef.run_study(cfg, out, progress=not args.quiet, report_only=args.report)
     if result['missing']:
         print(f'{len(result["missing"])} run(s) not finished yet, left out: '
@@ -434,7 +439,11 @@ def _add_study_parser(sub) -> None:
                        'and without shift; seed 4242, never training goals), on the ground '
                        'truth, best energy against simulator calls: <out>/efficiency.{json,md,'
                        'png}. Each finished run is kept in <out>/runs/ and reused, so a killed '
-                       'study resumes; --report runs nothing. retrain-loop: a prior trained on '
+                       'study resumes; --report runs nothing. cost-vs-calls: the same over '
+                       'every task (the tasks without a goal c: --goals runs of seeds 0..n-1) '
+                       'and with Adam on ground-truth gradients (64 calls unless --budget '
+                       'says), default out docs/figures/cost_vs_calls. retrain-loop: a prior '
+                       'trained on '
                        'a small campaign, then --rounds rounds of the diffusion method (first '
                        'of --methods, default diffusion_ps) on the held-out goals of the first '
                        'of --variants, each round retraining the prior on every bag so far: '
@@ -442,15 +451,18 @@ def _add_study_parser(sub) -> None:
                        'shipped prior\'s classifier-free guidance scale and cost percentile '
                        'swept (16 samples a goal): <out>/conditioning.{json,md,png}, default '
                        'out docs/figures/conditioning.')
-    p.add_argument('what', choices=['efficiency', 'retrain-loop', 'conditioning'])
+    p.add_argument('what', choices=['efficiency', 'cost-vs-calls', 'retrain-loop',
+                                    'conditioning'])
     p.add_argument('--methods', nargs='+',
                    help='methods (LABEL=METHOD for a second setting of one method; default '
                    'cem random diffusion diffusion_ps)')
-    p.add_argument('--budget', nargs='+', metavar='LABEL=CALLS',
-                   help='calls per run by label (default: cem, random, adam 1000; others 64)')
+    p.add_argument('--budget', nargs='+', metavar='[TASK/]LABEL=CALLS',
+                   help='calls per run by label, optionally on one task only, e.g. '
+                   'ramp/cem=500 (default: cem, random, adam 1000; others 64)')
     p.add_argument('--options', help='options by label as JSON, e.g. '
                    '\'{"diffusion_ps": {"particles": 16}}\'')
-    p.add_argument('--variants', nargs='+', default=['contain', 'contain_shift'])
+    p.add_argument('--variants', nargs='+',
+                   help='tasks (default contain contain_shift; cost-vs-calls: every task)')
     p.add_argument('--goals', type=int, default=8, help='held-out goals per variant')
     p.add_argument('--rounds', type=int, default=4, help='retrain-loop: priors evaluated')
     p.add_argument('--calls', type=int, default=64, help='retrain-loop: calls per run')
@@ -567,7 +579,8 @@ def _add_ros_parsers(sub) -> None:
                        'continued.')
     p.add_argument('--tasks', type=int, default=8, help='held-out goals c per variant')
     p.add_argument('--budget', type=int, default=1000, help='simulator calls per run')
-    p.add_argument('--variants', nargs='+', default=['contain', 'contain_shift'])
+    p.add_argument('--variants', nargs='+',
+                   help='tasks (default contain contain_shift; cost-vs-calls: every task)')
     p.add_argument('--methods', nargs='+', default=['adam', 'cem'])
     p.add_argument('--backends', nargs='+', metavar='METHOD=BACKEND',
                    help='backend a method optimises on: learned (default; adam needs it) or '

@@ -88,3 +88,35 @@ def test_study_records_resume_and_refuse_other_settings(tmp_path):
         ef.run_study(other, tmp_path, simulator=sim, progress=False)
     paths = ef.save(first['runs'], tmp_path / 'report')
     assert paths['png'].stat().st_size > 0 and 'random' in paths['md'].read_text()
+
+
+class _GradSim(_CountingSim):
+    """The analytic stand-in with its gradient (so Adam can run in the study)."""
+
+    def energy_and_grad(self, task, designs):
+        e = self.energy(task, designs)
+        return e, -2 * (designs - task.upper * 0.5) * e[:, None]
+
+
+def test_study_runs_tasks_without_a_goal_as_seeds_with_per_task_budgets_and_adam(tmp_path):
+    from diffdesign_ros.experiments import efficiency as ef
+
+    cfg = ef.study_config(['random', 'adam'], ['random=32', 'ramp/random=48', 'adam=16'],
+                          None, ['contain', 'ramp'], 2)
+    assert cfg.budget_of('contain', 'random') == 32 and cfg.budget_of('ramp', 'random') == 48
+    sim = _GradSim()
+    runs = ef.run_study(cfg, tmp_path, simulator=sim, progress=False)['runs']
+    by = {(r['variant'], r['label'], r['goal_index']): r for r in runs}
+    assert len(by) == 8 and sim.calls == 2 * (32 + 48 + 16 + 16)
+    assert by['ramp', 'random', 0]['goal'] is None and by['ramp', 'random', 0]['calls'][-1] == 48
+    assert by['contain', 'random', 0]['goal'] is not None
+    # the two runs of a task without c differ by their seeds; Adam descends on the gradient
+    assert by['ramp', 'random', 0]['best_design'] != by['ramp', 'random', 1]['best_design']
+    assert by['ramp', 'adam', 0]['best'][-1] < by['ramp', 'adam', 0]['best'][0]
+    again = ef.run_study(cfg, tmp_path, simulator=sim, progress=False)['runs']
+    assert sim.calls == 2 * (32 + 48 + 16 + 16) and again == runs  # records reused
+    for bad in (['ramp/cem=5'], ['obstacle/random=5'], ['random=x']):
+        with pytest.raises(ValueError, match='--budget'):
+            ef.study_config(['random'], bad, None, ['contain', 'ramp'], 1)
+    paths = ef.save(runs, tmp_path / 'report')
+    assert 'ramp' in paths['md'].read_text() and paths['png'].stat().st_size > 0

@@ -35,8 +35,15 @@ from diffdesign_ros.physics.tasks import load_task
 HELDOUT_SEED = 4242
 
 
-def heldout_goals(task_name: str, n: int, seed: int = HELDOUT_SEED) -> list[tuple[float, float]]:
-    """Return the baselines' held-out goals (:func:`.baselines.heldout_goals`)."""
+def heldout_goals(task_name: str, n: int,
+                  seed: int = HELDOUT_SEED) -> list[tuple[float, float] | None]:
+    """Return the baselines' held-out goals (:func:`.baselines.heldout_goals`).
+
+    A task without a goal c (ramp, obstacle, bimodal, multitool) has ``n`` runs of its one
+    task instead: ``n`` times None, told apart by their run seeds 0..n-1.
+    """
+    if load_task(task_name).goal_range is None:
+        return [None] * n
     return baseline_goals(task_name, n, seed)
 
 
@@ -47,7 +54,8 @@ class StudyConfig:
     Attributes:
         variants: task names.
         methods: method labels; a label is a method name, or ``label=method`` in ``specs``.
-        budgets: simulator calls per run, by label.
+        budgets: simulator calls per run, by label; a key ``variant/label`` overrides the
+            label's budget on that variant.
         options: method options by label.
         specs: method name by label, for labels that are not method names (e.g. a second
             setting of one method).
@@ -69,13 +77,19 @@ class StudyConfig:
         """Return the optimiser behind a label."""
         return self.specs.get(label, label)
 
+    def budget_of(self, variant: str, label: str) -> int:
+        """Return the calls of ``label``'s runs on ``variant``."""
+        return int(self.budgets.get(f'{variant}/{label}', self.budgets.get(label, 0)))
+
     def validate(self) -> None:
         """Raise ValueError for an unusable configuration."""
         if self.n_goals < 1 or not self.variants or not self.methods:
             raise ValueError('a study needs variants, methods and n_goals >= 1')
         for m in self.methods:
-            if int(self.budgets.get(m, 0)) < 1:
-                raise ValueError(f'method {m!r} has no budget (budgets: {self.budgets})')
+            for v in self.variants:
+                if self.budget_of(v, m) < 1:
+                    raise ValueError(f'method {m!r} has no budget on {v!r} (budgets: '
+                                     f'{self.budgets})')
 
 
 def run_id_of(variant: str, label: str, gi: int) -> str:
@@ -94,8 +108,9 @@ def run_settings(cfg: StudyConfig, variant: str, label: str, goal) -> dict:
     """
     opts = dict(cfg.options.get(label, {}))
     method = cfg.method_of(label)
-    settings = {'variant': variant, 'label': label, 'method': method, 'goal': list(goal),
-                'budget': int(cfg.budgets[label]), 'options': opts}
+    settings = {'variant': variant, 'label': label, 'method': method,
+                'goal': None if goal is None else list(goal),
+                'budget': cfg.budget_of(variant, label), 'options': opts}
     if method.startswith('diffusion'):
         from diffdesign_ros.diffusion.prior import resolve_weights  # noqa: PLC0415
 
@@ -133,14 +148,16 @@ class Curve:
 
 
 def _run_one(cfg: StudyConfig, settings: dict, gi: int, simulator) -> dict:
-    task = load_task(settings['variant'], goal=tuple(settings['goal']))
+    goal = settings['goal']
+    task = load_task(settings['variant'], goal=None if goal is None else tuple(goal))
     spec = RunSpec(task=task.name, goal=task.goal, backend='ground_truth',
                    method=settings['method'], budget=settings['budget'], seed=gi,
                    options=settings['options'])
     curve = Curve()
-    evaluate, _ = evaluators(simulator, task)  # the study's methods ask energies only
+    evaluate, evaluate_grad = evaluators(simulator, task)  # Adam and guidance take gradients
     start = time.perf_counter()
-    result = run_optimization(spec, task, evaluate, observers=(curve,))
+    result = run_optimization(spec, task, evaluate, evaluate_grad=evaluate_grad,
+                              observers=(curve,))
     if result.status != 'succeeded':
         raise RuntimeError(f'run failed: {result.status}: {result.message}')
     return {'calls': curve.calls, 'best': curve.best, 'best_design': curve.best_design,
@@ -220,11 +237,15 @@ def plot(runs: list[dict], path: str | Path, checkpoints: tuple[int, ...]) -> Pa
     variants = sorted({r['variant'] for r in runs})
     labels = sorted({r['label'] for r in runs})
     colours = {m: plt.get_cmap('tab10')(i % 10) for i, m in enumerate(labels)}  # one per method
-    fig, axes = plt.subplots(1, max(1, len(variants)), figsize=(6.2 * max(1, len(variants)), 4.3),
-                             squeeze=False)
+    cols = min(3, max(1, len(variants)))
+    rows = -(-max(1, len(variants)) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(6.2 * cols, 4.3 * rows), squeeze=False)
+    axes = axes.ravel()
+    for ax in axes[len(variants):]:
+        ax.axis('off')
     if not variants:
-        axes[0][0].text(0.5, 0.5, 'no finished run yet', ha='center')
-    for ax, v in zip(axes[0][:len(variants)], variants, strict=True):
+        axes[0].text(0.5, 0.5, 'no finished run yet', ha='center')
+    for ax, v in zip(axes[:len(variants)], variants, strict=True):
         for key, s in summary.items():
             if not key.startswith(v + '/'):
                 continue
@@ -233,7 +254,8 @@ def plot(runs: list[dict], path: str | Path, checkpoints: tuple[int, ...]) -> Pa
             ax.plot(x, m, marker='.', color=colours[label], label=f'{label} (n={s["n"]})')
             ax.fill_between(x, m - sd, m + sd, color=colours[label], alpha=0.12)
         ax.set_xscale('log')
-        ax.set_title(f'{v}: held-out goals, ground-truth energy', fontsize=10)
+        what = 'held-out goals' if load_task(v).goal_range is not None else 'runs (seeds)'
+        ax.set_title(f'{v}: {what}, ground-truth energy', fontsize=10)
         ax.set_xlabel('simulator calls')
         ax.set_ylabel('best energy so far (lower is better)')
         ax.grid(alpha=0.3, which='both')
@@ -266,6 +288,11 @@ DEFAULT_BUDGET = 64
 #: Baselines run to 1000 calls unless told otherwise (the paper's comparison).
 BASELINE_BUDGETS = {'cem': 1000, 'random': 1000, 'adam': 1000}
 CHECKPOINTS = (16, 32, 48, 64, 100, 250, 500, 1000)
+#: The tasks of the cost-vs-calls study (the paper's five, Contain with and without shift).
+EVERY_TASK = ('contain', 'contain_shift', 'ramp', 'obstacle', 'bimodal', 'multitool')
+#: Adam's calls in the cost-vs-calls study: a ground-truth gradient costs about 1.2 s a design,
+#: so 1000 calls would be 20 minutes a run on this CPU.
+ADAM_STUDY_BUDGET = 64
 
 
 def study_config(methods: list[str], budgets: list[str] | None, options: str | None,
@@ -280,11 +307,13 @@ def study_config(methods: list[str], budgets: list[str] | None, options: str | N
     budget = {label: BASELINE_BUDGETS.get(specs.get(label, label), DEFAULT_BUDGET)
               for label in labels}
     for item in budgets or ():
-        label, sep, calls = item.partition('=')
-        if not sep or label not in budget or not calls.isdigit():
-            raise ValueError(f'--budget: expected LABEL=CALLS for a label of --methods, '
-                             f'got {item!r}')
-        budget[label] = int(calls)
+        key, sep, calls = item.partition('=')
+        variant, _, label = key.rpartition('/')
+        if (not sep or label not in budget or not calls.isdigit()
+                or (variant and variant not in variants)):
+            raise ValueError(f'--budget: expected [VARIANT/]LABEL=CALLS for a label of '
+                             f'--methods (and a task of --variants), got {item!r}')
+        budget[key] = int(calls)
     given = json.loads(options) if options else {}
     if not isinstance(given, dict) or set(given) - set(labels):
         raise ValueError('--options must be a JSON object of options by label of --methods')

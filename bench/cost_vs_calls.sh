@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# The cost-vs-calls study (docs/figures/cost_vs_calls/): every method on every task, ground
+# truth, best energy against simulator calls. Resumable: finished runs are records in
+# docs/figures/cost_vs_calls/runs/ and are reused; rerun after a kill. Needs the shipped
+# priors of every task (bench/reproduce_prior.sh).
+#
+# Budgets: CEM and random search 1000 calls on Contain (the headline comparison), 500 on the
+# other four tasks (2 x 8 x 500 calls a task is 9 minutes on one core); the diffusion methods
+# 64; Adam 64 (a ground-truth gradient costs about 1.2 s a design: 1000 calls would be 20
+# minutes a run), on 8 runs for Contain and 4 for the other tasks.
+#
+# Usage: bash bench/cost_vs_calls.sh [contain|others|adam-others|report]   (default: all)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+dd=.venv/bin/diffdesign
+out=docs/figures/cost_vs_calls
+dpm='"sampler": "dpm2m", "steps": 12'
+options="{\"diffusion_dpm\": {$dpm}, \"diffusion_ps_dpm\": {$dpm}}"
+methods=(cem random diffusion diffusion_ps diffusion_dpm=diffusion diffusion_ps_dpm=diffusion_ps)
+others=(ramp obstacle bimodal multitool)
+short=()
+for t in "${others[@]}"; do short+=("$t/cem=500" "$t/random=500"); done
+part=${1:-all}
+if [ "$part" = contain ] || [ "$part" = all ]; then
+  $dd study cost-vs-calls --out $out --variants contain contain_shift --quiet \
+    --methods "${methods[@]}" adam --options "$options" > /dev/null
+fi
+if [ "$part" = others ] || [ "$part" = all ]; then
+  $dd study cost-vs-calls --out $out --variants "${others[@]}" --quiet \
+    --methods "${methods[@]}" --options "$options" --budget "${short[@]}" > /dev/null
+fi
+if [ "$part" = adam-others ] || [ "$part" = all ]; then
+  $dd study cost-vs-calls --out $out --variants "${others[@]}" --quiet --goals 4 \
+    --methods adam > /dev/null
+fi
+# The report of every finished run (runs nothing).
+$dd study cost-vs-calls --out $out --report --quiet --methods "${methods[@]}" adam \
+  --options "$options" --budget "${short[@]}"
