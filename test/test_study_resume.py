@@ -1,0 +1,105 @@
+"""Every study killed halfway resumes and loses at most the run in progress.
+
+The kill is a simulator that raises after a given number of calls, inside a run; the second
+invocation gets a fresh simulator that counts its calls. It must spend exactly the calls of
+the runs that had not finished (the run in progress included), and its results must equal an
+uninterrupted study's in another folder. A stub energy stands in for the ground truth; the
+diffusion runs sample the shipped Contain prior.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from diffdesign_ros.experiments import conditioning
+from diffdesign_ros.experiments import efficiency as ef
+
+
+class Killed(RuntimeError):
+    """The stand-in for SIGKILL inside a run."""
+
+
+class Bowl:
+    """A smooth energy with its gradient; raises Killed once ``kill_after`` calls are spent."""
+
+    def __init__(self, kill_after: int | None = None):
+        """Count from 0; raise once more than ``kill_after`` calls are asked (None: never)."""
+        self.calls, self.kill_after = 0, kill_after
+
+    def _count(self, n: int) -> None:
+        if self.kill_after is not None and self.calls + n > self.kill_after:
+            raise Killed(f'killed after {self.calls} calls')
+        self.calls += n
+
+    def energy(self, task, designs):
+        """Return one energy per design ``[B]``."""
+        self._count(len(designs))
+        u = (designs - task.lower) / (task.upper - task.lower)
+        return ((u - 0.7) ** 2).mean(1) - 1.0
+
+    def energy_and_grad(self, task, designs):
+        """Return the energies ``[B]`` and their gradients ``[B, D]``."""
+        e = self.energy(task, designs)
+        u = (designs - task.lower) / (task.upper - task.lower)
+        return e, 2 * (u - 0.7) / designs.shape[1] / (task.upper - task.lower)
+
+
+def _strip(runs):
+    """Return the runs without their wall time (the one field a rerun may change)."""
+    return [{k: v for k, v in r.items() if k != 'seconds'} for r in runs]
+
+
+def _kill_and_resume(run, total_calls: int, kill_after: int, tmp_path):
+    """Run ``run(out, sim)`` killed after ``kill_after`` calls, then again; check both."""
+    with pytest.raises(Killed):
+        run(tmp_path / 'killed', Bowl(kill_after))
+    records = sorted((tmp_path / 'killed' / 'runs').glob('*.json'))
+    assert records, 'nothing was kept before the kill'
+    kept = {p.name for p in records}
+    resumed = Bowl()
+    second = run(tmp_path / 'killed', resumed)
+    whole = Bowl()
+    reference = run(tmp_path / 'whole', whole)
+    assert whole.calls == total_calls
+    finished_calls = sum(r['calls'][-1] for r in second['runs'] if f'{r["run_id"]}.json' in kept)
+    # the runs finished before the kill are not run again; the one in progress is
+    assert resumed.calls == total_calls - finished_calls
+    assert 0 < finished_calls <= kill_after
+    assert _strip(second['runs']) == _strip(reference['runs'])
+    return second
+
+
+def _with_ids(result):
+    for r in result['runs']:
+        r['run_id'] = ef.run_id_of(r['variant'], r['label'], r['goal_index'])
+    return result
+
+
+def test_cost_vs_calls_resumes_after_a_kill(tmp_path):
+    opts = '{"diffusion_ps": {"steps": 4, "particles": 8}}'
+    # the diffusion method needs a prior of its task: only Contain's ships with the tests
+    contain = ef.study_config(['random', 'cem', 'adam', 'diffusion_ps'],
+                              ['random=48', 'cem=32', 'adam=16', 'diffusion_ps=32'], opts,
+                              ['contain'], 2)
+    ramp = ef.study_config(['random', 'cem', 'adam'], ['random=48', 'ramp/cem=16', 'adam=16'],
+                           None, ['ramp'], 2)
+
+    def run(out, sim):
+        a = _with_ids(ef.run_study(contain, out, simulator=sim, progress=False))
+        b = _with_ids(ef.run_study(ramp, out, simulator=sim, progress=False))
+        return {'runs': a['runs'] + b['runs']}
+
+    total = 2 * (48 + 32 + 16 + 32) + 2 * (48 + 16 + 16)
+    # killed inside Contain's second goal (its first took 128 calls), then inside Ramp's runs
+    for kill_after in (150, 2 * 128 + 60):
+        _kill_and_resume(run, total, kill_after, tmp_path / f'k{kill_after}')
+
+
+def test_conditioning_resumes_after_a_kill(tmp_path):
+    def run(out, sim):
+        return _with_ids(conditioning.run(('contain',), 2, out, simulator=sim, progress=False))
+
+    pairs = len(conditioning.CFG_SCALES) * len(conditioning.PERCENTILES)
+    done = _kill_and_resume(run, 2 * pairs * 16, 16 * pairs + 40, tmp_path)
+    assert np.isfinite([np.mean(r['energies']) for r in done['runs']]).all()
