@@ -386,6 +386,8 @@ def cmd_study(args: argparse.Namespace) -> int:
         for kind, path in done['paths'].items():
             print(f'wrote {kind}: {path}')
         return 0
+    if args.what == 'data-quality':
+        return _study_data_quality(args)
     from diffdesign_ros.experiments import efficiency as ef  # noqa: PLC0415
 
     every = args.what == 'cost-vs-calls'
@@ -405,6 +407,20 @@ def cmd_study(args: argparse.Namespace) -> int:
     paths = ef.save(result['runs'], out)
     print(paths['md'].read_text(), end='')
     for kind, path in paths.items():
+        print(f'wrote {kind}: {path}')
+    return 0
+
+
+def _study_data_quality(args: argparse.Namespace) -> int:
+    from diffdesign_ros.experiments import data_quality as dq  # noqa: PLC0415
+
+    cfg = dq.QualityConfig(n_goals=args.goals)
+    done = dq.run(cfg, args.bags, args.out or 'docs/figures/data_quality',
+                  progress=not args.quiet, report_only=args.report)
+    if done['missing']:
+        print(f'{len(done["missing"])} run(s) not finished yet, left out')
+    print(done['paths']['md'].read_text(), end='')
+    for kind, path in done['paths'].items():
         print(f'wrote {kind}: {path}')
     return 0
 
@@ -450,9 +466,13 @@ def _add_study_parser(sub) -> None:
                        '<out>/retrain_loop.{json,md,png}; resumable. conditioning: the '
                        'shipped prior\'s classifier-free guidance scale and cost percentile '
                        'swept (16 samples a goal): <out>/conditioning.{json,md,png}, default '
-                       'out docs/figures/conditioning.')
+                       'out docs/figures/conditioning. data-quality: Contain priors trained '
+                       'on Contain runs (matching), Ramp runs (non-matching) or both, at cost '
+                       'cutoffs 1, 0.5, 0.2, 0.05, each scored by 64 samples a held-out goal: '
+                       '<out>/data_quality.{json,md,png}, default out docs/figures/data_quality; '
+                       'needs the campaign bags (--bags).')
     p.add_argument('what', choices=['efficiency', 'cost-vs-calls', 'retrain-loop',
-                                    'conditioning'])
+                                    'conditioning', 'data-quality'])
     p.add_argument('--methods', nargs='+',
                    help='methods (LABEL=METHOD for a second setting of one method; default '
                    'cem random diffusion diffusion_ps)')
@@ -464,6 +484,8 @@ def _add_study_parser(sub) -> None:
     p.add_argument('--variants', nargs='+',
                    help='tasks (default contain contain_shift; cost-vs-calls: every task)')
     p.add_argument('--goals', type=int, default=8, help='held-out goals per variant')
+    p.add_argument('--bags', default='data/prior/bags',
+                   help='data-quality: folder of the campaign bags (bench/reproduce_prior.sh)')
     p.add_argument('--rounds', type=int, default=4, help='retrain-loop: priors evaluated')
     p.add_argument('--calls', type=int, default=64, help='retrain-loop: calls per run')
     p.add_argument('--out', help='output folder (default out/efficiency, out/retrain_loop)')
