@@ -399,8 +399,9 @@ def cmd_study(args: argparse.Namespace) -> int:
     out = Path(args.out or ('docs/figures/cost_vs_calls' if every else 'out/efficiency'))
     result = ef.run_study(cfg, out, progress=not args.quiet, report_only=args.report)
     if result['missing']:
-        print(f'{len(result["missing"])} run(s) not finished yet, left out: '
-              + ', '.join(result['missing']))
+        names = result['missing']
+        print(f'{len(names)} run(s) not finished yet, left out: ' + ', '.join(names[:6])
+              + (f' and {len(names) - 6} more' if len(names) > 6 else ''))
     if result['busy']:
         print(f'{len(result["busy"])} run(s) in progress in another process: '
               + ', '.join(result['busy']))

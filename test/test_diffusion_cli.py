@@ -120,3 +120,7 @@ def test_study_runs_tasks_without_a_goal_as_seeds_with_per_task_budgets_and_adam
             ef.study_config(['random'], bad, None, ['contain', 'ramp'], 1)
     paths = ef.save(runs, tmp_path / 'report')
     assert 'ramp' in paths['md'].read_text() and paths['png'].stat().st_size > 0
+    gain = ef.gains(runs)['ramp/adam']
+    assert gain == [r['best'][0] - r['best'][-1] for r in runs if r['variant'] == 'ramp'
+                    and r['label'] == 'adam'] and min(gain) > 0
+    assert f'| ramp | adam | 2 | {np.mean(gain):.3f}' in paths['md'].read_text()

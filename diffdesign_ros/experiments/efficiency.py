@@ -187,7 +187,13 @@ def run_study(cfg: StudyConfig, out: str | Path, *, simulator=None, progress: bo
     runs, missing, busy = [], [], []
     for variant, label, gi, goal in it:
         run_id = run_id_of(variant, label, gi)
-        settings = run_settings(cfg, variant, label, goal)
+        try:
+            settings = run_settings(cfg, variant, label, goal)
+        except ValueError:  # a diffusion run whose prior is not there (yet)
+            if not report_only:
+                raise
+            missing.append(run_id)
+            continue
         path = runs_dir / f'{run_id}.json'
         run = load_record(path, settings)
         if run is None and report_only:
@@ -347,6 +353,19 @@ def calls_to_reference(runs: list[dict], levels: dict) -> dict:
     return out
 
 
+#: A run "fails" if its best improves on its own first batch by less than this (the baselines'
+#: fail margin): the paper's measure of how often Adam gets stuck.
+FAIL_MARGIN = 0.01
+
+
+def gains(runs: list[dict]) -> dict:
+    """Per (variant, label): each run's gain of its final best on its first batch's best."""
+    out = {}
+    for r in runs:
+        out.setdefault(f'{r["variant"]}/{r["label"]}', []).append(r['best'][0] - r['best'][-1])
+    return out
+
+
 def save(runs: list[dict], out: str | Path) -> dict[str, Path]:
     """Write ``efficiency.json``, ``.md`` (tables) and ``.png`` (curves) into ``out``."""
     out = Path(out)
@@ -362,8 +381,17 @@ def save(runs: list[dict], out: str | Path) -> dict[str, Path]:
         got = [c for c in calls if c is not None]
         lines.append(f'| {v} | {m} | {len(got)}/{len(calls)} | '
                      + ' '.join('-' if c is None else str(c) for c in calls) + ' |')
+    lines += ['', f'Gain of each run\'s final best on its own first batch (fails: gain < '
+              f'{FAIL_MARGIN}):', '', '| task | method | n | gain, mean +- std | fails |',
+              '| --- | --- | ---: | ---: | ---: |']
+    gain = gains(runs)
+    for key, g in sorted(gain.items()):
+        v, m = key.split('/', 1)
+        lines.append(f'| {v} | {m} | {len(g)} | {np.mean(g):.3f} +- {np.std(g):.3f} | '
+                     f'{sum(x < FAIL_MARGIN for x in g)}/{len(g)} |')
     (out / 'efficiency.md').write_text('\n'.join(lines) + '\n')
     blob = {'summary': summarise(runs, CHECKPOINTS), 'calls_to_reference': reach,
+            'gains': gain, 'fail_margin': FAIL_MARGIN,
             'reference_levels': {f'{v}/c{g:02d}': e for (v, g), e in levels.items()},
             'runs': runs}
     (out / 'efficiency.json').write_text(json.dumps(blob, indent=1))
