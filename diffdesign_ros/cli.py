@@ -388,6 +388,18 @@ def cmd_study(args: argparse.Namespace) -> int:
         return 0
     if args.what == 'data-quality':
         return _study_data_quality(args)
+    if args.what == 'ps-vs-gauss':
+        from diffdesign_ros.experiments import ps_vs_gauss  # noqa: PLC0415
+
+        done = ps_vs_gauss.run(args.out or 'docs/figures/ps_vs_gauss', args.goals,
+                               args.calls or 256,
+                               progress=not args.quiet, report_only=args.report)
+        if done['missing']:
+            print(f'{len(done["missing"])} run(s) not finished yet, left out')
+        print(done['paths']['md'].read_text(), end='')
+        for kind, path in done['paths'].items():
+            print(f'wrote {kind}: {path}')
+        return 0
     from diffdesign_ros.experiments import efficiency as ef  # noqa: PLC0415
 
     every = args.what == 'cost-vs-calls'
@@ -438,7 +450,7 @@ def _study_retrain_loop(args: argparse.Namespace) -> int:
     if not isinstance(options, dict):
         raise ValueError('--options: expected a JSON object of the method\'s options')
     cfg = rl.LoopConfig(task=args.variants[0] if args.variants else 'contain',
-                        rounds=args.rounds, goals=args.goals, budget=args.calls,
+                        rounds=args.rounds, goals=args.goals, budget=args.calls or 64,
                         method=args.methods[0] if args.methods else 'diffusion_ps',
                         options=options)
     cfg.validate()
@@ -471,9 +483,13 @@ def _add_study_parser(sub) -> None:
                        'on Contain runs (matching), Ramp runs (non-matching) or both, at cost '
                        'cutoffs 1, 0.5, 0.2, 0.05, each scored by 64 samples a held-out goal: '
                        '<out>/data_quality.{json,md,png}, default out docs/figures/data_quality; '
-                       'needs the campaign bags (--bags).')
+                       'needs the campaign bags (--bags). ps-vs-gauss: on Bi-modal, particle '
+                       'sampling against the Gaussian base and random search, --goals runs '
+                       'of --calls samples each (default 8 x 256), and '
+                       'where the good designs end: <out>/ps_vs_gauss.{json,md,png}, default '
+                       'out docs/figures/ps_vs_gauss.')
     p.add_argument('what', choices=['efficiency', 'cost-vs-calls', 'retrain-loop',
-                                    'conditioning', 'data-quality'])
+                                    'conditioning', 'data-quality', 'ps-vs-gauss'])
     p.add_argument('--methods', nargs='+',
                    help='methods (LABEL=METHOD for a second setting of one method; default '
                    'cem random diffusion diffusion_ps)')
@@ -488,7 +504,8 @@ def _add_study_parser(sub) -> None:
     p.add_argument('--bags', default='data/prior/bags',
                    help='data-quality: folder of the campaign bags (bench/reproduce_prior.sh)')
     p.add_argument('--rounds', type=int, default=4, help='retrain-loop: priors evaluated')
-    p.add_argument('--calls', type=int, default=64, help='retrain-loop: calls per run')
+    p.add_argument('--calls', type=int,
+                   help='calls per run: retrain-loop (default 64), ps-vs-gauss (256)')
     p.add_argument('--out', help='output folder (default out/efficiency, out/retrain_loop)')
     p.add_argument('--report', action='store_true', help='run nothing; report finished runs')
     p.add_argument('--quiet', action='store_true')
@@ -602,8 +619,7 @@ def _add_ros_parsers(sub) -> None:
                        'continued.')
     p.add_argument('--tasks', type=int, default=8, help='held-out goals c per variant')
     p.add_argument('--budget', type=int, default=1000, help='simulator calls per run')
-    p.add_argument('--variants', nargs='+',
-                   help='tasks (default contain contain_shift; cost-vs-calls: every task)')
+    p.add_argument('--variants', nargs='+', default=['contain', 'contain_shift'])
     p.add_argument('--methods', nargs='+', default=['adam', 'cem'])
     p.add_argument('--backends', nargs='+', metavar='METHOD=BACKEND',
                    help='backend a method optimises on: learned (default; adam needs it) or '

@@ -61,6 +61,8 @@ class StudyConfig:
             setting of one method).
         n_goals: held-out goals per variant.
         seed: seed of the held-out goals.
+        keep_designs: store every evaluated design in the run records (for studies that
+            classify them afterwards).
 
     """
 
@@ -72,6 +74,7 @@ class StudyConfig:
     specs: dict = field(default_factory=dict)
     n_goals: int = 8
     seed: int = HELDOUT_SEED
+    keep_designs: bool = False
 
     def method_of(self, label: str) -> str:
         """Return the optimiser behind a label."""
@@ -111,6 +114,8 @@ def run_settings(cfg: StudyConfig, variant: str, label: str, goal) -> dict:
     settings = {'variant': variant, 'label': label, 'method': method,
                 'goal': None if goal is None else list(goal),
                 'budget': cfg.budget_of(variant, label), 'options': opts}
+    if cfg.keep_designs:
+        settings['keep_designs'] = True
     if method.startswith('diffusion'):
         from diffdesign_ros.diffusion.prior import resolve_weights  # noqa: PLC0415
 
@@ -121,8 +126,9 @@ def run_settings(cfg: StudyConfig, variant: str, label: str, goal) -> dict:
 class Curve:
     """Run observer: best energy so far after every batch, against calls."""
 
-    def __init__(self) -> None:
-        """Start with no batch."""
+    def __init__(self, keep_designs: bool = False) -> None:
+        """Start with no batch; with ``keep_designs`` every evaluated design is kept too."""
+        self.keep_designs, self.designs = keep_designs, []
         self.calls, self.best, self.energies = [], [], []
         self.best_design = None
         self._pending, self._best = None, np.inf
@@ -139,6 +145,8 @@ class Curve:
         self.calls.append((self.calls[-1] if self.calls else 0) + int(b.simulator_calls))
         self.best.append(self._best)
         self.energies.extend(float(e) for e in b.energies)
+        if self.keep_designs:
+            self.designs.extend(np.round(self._pending[:len(b.energies)], 6).tolist())
 
     def on_iteration(self, p) -> None:
         """Nothing to track."""
@@ -153,15 +161,18 @@ def _run_one(cfg: StudyConfig, settings: dict, gi: int, simulator) -> dict:
     spec = RunSpec(task=task.name, goal=task.goal, backend='ground_truth',
                    method=settings['method'], budget=settings['budget'], seed=gi,
                    options=settings['options'])
-    curve = Curve()
+    curve = Curve(keep_designs=bool(settings.get('keep_designs')))
     evaluate, evaluate_grad = evaluators(simulator, task)  # Adam and guidance take gradients
     start = time.perf_counter()
     result = run_optimization(spec, task, evaluate, evaluate_grad=evaluate_grad,
                               observers=(curve,))
     if result.status != 'succeeded':
         raise RuntimeError(f'run failed: {result.status}: {result.message}')
-    return {'calls': curve.calls, 'best': curve.best, 'best_design': curve.best_design,
-            'energies': curve.energies, 'seconds': time.perf_counter() - start}
+    run = {'calls': curve.calls, 'best': curve.best, 'best_design': curve.best_design,
+           'energies': curve.energies, 'seconds': time.perf_counter() - start}
+    if curve.keep_designs:
+        run['designs'] = curve.designs
+    return run
 
 
 def run_study(cfg: StudyConfig, out: str | Path, *, simulator=None, progress: bool = True,
