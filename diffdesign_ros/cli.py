@@ -388,6 +388,18 @@ def cmd_study(args: argparse.Namespace) -> int:
         return 0
     if args.what == 'data-quality':
         return _study_data_quality(args)
+    if args.what == 'guidance':
+        from diffdesign_ros.experiments import guidance  # noqa: PLC0415
+
+        cfg = guidance.GuidanceConfig(n_goals=args.goals, backend=args.backend)
+        done = guidance.run(cfg, args.out or 'docs/figures/guidance', progress=not args.quiet,
+                            report_only=args.report)
+        if done['missing']:
+            print(f'{len(done["missing"])} run(s) not finished yet, left out')
+        print(done['paths']['md'].read_text(), end='')
+        for kind, path in done['paths'].items():
+            print(f'wrote {kind}: {path}')
+        return 0
     if args.what == 'ps-vs-gauss':
         from diffdesign_ros.experiments import ps_vs_gauss  # noqa: PLC0415
 
@@ -487,9 +499,15 @@ def _add_study_parser(sub) -> None:
                        'sampling against the Gaussian base and random search, --goals runs '
                        'of --calls samples each (default 8 x 256), and '
                        'where the good designs end: <out>/ps_vs_gauss.{json,md,png}, default '
-                       'out docs/figures/ps_vs_gauss.')
+                       'out docs/figures/ps_vs_gauss. guidance: the four energy-guidance '
+                       'variants at scales 0.1, 0.3, 1 and 4 or 8 DDIM steps, 4 designs a '
+                       'held-out Contain goal (--goals, default here 8: pass 2 for the '
+                       'committed sweep), gradients from --backend, paired with the unguided '
+                       'batch: <out>/guidance.{json,md,png}, default out docs/figures/guidance.')
     p.add_argument('what', choices=['efficiency', 'cost-vs-calls', 'retrain-loop',
-                                    'conditioning', 'data-quality', 'ps-vs-gauss'])
+                                    'conditioning', 'data-quality', 'ps-vs-gauss', 'guidance'])
+    p.add_argument('--backend', default='ground_truth', choices=['ground_truth', 'learned'],
+                   help='guidance: where the energy gradients come from')
     p.add_argument('--methods', nargs='+',
                    help='methods (LABEL=METHOD for a second setting of one method; default '
                    'cem random diffusion diffusion_ps)')

@@ -1,0 +1,82 @@
+"""The energy-guidance study: every (variant, scale, steps) against the unguided batch.
+
+A stub energy with its gradient stands in for both simulators; the prior is the shipped
+Contain one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from diffdesign_ros.experiments import guidance
+
+
+class Bowl:
+    """A bowl in design units with its gradient; raises after ``kill_after`` calls."""
+
+    def __init__(self, kill_after: int | None = None):
+        """Count calls from 0."""
+        self.calls, self.kill_after = 0, kill_after
+
+    def energy(self, task, designs):
+        """Return one energy per design."""
+        if self.kill_after is not None and self.calls + len(designs) > self.kill_after:
+            raise RuntimeError('killed')
+        self.calls += len(designs)
+        return ((designs - 0.2) ** 2).sum(1) - 1.0
+
+    def energy_and_grad(self, task, designs):
+        """Return the energies and their gradients."""
+        return self.energy(task, designs), 2 * (designs - 0.2)
+
+
+CFG = guidance.GuidanceConfig(variants=('linear-norm', 'cvx'), scales=(0.1, 2.0), steps=(2,),
+                              batch=2, n_goals=2)
+
+
+def test_each_setting_runs_once_per_goal_and_is_paired_with_the_unguided_batch(tmp_path):
+    sim = Bowl()
+    done = guidance.run(CFG, tmp_path, simulator=sim, progress=False)
+    # per goal: unguided (2 calls), linear-norm at 0.1 and 2, cvx at 0.1 (2 is outside [0, 1])
+    assert len(done['runs']) == 2 * 4 and sim.calls == 2 * (2 + 3 * 2 * 3)
+    guided = [r for r in done['runs'] if r['guidance'] != 'none']
+    assert all(r['calls'] == 6 and r['gradient_calls'] == 4 for r in guided)
+    rows = {(r['guidance'], r['scale']): r for r in done['summary']}
+    ln = [r for r in done['runs'] if r['guidance'] == 'linear-norm' and r['scale'] == 0.1]
+    base = {r['goal_index']: np.mean(r['final_gt']) for r in done['runs']
+            if r['guidance'] == 'none'}
+    want = np.mean([np.mean(r['final_gt']) - base[r['goal_index']] for r in ln])
+    assert rows['linear-norm', 0.1]['vs_unguided'][0] == pytest.approx(want)
+    assert want < -1.0  # a pull down the bowl's gradient lowers the energy
+    # the ground truth is the simulator here: its final energies are the scored ones
+    assert all(r['final_gt'] == r['final_energies'] for r in done['runs'])
+    assert done['paths']['png'].stat().st_size > 0
+
+
+def test_learned_gradients_are_rescored_on_the_ground_truth(tmp_path):
+    class Shifted(Bowl):
+        def energy(self, task, designs):
+            return super().energy(task, designs) + 5.0
+
+    cfg = guidance.GuidanceConfig(**{**CFG.__dict__, 'backend': 'learned', 'n_goals': 1,
+                                     'variants': ('linear-unit',), 'scales': (0.1,)})
+    done = guidance.run(cfg, tmp_path, simulator=Shifted(), ground_truth=Bowl(),
+                        progress=False)
+    for r in done['runs']:
+        assert np.allclose(np.asarray(r['final_energies']) - 5.0, r['final_gt'])
+
+
+def test_a_killed_sweep_resumes_and_bad_settings_are_refused(tmp_path):
+    with pytest.raises(RuntimeError, match='killed'):
+        guidance.run(CFG, tmp_path, simulator=Bowl(kill_after=2 + 6 + 3), progress=False)
+    assert len(list((tmp_path / 'runs').glob('*.json'))) == 2
+    resumed = Bowl()
+    done = guidance.run(CFG, tmp_path, simulator=resumed, progress=False)
+    assert resumed.calls == 2 * (2 + 3 * 6) - (2 + 6) and len(done['runs']) == 8
+    whole = guidance.run(CFG, tmp_path / 'whole', simulator=Bowl(), progress=False)
+    assert done['summary'] == whole['summary']
+    for bad in ({'variants': ('quadratic',)}, {'scales': (0.0,)}, {'steps': ()},
+                {'backend': 'gns'}, {'batch': 0}):
+        with pytest.raises(ValueError):
+            guidance.GuidanceConfig(**bad).validate()
