@@ -391,9 +391,10 @@ def cmd_study(args: argparse.Namespace) -> int:
     if args.what == 'guidance':
         from diffdesign_ros.experiments import guidance  # noqa: PLC0415
 
-        cfg = guidance.GuidanceConfig(n_goals=args.goals, backend=args.backend)
-        done = guidance.run(cfg, args.out or 'docs/figures/guidance', progress=not args.quiet,
-                            report_only=args.report)
+        cfg = guidance.preset(args.backend, args.goals)
+        out = args.out or ('docs/figures/guidance' if args.backend == 'ground_truth'
+                           else 'docs/figures/guidance_learned')
+        done = guidance.run(cfg, out, progress=not args.quiet, report_only=args.report)
         if done['missing']:
             print(f'{len(done["missing"])} run(s) not finished yet, left out')
         print(done['paths']['md'].read_text(), end='')
@@ -500,10 +501,11 @@ def _add_study_parser(sub) -> None:
                        'of --calls samples each (default 8 x 256), and '
                        'where the good designs end: <out>/ps_vs_gauss.{json,md,png}, default '
                        'out docs/figures/ps_vs_gauss. guidance: the four energy-guidance '
-                       'variants at scales 0.1, 0.3, 1 and 4 or 8 DDIM steps, 4 designs a '
-                       'held-out Contain goal (--goals, default here 8: pass 2 for the '
-                       'committed sweep), gradients from --backend, paired with the unguided '
-                       'batch: <out>/guidance.{json,md,png}, default out docs/figures/guidance.')
+                       'variants at scales 0.1, 0.3, 1 and 4 or 8 DDIM steps (--backend '
+                       'learned: linear-norm, 0.3, 4 steps only), 4 designs a held-out Contain '
+                       'goal (--goals; the committed sweep has 2), gradients from --backend, '
+                       'paired with the unguided batch: <out>/guidance.{json,md,png}, default '
+                       'out docs/figures/guidance (learned: docs/figures/guidance_learned).')
     p.add_argument('what', choices=['efficiency', 'cost-vs-calls', 'retrain-loop',
                                     'conditioning', 'data-quality', 'ps-vs-gauss', 'guidance'])
     p.add_argument('--backend', default='ground_truth', choices=['ground_truth', 'learned'],

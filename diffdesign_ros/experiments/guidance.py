@@ -69,6 +69,18 @@ class GuidanceConfig:
         return out
 
 
+def preset(backend: str, n_goals: int = 2) -> GuidanceConfig:
+    """The committed sweep of a backend: every setting on the ground truth; one on learned.
+
+    A learned gradient costs about 5.4 s a design on this CPU (the ground truth's 1.2 s), so
+    the learned sweep is linear-norm at scale 0.3 over 4 steps only.
+    """
+    if backend == 'learned':
+        return GuidanceConfig(variants=('linear-norm',), scales=(0.3,), steps=(4,),
+                              n_goals=n_goals, backend='learned')
+    return GuidanceConfig(n_goals=n_goals, backend=backend)
+
+
 def _run_one(settings: dict, gi: int, simulator, ground_truth) -> dict:
     from diffdesign_ros.optim.run import RunSpec, run_optimization  # noqa: PLC0415
     from diffdesign_ros.physics.tasks import load_task  # noqa: PLC0415
