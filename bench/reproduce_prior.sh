@@ -4,32 +4,38 @@
 # bags, and the training runs. Resumable: the campaign skips runs whose bag is complete, and
 # `train prior --resume` continues a stopped run (rerun this script after a kill).
 #
-# Training goals c: drawn with seed 0 from each task's in-distribution range (the held-out
-# evaluation goals of `diffdesign study efficiency` use seed 4242). Runs start from the flat
-# tool, as the paper's data do: CEM (192 calls, population 16) and random search (64 calls).
-# Adam is not in the data: the ground truth has no gradients yet, and the learned simulator's
-# gradients cost about 1.1 s a design on this CPU.
+# Training data: runs from the flat tool, as the paper's data are: CEM (192 calls, population
+# 16) and random search (64 calls, batches of 16) on the ground truth. Contain's goals c are
+# drawn with seed 0 from the in-distribution range (24 goals; 16 with the shift); the held-out
+# evaluation goals of `diffdesign study efficiency` use seed 4242. The tasks without a goal c
+# (ramp, obstacle, bimodal, multitool) get 16 runs a method (run seeds 0-15) and no validation
+# split (there is no c to hold out). Adam is not in the data: a ground-truth gradient costs about
+# 1.2 s a design on this CPU, 5x a CEM run's whole budget per step.
 #
-# Usage: bash bench/reproduce_prior.sh [OUT]   (OUT = data folder, default data/prior)
+# Usage: bash bench/reproduce_prior.sh [OUT] [TASK ...]   (OUT = data folder, default
+#        data/prior; TASK default: every task)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-data/prior}
+shift || true
+tasks=("$@")
+[ ${#tasks[@]} -eq 0 ] && tasks=(contain contain_shift ramp obstacle bimodal multitool)
 dd=.venv/bin/diffdesign
 weights=diffdesign_ros/diffusion/weights
-campaign() {  # task goals
-  $dd dataset generate --out "$out/bags" --tasks "$1" --goals "$2" --methods cem --budget 192 \
-    --options '{"cem": {"population": 16}}' --quiet
-  $dd dataset generate --out "$out/bags" --tasks "$1" --goals "$2" --methods random \
+for task in "${tasks[@]}"; do
+  case $task in
+    contain) runs=(--goals 24); val=(--val-goals 4) ;;
+    contain_shift) runs=(--goals 16); val=(--val-goals 4) ;;
+    *) runs=(--seeds 16); val=(--val-goals 0) ;;
+  esac
+  $dd dataset generate --out "$out/bags" --tasks "$task" "${runs[@]}" --methods cem \
+    --budget 192 --options '{"cem": {"population": 16}}' --quiet
+  $dd dataset generate --out "$out/bags" --tasks "$task" "${runs[@]}" --methods random \
     --budget 64 --options '{"random": {"batch": 16}}' --quiet
-}
-campaign contain 24
-campaign contain_shift 16
-$dd dataset build "$out"/bags/contain-c*/ --out "$out/contain.npz"
-$dd dataset build "$out"/bags/contain_shift-c*/ --out "$out/contain_shift.npz"
-for task in contain contain_shift; do
+  $dd dataset build "$out"/bags/"$task"-c*/ --out "$out/$task.npz"
   resume=()
   [ -f "$out/train_$task/checkpoint.pt" ] && resume=(--resume)
-  $dd train prior --data "$out/$task.npz" --run-dir "$out/train_$task" \
+  $dd train prior --data "$out/$task.npz" --run-dir "$out/train_$task" "${val[@]}" \
     --out "$weights/prior_$task.pt" "${resume[@]}"
 done
 sha256sum "$weights"/prior_*.pt

@@ -70,7 +70,7 @@ class GuidanceConfig:
 
 
 def preset(backend: str, n_goals: int = 2) -> GuidanceConfig:
-    """The committed sweep of a backend: every setting on the ground truth; one on learned.
+    """Return the committed sweep of a backend: every setting on the ground truth, one learned.
 
     A learned gradient costs about 5.4 s a design on this CPU (the ground truth's 1.2 s), so
     the learned sweep is linear-norm at scale 0.3 over 4 steps only.
