@@ -380,11 +380,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         variants = args.variants or ['contain', 'contain_shift']
         done = conditioning.run(variants, args.goals, args.out or 'docs/figures/conditioning',
                                 progress=not args.quiet, report_only=args.report)
-        if done['missing']:
-            print(f'{len(done["missing"])} run(s) not finished yet, left out')
-        print(done['paths']['md'].read_text(), end='')
-        for kind, path in done['paths'].items():
-            print(f'wrote {kind}: {path}')
+        _print_study(done)
         return 0
     if args.what == 'data-quality':
         return _study_data_quality(args)
@@ -395,11 +391,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         out = args.out or ('docs/figures/guidance' if args.backend == 'ground_truth'
                            else 'docs/figures/guidance_learned')
         done = guidance.run(cfg, out, progress=not args.quiet, report_only=args.report)
-        if done['missing']:
-            print(f'{len(done["missing"])} run(s) not finished yet, left out')
-        print(done['paths']['md'].read_text(), end='')
-        for kind, path in done['paths'].items():
-            print(f'wrote {kind}: {path}')
+        _print_study(done)
         return 0
     if args.what == 'ps-vs-gauss':
         from diffdesign_ros.experiments import ps_vs_gauss  # noqa: PLC0415
@@ -407,11 +399,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         done = ps_vs_gauss.run(args.out or 'docs/figures/ps_vs_gauss', args.goals,
                                args.calls or 256,
                                progress=not args.quiet, report_only=args.report)
-        if done['missing']:
-            print(f'{len(done["missing"])} run(s) not finished yet, left out')
-        print(done['paths']['md'].read_text(), end='')
-        for kind, path in done['paths'].items():
-            print(f'wrote {kind}: {path}')
+        _print_study(done)
         return 0
     from diffdesign_ros.experiments import efficiency as ef  # noqa: PLC0415
 
@@ -437,17 +425,22 @@ def cmd_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_study(done: dict) -> None:
+    """Print a study's table, what is not finished yet, and the files it wrote."""
+    if done['missing']:
+        print(f'{len(done["missing"])} run(s) not finished yet, left out')
+    print(done['paths']['md'].read_text(), end='')
+    for kind, path in done['paths'].items():
+        print(f'wrote {kind}: {path}')
+
+
 def _study_data_quality(args: argparse.Namespace) -> int:
     from diffdesign_ros.experiments import data_quality as dq  # noqa: PLC0415
 
     cfg = dq.QualityConfig(n_goals=args.goals)
     done = dq.run(cfg, args.bags, args.out or 'docs/figures/data_quality',
                   progress=not args.quiet, report_only=args.report)
-    if done['missing']:
-        print(f'{len(done["missing"])} run(s) not finished yet, left out')
-    print(done['paths']['md'].read_text(), end='')
-    for kind, path in done['paths'].items():
-        print(f'wrote {kind}: {path}')
+    _print_study(done)
     return 0
 
 

@@ -11,24 +11,19 @@ import json
 
 import numpy as np
 import pytest
+from killable import Killable, Killed
 
 from diffdesign_ros.diffusion.prior import Prior
 from diffdesign_ros.experiments import data_quality as dq
 from diffdesign_ros.experiments.campaign import CampaignConfig, run_campaign
 
 
-class Stub:
-    """A smooth energy; raises once ``kill_after`` calls are spent (the kill)."""
-
-    def __init__(self, kill_after: int | None = None):
-        """Count calls from 0."""
-        self.calls, self.kill_after = 0, kill_after
+class Stub(Killable):
+    """A smooth energy that can be killed."""
 
     def energy(self, task, designs):
         """Return one energy per design."""
-        if self.kill_after is not None and self.calls + len(designs) > self.kill_after:
-            raise RuntimeError('killed')
-        self.calls += len(designs)
+        self.count(len(designs))
         return ((designs - 0.1) ** 2).sum(1) - 1.0
 
 
@@ -71,7 +66,7 @@ def test_each_prior_is_trained_on_its_data_and_scored_on_the_target(bags, tmp_pa
 
 
 def test_a_killed_study_resumes_and_reuses_its_priors(bags, tmp_path):
-    with pytest.raises(RuntimeError, match='killed'):
+    with pytest.raises(Killed):
         dq.run(CFG, bags, tmp_path, simulator=Stub(kill_after=4 * 5), progress=False)
     kept = sorted(p.name for p in (tmp_path / 'runs').glob('*.json'))
     assert len(kept) == 5  # five goals scored, the sixth in progress when killed

@@ -8,22 +8,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from killable import Killable, Killed
 
 from diffdesign_ros.experiments import guidance
 
 
-class Bowl:
-    """A bowl in design units with its gradient; raises after ``kill_after`` calls."""
-
-    def __init__(self, kill_after: int | None = None):
-        """Count calls from 0."""
-        self.calls, self.kill_after = 0, kill_after
+class Bowl(Killable):
+    """A bowl in design units with its gradient, that can be killed."""
 
     def energy(self, task, designs):
         """Return one energy per design."""
-        if self.kill_after is not None and self.calls + len(designs) > self.kill_after:
-            raise RuntimeError('killed')
-        self.calls += len(designs)
+        self.count(len(designs))
         return ((designs - 0.2) ** 2).sum(1) - 1.0
 
     def energy_and_grad(self, task, designs):
@@ -68,7 +63,7 @@ def test_learned_gradients_are_rescored_on_the_ground_truth(tmp_path):
 
 
 def test_a_killed_sweep_resumes_and_bad_settings_are_refused(tmp_path):
-    with pytest.raises(RuntimeError, match='killed'):
+    with pytest.raises(Killed):
         guidance.run(CFG, tmp_path, simulator=Bowl(kill_after=2 + 6 + 3), progress=False)
     assert len(list((tmp_path / 'runs').glob('*.json'))) == 2
     resumed = Bowl()

@@ -10,24 +10,19 @@ import json
 
 import numpy as np
 import pytest
+from killable import Killable, Killed
 
 from diffdesign_ros.experiments import ps_vs_gauss as pvg
 from diffdesign_ros.experiments.efficiency import best_at
 from diffdesign_ros.physics.tasks import load_task
 
 
-class Stub:
-    """A bowl around a design of the positive cluster; raises after ``kill_after`` calls."""
-
-    def __init__(self, kill_after: int | None = None):
-        """Count calls from 0."""
-        self.calls, self.kill_after = 0, kill_after
+class Stub(Killable):
+    """A bowl around a design of the positive cluster, that can be killed."""
 
     def energy(self, task, designs):
         """Return one energy per design."""
-        if self.kill_after is not None and self.calls + len(designs) > self.kill_after:
-            raise RuntimeError('killed')
-        self.calls += len(designs)
+        self.count(len(designs))
         u = 2 * (designs - task.lower) / (task.upper - task.lower) - 1
         return ((u - 0.6) ** 2).mean(1) - 1.0
 
@@ -98,7 +93,7 @@ def test_curves_at_equal_counts_pairs_and_sides(prior_file, tmp_path):
 
 
 def test_a_killed_study_resumes_and_loses_only_the_run_in_progress(prior_file, tmp_path):
-    with pytest.raises(RuntimeError, match='killed'):
+    with pytest.raises(Killed):
         pvg.run(tmp_path, n_runs=2, budget=32, weights=prior_file, simulator=Stub(100),
                 progress=False)
     kept = len(list((tmp_path / 'runs').glob('*.json')))

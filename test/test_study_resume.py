@@ -11,30 +11,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from killable import Killable, Killed
 
 from diffdesign_ros.experiments import conditioning
 from diffdesign_ros.experiments import efficiency as ef
 
 
-class Killed(RuntimeError):
-    """The stand-in for SIGKILL inside a run."""
-
-
-class Bowl:
-    """A smooth energy with its gradient; raises Killed once ``kill_after`` calls are spent."""
-
-    def __init__(self, kill_after: int | None = None):
-        """Count from 0; raise once more than ``kill_after`` calls are asked (None: never)."""
-        self.calls, self.kill_after = 0, kill_after
-
-    def _count(self, n: int) -> None:
-        if self.kill_after is not None and self.calls + n > self.kill_after:
-            raise Killed(f'killed after {self.calls} calls')
-        self.calls += n
+class Bowl(Killable):
+    """A smooth energy with its gradient, that can be killed."""
 
     def energy(self, task, designs):
         """Return one energy per design ``[B]``."""
-        self._count(len(designs))
+        self.count(len(designs))
         u = (designs - task.lower) / (task.upper - task.lower)
         return ((u - 0.7) ** 2).mean(1) - 1.0
 
