@@ -87,6 +87,11 @@ def test_curves_at_equal_counts_pairs_and_sides(prior_file, tmp_path):
         both = sum(int(len(g) > 0 and (pvg.tip_x('bimodal', g) < 0.5).any()
                        and (pvg.tip_x('bimodal', g) >= 0.5).any()) for g in good)
         assert side['both_sides'] == both
+        tips = [pvg.tip_x('bimodal', g) for g in good if len(g)]
+        if tips:
+            assert side['left_share'] == pytest.approx(np.mean(np.concatenate(tips) < 0.5))
+        else:
+            assert side['left_share'] is None
     assert json.loads(done['paths']['json'].read_text())['curves']['gauss']['n'] == 2
     assert done['paths']['png'].stat().st_size > 0
     assert 'ps-gauss' in done['paths']['md'].read_text()
