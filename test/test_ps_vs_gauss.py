@@ -79,9 +79,10 @@ def test_curves_at_equal_counts_pairs_and_sides(prior_file, tmp_path):
     assert s['paired']['ps-gauss']['mean'][1] == pytest.approx(want)
     # the first round of PS is the Gaussian batch of the same seed
     assert all(ps[g]['energies'][:16] == ga[g]['energies'][:16] for g in (0, 1))
-    best = min(min(r['energies']) for r in runs)
+    level = np.quantile(np.concatenate([r['energies'] for r in runs]), pvg.GOOD)
+    assert s['good_level'] == pytest.approx(level)
     for label, side in s['sides'].items():
-        good = [np.asarray(r['designs'])[np.asarray(r['energies']) <= best + pvg.MARGIN]
+        good = [np.asarray(r['designs'])[np.asarray(r['energies']) <= level]
                 for r in runs if r['label'] == label]
         assert side['good_designs'] == sum(len(g) for g in good)
         both = sum(int(len(g) > 0 and (pvg.tip_x('bimodal', g) < 0.5).any()

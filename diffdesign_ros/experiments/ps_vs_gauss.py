@@ -9,9 +9,9 @@ the best of the first N samples.
 
 Both modes: the paper says the prior captures both minima of the task. This package measures
 which side of the two reward regions' midline each good design's tool ends on (the tip of the
-chain, by the forward kinematics): a run "finds both sides" if its designs within ``margin``
-of the best energy any run found include a tip on each side. Whether the task has two
-separated minima at all is measured too (the tips of the study's good designs, binned).
+chain, by the forward kinematics): a run "finds both sides" if its good designs (the best
+``good`` share of every design the study evaluated) include a tip on each side. Whether the
+task has two separated minima at all is measured too (the tips of the good designs, binned).
 
 Runs go through :func:`~diffdesign_ros.experiments.efficiency.run_study` (one resumable record
 a run, every evaluated design kept).
@@ -29,8 +29,9 @@ from diffdesign_ros.experiments.reports import save_figure
 
 LABELS = {'gauss': 'diffusion', 'ps': 'diffusion_ps', 'random': 'random'}
 COUNTS = (16, 32, 64, 128, 256)
-#: A design is "good" within this much of the best energy any run of the study found.
-MARGIN = 0.01
+#: A design is "good" if its energy is among this share of the lowest of the whole study (a
+#: quantile, not a margin from the single best design: that one is an outlier on Bi-modal).
+GOOD = 0.05
 
 
 def study_config(n_runs: int = 8, budget: int = 256, weights: str = '') -> StudyConfig:
@@ -69,7 +70,7 @@ def midline(task_name: str) -> float:
     return float((boxes[0, 0] + boxes[0, 1] + boxes[1, 0] + boxes[1, 1]) / 4)
 
 
-def summarise(runs: list[dict], counts=COUNTS, margin: float = MARGIN) -> dict:
+def summarise(runs: list[dict], counts=COUNTS, good: float = GOOD) -> dict:
     """Best energy at every count, paired PS - Gauss, and the sides the good designs reach."""
     if not runs:
         return {'curves': {}, 'paired': {}, 'sides': {}, 'tips': {}}
@@ -95,15 +96,15 @@ def summarise(runs: list[dict], counts=COUNTS, margin: float = MARGIN) -> dict:
                 paired[f'ps-{other}'] = {'n': len(common), 'counts': counts,
                                          'mean': d.mean(0).tolist(),
                                          'se': (d.std(0, ddof=1) / np.sqrt(len(common))).tolist()}
-    best = min(min(r['energies']) for r in runs)
+    level = float(np.quantile(np.concatenate([r['energies'] for r in runs]), good))
     mid = midline(task)
     sides, tips = {}, {}
     for label, rs in by.items():
         both, good_tips = 0, []
         for r in rs.values():
             e = np.asarray(r['energies'])
-            good = np.flatnonzero(e <= best + margin)
-            x = tip_x(task, np.asarray(r['designs'])[good]) if len(good) else np.zeros(0)
+            keep = np.flatnonzero(e <= level)
+            x = tip_x(task, np.asarray(r['designs'])[keep]) if len(keep) else np.zeros(0)
             good_tips.extend(x.tolist())
             both += int((x < mid).any() and (x >= mid).any())
         sides[label] = {'runs': len(rs), 'both_sides': both,
@@ -112,7 +113,7 @@ def summarise(runs: list[dict], counts=COUNTS, margin: float = MARGIN) -> dict:
                         if good_tips else None}
         tips[label] = good_tips
     return {'curves': curves, 'paired': paired, 'sides': sides, 'tips': tips,
-            'best_energy': best, 'margin': margin, 'midline': mid}
+            'good_share': good, 'good_level': level, 'midline': mid}
 
 
 def table(summary: dict) -> str:
@@ -129,8 +130,9 @@ def table(summary: dict) -> str:
     for key, p in summary['paired'].items():
         lines.append(f'| {key} (paired) | {p["n"]} | ' + ' | '.join(
             f'{m:+.4f} +- {s:.4f}' for m, s in zip(p['mean'], p['se'], strict=True)) + ' |')
-    lines += ['', f'Good designs: within {summary["margin"]} of the best energy any run found '
-              f'({summary["best_energy"]:.4f}); sides split at x = {summary["midline"]:.2f}.',
+    lines += ['', f'Good designs: the best {summary["good_share"]:.0%} of every design the study '
+              f'evaluated (energy <= {summary["good_level"]:.4f}); sides split at x = '
+              f'{summary["midline"]:.2f}.',
               '', '| method | runs with good designs on both sides | good designs | '
               'share left |', '| --- | ---: | ---: | ---: |']
     for label, s in summary['sides'].items():
