@@ -122,5 +122,8 @@ def test_study_runs_tasks_without_a_goal_as_seeds_with_per_task_budgets_and_adam
     assert 'ramp' in paths['md'].read_text() and paths['png'].stat().st_size > 0
     gain = ef.gains(runs)['ramp/adam']
     assert gain == [r['best'][0] - r['best'][-1] for r in runs if r['variant'] == 'ramp'
-                    and r['label'] == 'adam'] and min(gain) > 0
+                    and r['label'] == 'adam'] and min(gain) > 0  # 16 calls: all within 64
+    random = ef.gains(runs, at=32)['ramp/random']
+    assert random == [r['best'][0] - ef.best_at(r, 32) for r in runs if r['variant'] == 'ramp'
+                      and r['label'] == 'random']
     assert f'| ramp | adam | 2 | {np.mean(gain):.3f}' in paths['md'].read_text()

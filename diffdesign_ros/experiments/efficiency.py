@@ -369,11 +369,19 @@ def calls_to_reference(runs: list[dict], levels: dict) -> dict:
 FAIL_MARGIN = 0.01
 
 
-def gains(runs: list[dict]) -> dict:
-    """Per (variant, label): each run's gain of its final best on its first batch's best."""
+#: Calls at which every method's gain is compared (Adam's budget in the cost-vs-calls study).
+GAIN_AT = 64
+
+
+def gains(runs: list[dict], at: int = GAIN_AT) -> dict:
+    """Per (variant, label): each run's gain, its best after ``at`` calls on its first batch's.
+
+    One number of calls for every method, so that a longer budget does not count as success.
+    """
     out = {}
     for r in runs:
-        out.setdefault(f'{r["variant"]}/{r["label"]}', []).append(r['best'][0] - r['best'][-1])
+        out.setdefault(f'{r["variant"]}/{r["label"]}', []).append(r['best'][0]
+                                                                 - best_at(r, at))
     return out
 
 
@@ -392,8 +400,9 @@ def save(runs: list[dict], out: str | Path) -> dict[str, Path]:
         got = [c for c in calls if c is not None]
         lines.append(f'| {v} | {m} | {len(got)}/{len(calls)} | '
                      + ' '.join('-' if c is None else str(c) for c in calls) + ' |')
-    lines += ['', f'Gain of each run\'s final best on its own first batch (fails: gain < '
-              f'{FAIL_MARGIN}):', '', '| task | method | n | gain, mean +- std | fails |',
+    lines += ['', f'Gain of each run\'s best after {GAIN_AT} calls on its own first batch '
+              f'(fails: gain < {FAIL_MARGIN}):', '', '| task | method | n | gain, mean +- std | '
+              'fails |',
               '| --- | --- | ---: | ---: | ---: |']
     gain = gains(runs)
     for key, g in sorted(gain.items()):
