@@ -57,8 +57,8 @@ figures: setup  ## rebuild every study's tables and figures from its committed r
 	bash bench/cost_vs_calls.sh report
 	$(VENV)/bin/diffdesign study data-quality --report --quiet
 	$(VENV)/bin/diffdesign study ps-vs-gauss --report --quiet
-	$(VENV)/bin/diffdesign study guidance --report --goals 2 --quiet
-	$(VENV)/bin/diffdesign study guidance --backend learned --report --goals 2 --quiet
+	$(VENV)/bin/diffdesign study guidance --report --quiet
+	$(VENV)/bin/diffdesign study guidance --backend learned --report --quiet
 	$(VENV)/bin/diffdesign study conditioning --report --out docs/figures/conditioning --quiet
 	$(VENV)/bin/diffdesign study retrain-loop --report --out docs/retrain_loop --quiet
 

@@ -372,6 +372,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def cmd_study(args: argparse.Namespace) -> int:
     """Run (or report) a study: best ground-truth energy against simulator calls."""
+    if args.goals is None:  # the guidance sweep is 28 settings a goal: its default is 2
+        args.goals = 2 if args.what == 'guidance' else 8
     if args.what == 'retrain-loop':
         return _study_retrain_loop(args)
     if args.what == 'conditioning':
@@ -496,7 +498,7 @@ def _add_study_parser(sub) -> None:
                        'out docs/figures/ps_vs_gauss. guidance: the four energy-guidance '
                        'variants at scales 0.1, 0.3, 1 and 4 or 8 DDIM steps (--backend '
                        'learned: linear-norm, 0.3, 4 steps only), 4 designs a held-out Contain '
-                       'goal (--goals; the committed sweep has 2), gradients from --backend, '
+                       'goal (--goals, default 2), gradients from --backend, '
                        'paired with the unguided batch: <out>/guidance.{json,md,png}, default '
                        'out docs/figures/guidance (learned: docs/figures/guidance_learned).')
     p.add_argument('what', choices=['efficiency', 'cost-vs-calls', 'retrain-loop',
@@ -513,7 +515,8 @@ def _add_study_parser(sub) -> None:
                    '\'{"diffusion_ps": {"particles": 16}}\'')
     p.add_argument('--variants', nargs='+',
                    help='tasks (default contain contain_shift; cost-vs-calls: every task)')
-    p.add_argument('--goals', type=int, default=8, help='held-out goals per variant')
+    p.add_argument('--goals', type=int,
+                   help='held-out goals (or runs) per variant (default 8; guidance 2)')
     p.add_argument('--bags', default='data/prior/bags',
                    help='data-quality: folder of the campaign bags (bench/reproduce_prior.sh)')
     p.add_argument('--rounds', type=int, default=4, help='retrain-loop: priors evaluated')
