@@ -271,6 +271,10 @@ def plot(runs: list[dict], path: str | Path, checkpoints: tuple[int, ...]) -> Pa
             ax.plot(x, m, marker='.', color=colours[label], label=f'{label} (n={s["n"]})')
             ax.fill_between(x, m - sd, m + sd, color=colours[label], alpha=0.12)
         ax.set_xscale('log')
+        ticks = [c for c in (16, 32, 64, 128, 256, 500, 1000)
+                 if c <= max(r['budget'] for r in runs if r['variant'] == v)]
+        ax.set_xticks(ticks, [str(c) for c in ticks])
+        ax.minorticks_off()
         what = 'held-out goals' if load_task(v).goal_range is not None else 'runs (seeds)'
         ax.set_title(f'{v}: {what}, ground-truth energy', fontsize=10)
         ax.set_xlabel('simulator calls')
