@@ -148,21 +148,25 @@ def test_sample_designs_equals_the_prior_in_process(graph, two_mode_prior_file, 
         return np.reshape(d['data'], (d['batch_size'], d['dim']))
 
     prior = Prior.load(two_mode_prior_file)
+    # Server and test process sample in float32 with their own torch threads: the same numbers
+    # up to float32 rounding (a CI run differed by 2.7e-6), not bit for bit. Within one server
+    # a repeated request is exact.
+    tol = {'atol': 1e-5, 'rtol': 0}
     want = prior.sample(task, 12, **args)
     first = designs(got[0])
     assert first.shape == (12, task.design_dim)
-    np.testing.assert_allclose(first, want, atol=1e-9)
+    np.testing.assert_allclose(first, want, **tol)
     np.testing.assert_array_equal(designs(got[1]), first)       # repeats exactly
     np.testing.assert_array_equal(designs(got[-1]), first)
     assert not np.allclose(designs(got[2]), first)
     dpm12 = prior.sample(task, 2, **{**args, 'sampler': 'dpm2m', 'steps': 12})
-    np.testing.assert_allclose(designs(got[3]), dpm12, atol=1e-9)
+    np.testing.assert_allclose(designs(got[3]), dpm12, **tol)
     dpm6 = prior.sample(task, 2, **{**args, 'sampler': 'dpm2m', 'steps': 6})
-    np.testing.assert_allclose(designs(got[4]), dpm6, atol=1e-9)
-    assert not np.allclose(dpm6, dpm12)
+    np.testing.assert_allclose(designs(got[4]), dpm6, **tol)
+    assert not np.allclose(dpm6, dpm12, **tol)
     assert all(r['seconds'] > 0 for r in got)
     assert 'no diffusion prior' in got[14]['error_msg']
     # the Python client function
     via_out = out['via_client']
     assert via_out['error_code'] == S_NONE and via_out['round_trip_seconds'] > 0
-    np.testing.assert_allclose(via_out['designs'], prior.sample(task, 3, **args), atol=1e-9)
+    np.testing.assert_allclose(via_out['designs'], prior.sample(task, 3, **args), **tol)

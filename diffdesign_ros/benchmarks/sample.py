@@ -81,7 +81,7 @@ def _child(args: argparse.Namespace) -> dict:
                               'in_process_ddim32': in_process_ddim32}, args.repeats)
     disconnect(node)
     return {'times': times, 'server_seconds': server, 'shape': list(d_dds.shape),
-            'designs_allclose': bool(np.allclose(d_dds, d_local, atol=1e-9))}
+            'designs_allclose': bool(np.allclose(d_dds, d_local, atol=1e-5, rtol=0))}
 
 
 def _stats_ms(values: list[float]) -> dict:

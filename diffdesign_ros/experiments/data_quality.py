@@ -154,16 +154,20 @@ def run(cfg: QualityConfig, bags_dir: str | Path, out: str | Path, *, simulator=
     out = Path(out)
     goals = heldout_goals(cfg.target, cfg.n_goals)
     runs, missing = [], []
-    logs, bags = None, []
-    if not report_only:
-        from diffdesign_ros.bags.reader import read_run  # noqa: PLC0415
+    campaign: list = []  # (bags, their runs read back): read once, when a prior is trained
 
-        bags = _bags(Path(bags_dir), cfg)
-        logs = [read_run(b) for b in bags]
-        if simulator is None:
-            from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
+    def read_campaign():
+        if not campaign:
+            from diffdesign_ros.bags.reader import read_run  # noqa: PLC0415
 
-            simulator = GroundTruthSimulator()
+            bags = _bags(Path(bags_dir), cfg)
+            campaign[:] = [bags, [read_run(b) for b in bags]]
+        return campaign
+
+    if not report_only and simulator is None:
+        from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
+
+        simulator = GroundTruthSimulator()
     labels = cfg.labels()
     bar = None
     if progress:
@@ -183,6 +187,7 @@ def run(cfg: QualityConfig, bags_dir: str | Path, out: str | Path, *, simulator=
                 missing.append(path.stem)
             elif record is None:
                 if prior is None:
+                    bags, logs = read_campaign()
                     prior = _train(cfg, data, cutoff, logs, out, label,
                                    prior_settings(cfg, data, cutoff, bags), progress)
                 record = _score(cfg, prior, goal, gi, simulator)
