@@ -413,24 +413,19 @@ def cmd_study(args: argparse.Namespace) -> int:
     cfg = ef.study_config(methods, budgets, args.options, variants, args.goals)
     out = Path(args.out or ('docs/figures/cost_vs_calls' if every else 'out/efficiency'))
     result = ef.run_study(cfg, out, progress=not args.quiet, report_only=args.report)
-    if result['missing']:
-        names = result['missing']
-        print(f'{len(names)} run(s) not finished yet, left out: ' + ', '.join(names[:6])
-              + (f' and {len(names) - 6} more' if len(names) > 6 else ''))
-    if result['busy']:
-        print(f'{len(result["busy"])} run(s) in progress in another process: '
-              + ', '.join(result['busy']))
-    paths = ef.save(result['runs'], out)
-    print(paths['md'].read_text(), end='')
-    for kind, path in paths.items():
-        print(f'wrote {kind}: {path}')
+    _print_study({**result, 'paths': ef.save(result['runs'], out)})
     return 0
 
 
 def _print_study(done: dict) -> None:
-    """Print a study's table, what is not finished yet, and the files it wrote."""
-    if done['missing']:
-        print(f'{len(done["missing"])} run(s) not finished yet, left out')
+    """Print what is not finished (or runs elsewhere), the study's table and its files."""
+    names = done['missing']
+    if names:
+        print(f'{len(names)} run(s) not finished yet, left out: ' + ', '.join(names[:6])
+              + (f' and {len(names) - 6} more' if len(names) > 6 else ''))
+    if done.get('busy'):
+        print(f'{len(done["busy"])} run(s) in progress in another process: '
+              + ', '.join(done['busy']))
     print(done['paths']['md'].read_text(), end='')
     for kind, path in done['paths'].items():
         print(f'wrote {kind}: {path}')

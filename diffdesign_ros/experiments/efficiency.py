@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from diffdesign_ros.experiments.baselines import BaselineConfig
 from diffdesign_ros.experiments.baselines import heldout_goals as baseline_goals
 from diffdesign_ros.experiments.claims import claim, claim_path
 from diffdesign_ros.experiments.in_process import evaluators
@@ -370,7 +371,7 @@ def calls_to_reference(runs: list[dict], levels: dict) -> dict:
 
 #: A run "fails" if its best improves on its own first batch by less than this (the baselines'
 #: fail margin): the paper's measure of how often Adam gets stuck.
-FAIL_MARGIN = 0.01
+FAIL_MARGIN = BaselineConfig.fail_margin
 
 
 #: Calls at which every method's gain is compared (Adam's budget in the cost-vs-calls study).
