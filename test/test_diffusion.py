@@ -8,7 +8,7 @@ from diffdesign_ros.diffusion.denoiser import Cond, MLPConfig, MLPDenoiser
 from diffdesign_ros.diffusion.guidance import classifier_free, combine, energy_guided
 from diffdesign_ros.diffusion.normalize import DesignScaler, goal_features
 from diffdesign_ros.diffusion.particles import Archive, particle_sampling, ps_resample, ps_weights
-from diffdesign_ros.diffusion.prior import Prior, PriorError
+from diffdesign_ros.diffusion.prior import PERCENTILE_MARGIN, Prior, PriorError
 from diffdesign_ros.diffusion.sampling import (
     SAMPLERS,
     ddim_sample,
@@ -292,6 +292,25 @@ def test_prior_files_round_trip_and_bad_files_fail_cleanly(two_mode_prior, tmp_p
         prior.cond(task.with_goal((0.62, 0.16)), 0.0, 2)  # trained at c ~ (0.5, 0.2) only
     with pytest.raises(ValueError, match='percentile'):
         prior.sample(task, 2, percentile=1.5)
+
+
+def test_a_prior_knows_the_percentiles_of_its_data_and_refuses_others(two_mode_prior):
+    task, prior = two_mode_prior
+    lo, hi = prior.percentile_range  # training recorded the data's cost percentiles
+    assert 0 <= lo < 0.01 and 0.99 < hi <= 1
+    # a prior trained on the best 5 % of designs (a cost cutoff) serves only those
+    narrow = Prior.from_state({**prior.state(), 'meta': {**prior.meta,
+                                                        'percentile_range': [0.0, 0.05]}})
+    assert narrow.percentile_range == (0.0, 0.05)
+    assert np.allclose(narrow.cond(task, 0.05, 2).percentile.numpy(), 0.05)
+    narrow.cond(task, 0.05 + PERCENTILE_MARGIN, 1)  # within the margin
+    with pytest.raises(PriorError, match=r'percentile 0.5 is outside .*\[0, 0.05\]'):
+        narrow.cond(task, 0.5, 2)
+    with pytest.raises(PriorError, match='outside'):
+        narrow.sample(task, 2, percentile=0.07)
+    # files from before the record was kept were trained on every design
+    old = Prior.from_state({**prior.state(), 'meta': {}})
+    assert old.percentile_range == (0.0, 1.0)
 
 
 def test_one_step_decoder_shares_the_sampler_signature():

@@ -113,6 +113,11 @@ def test_sample_designs_equals_the_prior_in_process(graph, two_mode_prior_file, 
     task = load_task('contain')
     args = {'percentile': 0.1, 'cfg_scale': 1.5, 'sampler': 'ddim', 'steps': 8, 'seed': 7}
     good = {'task': 'contain', 'n': 12, 'weights': str(two_mode_prior_file), **args}
+    # a prior trained on the best 5 % of designs only (a cost cutoff)
+    served = Prior.load(two_mode_prior_file)
+    narrow = Prior.from_state({**served.state(), 'meta': {**served.meta,
+                                                         'percentile_range': [0.0, 0.05]}})
+    narrow_file = narrow.save(tmp_path / 'prior_narrow.pt')
     reqs = [
         good,
         good,                                                   # same seed: same designs
@@ -131,16 +136,18 @@ def test_sample_designs_equals_the_prior_in_process(graph, two_mode_prior_file, 
         {**good, 'weights': str(tmp_path / 'missing.pt')},
         {**good, 'task': 'contain_shift'},                      # prior of another task
         {**good, 'goal': [0.36, 0.16]},                         # outside the prior's range
+        {**good, 'weights': str(narrow_file)},                  # a percentile it never saw
         good,                                                   # still serving
     ]
     via = {'task': 'contain', 'n': 3, 'weights': str(two_mode_prior_file), **args}
     out = run_child('sample', {'requests': reqs, 'via_client': via}, graph.env)
     got = out['responses']
     assert [r['error_code'] for r in got] == [S_NONE] * 5 + [S_INVALID_REQUEST] * 7 + [
-        S_UNKNOWN_TASK] * 2 + [S_INVALID_PRIOR] * 3 + [S_NONE], (got, graph.logs())
+        S_UNKNOWN_TASK] * 2 + [S_INVALID_PRIOR] * 4 + [S_NONE], (got, graph.logs())
     assert all(0 < len(r['error_msg']) <= 500 for r in got[5:-1])
     assert all(r['error_msg'] == '' for r in got[:5] + got[-1:])
     assert "unknown sampler 'euler'" in got[11]['error_msg']
+    assert 'percentile 0.1 is outside the cost percentiles' in got[-2]['error_msg']
 
     def designs(r) -> np.ndarray:
         d = r['designs']

@@ -30,6 +30,8 @@ FORMAT = 'diffdesign-prior-v1'
 WEIGHTS_DIR = Path(__file__).resolve().parent / 'weights'
 #: How far (in normalised goal units) a goal may lie outside the training goals' box.
 GOAL_MARGIN = 0.1
+#: How far a conditioning percentile may lie above the training data's highest.
+PERCENTILE_MARGIN = 0.01
 
 
 class PriorError(ValueError):
@@ -118,10 +120,29 @@ class Prior:
         return f'x in [{lo[0]:.3f}, {hi[0]:.3f}], y in [{lo[1]:.3f}, {hi[1]:.3f}]'
 
     # ------------------------------------------------------------------ conditioning
+    @property
+    def percentile_range(self) -> tuple[float, float]:
+        """Lowest and highest cost percentile of the training data.
+
+        A prior trained on the best designs only (a dataset built with a cost cutoff) knows
+        only their percentiles; files without the record were trained on every design.
+        """
+        lo, hi = self.meta.get('percentile_range', (0.0, 1.0))
+        return float(lo), float(hi)
+
     def cond(self, task: Task, percentile: float, n: int) -> Cond:
-        """Return the condition of ``n`` samples for ``task`` at ``percentile`` (checked)."""
+        """Return the condition of ``n`` samples for ``task`` at ``percentile`` (checked).
+
+        PriorError for a percentile more than :data:`PERCENTILE_MARGIN` above the training
+        data's highest (:attr:`percentile_range`, e.g. 0.05 after a 5 % cost cutoff): the
+        model was never shown such designs. Lower percentiles are the point of conditioning.
+        """
         if not 0 <= percentile <= 1:
             raise ValueError(f'percentile must be in [0, 1], got {percentile}')
+        lo, hi = self.percentile_range
+        if percentile > hi + PERCENTILE_MARGIN:
+            raise PriorError(f'percentile {percentile:g} is outside the cost percentiles the '
+                             f'prior was trained on ([{lo:.3g}, {hi:.3g}])')
         index = self.check_task(task)
         feat, has_goal = goal_features(task)
         return Cond.repeat(index, feat, has_goal, percentile, n)

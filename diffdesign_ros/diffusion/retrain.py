@@ -518,11 +518,15 @@ class FinetuneConfig:
 def finetune_prior(prior: Prior, ds: Dataset, cfg: FinetuneConfig | None = None) -> Prior:
     """Continue training ``prior`` on ``ds`` (every task of ``ds`` must be one of its tasks).
 
-    Returns a new Prior (``prior`` is not changed): the EMA weights, the goal range widened to
-    the goals of ``ds``, and ``meta['finetune']`` listing every round. PriorError if ``ds``
-    does not fit the prior.
+    Returns a new Prior (``prior`` is not changed): the EMA weights, the goal and percentile
+    ranges widened to those of ``ds``, and ``meta['finetune']`` listing every round.
+    PriorError if ``ds`` does not fit the prior.
     """
-    from diffdesign_ros.diffusion.train import _loss, examples_from  # noqa: PLC0415
+    from diffdesign_ros.diffusion.train import (  # noqa: PLC0415
+        _loss,
+        examples_from,
+        percentile_range,
+    )
 
     cfg = cfg or FinetuneConfig()
     cfg.validate()
@@ -569,6 +573,9 @@ def finetune_prior(prior: Prior, ds: Dataset, cfg: FinetuneConfig | None = None)
         lo = new_lo if not np.isfinite(lo).all() else np.minimum(lo, new_lo)
         hi = new_hi if not np.isfinite(hi).all() else np.maximum(hi, new_hi)
     meta = copy.deepcopy(prior.meta)
+    new_lo, new_hi = percentile_range(ds.percentiles)
+    old_lo, old_hi = prior.percentile_range
+    meta['percentile_range'] = [min(old_lo, new_lo), max(old_hi, new_hi)]
     meta['finetune'] = [*meta.get('finetune', []), {
         **asdict(cfg), 'examples': int(n), 'runs': len(ds.runs),
         'final_loss': float(loss.item()), 'time': time.strftime('%Y-%m-%dT%H:%M:%SZ',

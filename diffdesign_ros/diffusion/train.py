@@ -163,6 +163,18 @@ def validation_loss(model, sde: VPSDE, ex: Examples, seed: int = 12345,
     return float(np.mean([_loss(model, sde, ex, gen, 0.0).item() for _ in range(repeats)]))
 
 
+def percentile_range(percentiles: np.ndarray) -> list[float]:
+    """Lowest and highest cost percentile of a dataset ``[M]`` (what a prior can be asked for).
+
+    A dataset built with a cost cutoff (``dataset build --max-percentile``) holds only the best
+    designs of each goal, so the prior it trains knows only those percentiles.
+    """
+    p = np.asarray(percentiles, np.float64)
+    if p.size == 0 or not np.isfinite(p).all():
+        raise ValueError('the dataset has no (finite) cost percentiles')
+    return [float(p.min()), float(p.max())]
+
+
 def _data_hash(ex: Examples) -> str:
     h = hashlib.sha256(ex.x.numpy().tobytes())
     h.update(ex.cond.percentile.numpy().tobytes())
@@ -247,7 +259,7 @@ def train_prior(ds: Dataset, cfg: PriorTrainConfig, run_dir: str | Path, *,
     val_groups = sorted({str(k) for k in np.unique(ex.group[is_val])})
     meta = {'train': asdict(cfg), 'examples': int(n_train), 'val_examples': int(len(val_ex.x)),
             'val_groups': val_groups, 'history': history, 'data': ident['data'],
-            'runs': len(ds.runs)}
+            'runs': len(ds.runs), 'percentile_range': percentile_range(ds.percentiles)}
     for p in ema.parameters():
         p.requires_grad_(False)
     return Prior(ema.eval(), sde, list(ds.task_names), scaler.lower, scaler.upper, lo, hi, meta)
