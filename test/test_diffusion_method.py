@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from diffdesign_ros.diffusion.prior import PriorError
+from diffdesign_ros.diffusion.prior import Prior, PriorError
 from diffdesign_ros.optim.methods import get_method, parse_options
 from diffdesign_ros.optim.run import RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
@@ -119,6 +119,17 @@ def test_bad_options_and_priors_are_refused_before_the_run(two_mode_prior_file, 
     with pytest.raises(PriorError, match='outside the range'):
         run_optimization(far, load_task('contain', goal=(0.64, 0.16)),
                          lambda x, _i: (np.zeros(len(x)), len(x)))
+    served = Prior.load(two_mode_prior_file)  # a prior that learned the best 5 % only
+    narrow = Prior.from_state({**served.state(), 'meta': {**served.meta,
+                                                         'percentile_range': [0.0, 0.05]}})
+    narrow_file = narrow.save(tmp_path / 'narrow.pt')
+    calls = []
+    worse = RunSpec(task='contain', method='diffusion_ps', budget=8,
+                    options={'weights': str(narrow_file), 'percentile': 0.5})
+    with pytest.raises(PriorError, match='percentile 0.5 is outside'):
+        run_optimization(worse, load_task('contain'),
+                         lambda x, _i: (calls.append(len(x)), (np.zeros(len(x)), len(x)))[1])
+    assert calls == []  # refused before any simulator call
     guided = RunSpec(task='contain', method='diffusion', budget=8,
                      options={'weights': str(two_mode_prior_file), 'guidance': 'linear'})
     with pytest.raises(ValueError, match='needs gradients'):

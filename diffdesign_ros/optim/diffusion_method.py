@@ -158,13 +158,16 @@ class DiffusionState:
 def _init(task: Task, options: DiffusionOptions, seed: int, ps: bool) -> DiffusionState:
     options.validate()
     prior = load_prior(options.weights, task.name)
-    prior.check_task(task)
+    prior.cond(task, options.percentile, 1)  # the task, its goal and the percentile fit
     return DiffusionState(task, options, prior, np.random.default_rng(seed), ps=ps,
                           archive=Archive.empty(task.design_dim) if ps else None)
 
 
 def diffusion_init(task: Task, options: DiffusionOptions, seed: int) -> DiffusionState:
-    """Load and check the prior (PriorError: missing, wrong task or size, goal out of range)."""
+    """Load and check the prior (PriorError: missing, wrong task or size, goal out of range).
+
+    The conditioning percentile is checked too: PriorError above the prior's training data.
+    """
     return _init(task, options, seed, ps=False)
 
 
