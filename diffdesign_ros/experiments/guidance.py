@@ -163,6 +163,10 @@ def run(cfg: GuidanceConfig, out: str | Path, *, simulator=None, ground_truth=No
 def summarise(runs: list[dict]) -> list[dict]:
     """Per (backend, guidance, scale, steps): final ground-truth energy and paired gain.
 
+    ``mean_own``: the mean energy of the final designs on the backend that guided them (the
+    learned model's score beside the ground truth's; equal to ``mean_gt`` on the ground
+    truth).
+
     ``vs_unguided``: mean ground-truth energy of the final batch minus the unguided batch's
     (same backend, steps, goal and base points), mean +- standard error over goals.
     """
@@ -174,11 +178,13 @@ def summarise(runs: list[dict]) -> list[dict]:
         sel = [r for r in runs if (r['backend'], r['guidance'], r['scale'], r['steps'])
                == (backend, variant, scale, steps)]
         mean = np.asarray([np.mean(r['final_gt']) for r in sel])
+        own = np.asarray([np.mean(r['final_energies']) for r in sel])  # the backend's score
         best = np.asarray([np.min(r['final_gt']) for r in sel])
         diff = np.asarray([np.mean(r['final_gt']) - base[(backend, steps, r['goal_index'])]
                            for r in sel if (backend, steps, r['goal_index']) in base])
         rows.append({'backend': backend, 'guidance': variant, 'scale': scale, 'steps': steps,
                      'n': len(sel), 'mean_gt': float(mean.mean()), 'best_gt': float(best.mean()),
+                     'mean_own': float(own.mean()),
                      'vs_unguided': [float(diff.mean()),
                                      float(diff.std(ddof=1) / np.sqrt(len(diff)))
                                      if len(diff) > 1 else float('nan')]
@@ -190,12 +196,15 @@ def summarise(runs: list[dict]) -> list[dict]:
 def table(rows: list[dict]) -> str:
     """Markdown table of :func:`summarise`'s rows."""
     lines = ['| gradients | guidance | scale | steps | n | calls | mean GT energy | best GT '
-             'energy | mean - unguided (paired) |',
-             '| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |']
+             'energy | mean energy on the gradients\' model | mean - unguided (paired) |',
+             '| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |']
     for r in rows:
         d = r['vs_unguided']
+        own = ('(same)' if r['backend'] == 'ground_truth' or 'mean_own' not in r
+               else f"{r['mean_own']:.4f}")
         lines.append(f"| {r['backend']} | {r['guidance']} | {r['scale']:g} | {r['steps']} | "
                      f"{r['n']} | {r['calls']} | {r['mean_gt']:.4f} | {r['best_gt']:.4f} | "
+                     f'{own} | '
                      + (f'{d[0]:+.4f} +- {d[1]:.4f}' if d and r['guidance'] != 'none' else '-')
                      + ' |')
     return '\n'.join(lines) + '\n'
