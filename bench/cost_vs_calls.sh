@@ -5,11 +5,13 @@
 # priors of every task (bench/reproduce_prior.sh).
 #
 # Budgets: CEM and random search 1000 calls on Contain (the headline comparison), 500 on the
-# other four tasks (2 x 8 x 500 calls a task is 9 minutes on one core); the diffusion methods
-# 64; Adam 64 (a ground-truth gradient costs about 1.2 s a design: 1000 calls would be 20
-# minutes a run), on 8 runs for Contain and 4 for the other tasks.
+# other four tasks; the diffusion methods 64; Adam 64 on 8 runs for Contain and 4 for the other
+# tasks, and `adam1000` (Adam to 1000 calls) on Contain with and without shift. A ground-truth
+# gradient costs about 10x a forward rollout: an Adam run of 1000 calls takes 8-20 minutes
+# (host-dependent), which is why it is a part of its own.
 #
-# Usage: bash bench/cost_vs_calls.sh [contain|others|adam-others|report]   (default: all)
+# Usage: bash bench/cost_vs_calls.sh [contain|others|adam-others|adam-long|report]
+#        (default: all but adam-long)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 dd=.venv/bin/diffdesign
@@ -33,6 +35,11 @@ if [ "$part" = adam-others ] || [ "$part" = all ]; then
   $dd study cost-vs-calls --out $out --variants "${others[@]}" --quiet --goals 4 \
     --methods adam > /dev/null
 fi
+if [ "$part" = adam-long ]; then
+  $dd study cost-vs-calls --out $out --variants contain contain_shift --quiet \
+    --methods adam1000=adam --budget adam1000=1000 > /dev/null
+fi
 # The report of every finished run (runs nothing).
 $dd study cost-vs-calls --out $out --report --quiet --methods "${methods[@]}" adam \
-  --options "$options" --budget "${short[@]}"
+  adam1000=adam --options "$options" --budget "${short[@]}" adam1000=0 contain/adam1000=1000 \
+  contain_shift/adam1000=1000

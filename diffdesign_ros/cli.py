@@ -505,7 +505,8 @@ def _add_study_parser(sub) -> None:
                    'cem random diffusion diffusion_ps)')
     p.add_argument('--budget', nargs='+', metavar='[TASK/]LABEL=CALLS',
                    help='calls per run by label, optionally on one task only, e.g. '
-                   'ramp/cem=500 (default: cem, random, adam 1000; others 64)')
+                   'ramp/cem=500; 0 leaves the label out on that task (default: cem, random, '
+                   'adam 1000; others 64)')
     p.add_argument('--options', help='options by label as JSON, e.g. '
                    '\'{"diffusion_ps": {"particles": 16}}\'')
     p.add_argument('--variants', nargs='+',

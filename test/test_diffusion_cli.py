@@ -118,6 +118,14 @@ def test_study_runs_tasks_without_a_goal_as_seeds_with_per_task_budgets_and_adam
     for bad in (['ramp/cem=5'], ['obstacle/random=5'], ['random=x']):
         with pytest.raises(ValueError, match='--budget'):
             ef.study_config(['random'], bad, None, ['contain', 'ramp'], 1)
+    # a budget of 0 on a task leaves the label out there (e.g. a long run on one task only)
+    one = ef.study_config(['random', 'long=random'], ['random=16', 'long=0', 'ramp/long=24'],
+                          None, ['contain', 'ramp'], 1)
+    done = ef.run_study(one, tmp_path / 'one', simulator=_GradSim(), progress=False)
+    assert sorted((r['variant'], r['label']) for r in done['runs']) == [
+        ('contain', 'random'), ('ramp', 'long'), ('ramp', 'random')] and not done['missing']
+    with pytest.raises(ValueError, match='no budget'):
+        ef.study_config(['random'], ['random=0'], None, ['contain', 'ramp'], 1)
     paths = ef.save(runs, tmp_path / 'report')
     assert 'ramp' in paths['md'].read_text() and paths['png'].stat().st_size > 0
     gain = ef.gains(runs)['ramp/adam']

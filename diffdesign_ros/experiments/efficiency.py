@@ -56,7 +56,7 @@ class StudyConfig:
         variants: task names.
         methods: method labels; a label is a method name, or ``label=method`` in ``specs``.
         budgets: simulator calls per run, by label; a key ``variant/label`` overrides the
-            label's budget on that variant.
+            label's budget on that variant, and 0 there leaves the label out on it.
         options: method options by label.
         specs: method name by label, for labels that are not method names (e.g. a second
             setting of one method).
@@ -90,10 +90,14 @@ class StudyConfig:
         if self.n_goals < 1 or not self.variants or not self.methods:
             raise ValueError('a study needs variants, methods and n_goals >= 1')
         for m in self.methods:
-            for v in self.variants:
-                if self.budget_of(v, m) < 1:
-                    raise ValueError(f'method {m!r} has no budget on {v!r} (budgets: '
-                                     f'{self.budgets})')
+            calls = [self.budget_of(v, m) for v in self.variants]
+            if min(calls) < 0 or max(calls) < 1:
+                raise ValueError(f'method {m!r} has no budget on {", ".join(self.variants)} '
+                                 f'(budgets: {self.budgets})')
+
+    def runs_on(self, variant: str, label: str) -> bool:
+        """Whether ``label`` runs on ``variant`` (a budget of 0 there leaves it out)."""
+        return self.budget_of(variant, label) > 0
 
 
 def run_id_of(variant: str, label: str, gi: int) -> str:
@@ -186,7 +190,8 @@ def run_study(cfg: StudyConfig, out: str | Path, *, simulator=None, progress: bo
     cfg.validate()
     runs_dir = Path(out) / 'runs'
     jobs = [(v, m, gi, g) for v in cfg.variants
-            for gi, g in enumerate(heldout_goals(v, cfg.n_goals, cfg.seed)) for m in cfg.methods]
+            for gi, g in enumerate(heldout_goals(v, cfg.n_goals, cfg.seed)) for m in cfg.methods
+            if cfg.runs_on(v, m)]
     if simulator is None and not report_only:
         from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
 
@@ -312,8 +317,9 @@ BASELINE_BUDGETS = {'cem': 1000, 'random': 1000, 'adam': 1000}
 CHECKPOINTS = (16, 32, 48, 64, 100, 250, 500, 1000)
 #: The tasks of the cost-vs-calls study (the paper's five, Contain with and without shift).
 EVERY_TASK = ('contain', 'contain_shift', 'ramp', 'obstacle', 'bimodal', 'multitool')
-#: Adam's calls in the cost-vs-calls study: a ground-truth gradient costs about 1.2 s a design,
-#: so 1000 calls would be 20 minutes a run on this CPU.
+#: Adam's calls in the cost-vs-calls study: a ground-truth gradient costs about 10x a forward
+#: rollout, so 1000 calls take 8-20 minutes a run (host-dependent; bench/cost_vs_calls.sh runs
+#: them on Contain as a part of their own, ``adam1000``).
 ADAM_STUDY_BUDGET = 64
 
 
