@@ -59,6 +59,8 @@ figures: setup  ## rebuild every study's tables and figures from its committed r
 	$(VENV)/bin/diffdesign study ps-vs-gauss --report --quiet
 	$(VENV)/bin/diffdesign study guidance --report --quiet
 	$(VENV)/bin/diffdesign study guidance --backend learned --report --quiet
+	$(VENV)/bin/diffdesign baselines --tasks 8 --budget 64 --methods adam --backends adam=learned \
+		--out docs/figures/cost_vs_calls_learned --report --quiet
 	$(VENV)/bin/diffdesign study conditioning --report --out docs/figures/conditioning --quiet
 	$(VENV)/bin/diffdesign study retrain-loop --report --out docs/retrain_loop --quiet
 
