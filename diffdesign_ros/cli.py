@@ -492,7 +492,7 @@ def _add_study_parser(sub) -> None:
                        'where the good designs end: <out>/ps_vs_gauss.{json,md,png}, default '
                        'out docs/figures/ps_vs_gauss. guidance: the four energy-guidance '
                        'variants at scales 0.1, 0.3, 1 and 4 or 8 DDIM steps (--backend '
-                       'learned: linear-norm, 0.3, 4 steps only), 4 designs a held-out Contain '
+                       'learned: 4 steps only), 4 designs a held-out Contain '
                        'goal (--goals, default 2), gradients from --backend, '
                        'paired with the unguided batch: <out>/guidance.{json,md,png}, default '
                        'out docs/figures/guidance (learned: docs/figures/guidance_learned).')

@@ -75,3 +75,25 @@ def test_a_killed_sweep_resumes_and_bad_settings_are_refused(tmp_path):
                 {'backend': 'gns'}, {'batch': 0}):
         with pytest.raises(ValueError):
             guidance.GuidanceConfig(**bad).validate()
+
+
+def test_a_setting_whose_gradients_fail_is_recorded_as_failed(tmp_path):
+    class Rough(Bowl):
+        """Non-finite gradients far from the bowl (as a learned model can give)."""
+
+        def energy_and_grad(self, task, designs):
+            e, g = super().energy_and_grad(task, designs)
+            return e, np.where(np.abs(designs - 0.2).max(1, keepdims=True) > 0.5, np.nan, g)
+
+    cfg = CFG
+    done = guidance.run(cfg, tmp_path, simulator=Rough(), progress=False)
+    failed = [r for r in done['runs'] if 'failed' in r]
+    assert failed and all('non-finite gradients' in r['failed'] for r in failed)
+    assert all(r['final_gt'] == [] and r['final_designs'] == [] for r in failed)
+    rows = {(r['guidance'], r['scale']): r for r in done['summary']}
+    assert sum(r['failed'] for r in rows.values()) == len(failed)
+    assert any(r['n'] == 2 and r['failed'] == 0 for r in rows.values())  # the others scored
+    again = Rough()
+    assert guidance.run(cfg, tmp_path, simulator=again, progress=False)['summary'] == \
+        done['summary'] and again.calls == 0  # failed runs are records too: nothing reruns
+    assert '| failed |' in done['paths']['md'].read_text()

@@ -70,14 +70,13 @@ class GuidanceConfig:
 
 
 def preset(backend: str, n_goals: int = 2) -> GuidanceConfig:
-    """Return the committed sweep of a backend: every setting on the ground truth, one learned.
+    """Return the committed sweep of a backend: every setting on the ground truth.
 
-    A learned gradient costs about 5.4 s a design on this CPU (the ground truth's 1.2 s), so
-    the learned sweep is linear-norm at scale 0.3 over 4 steps only.
+    The learned sweep has every variant and scale but 4 steps only: a learned gradient costs
+    about 5x the ground truth's (`diffdesign bench grad`).
     """
     if backend == 'learned':
-        return GuidanceConfig(variants=('linear-norm',), scales=(0.3,), steps=(4,),
-                              n_goals=n_goals, backend='learned')
+        return GuidanceConfig(steps=(4,), n_goals=n_goals, backend='learned')
     return GuidanceConfig(n_goals=n_goals, backend=backend)
 
 
@@ -98,6 +97,11 @@ def _run_one(settings: dict, gi: int, simulator, ground_truth) -> dict:
     start = time.perf_counter()
     result = run_optimization(spec, task, evaluate, evaluate_grad=evaluate_grad,
                               observers=(curve,))
+    if result.status == 'simulation_failed':  # e.g. non-finite gradients: a finding, kept
+        return {'failed': result.message, 'final_energies': [], 'final_gt': [],
+                'final_designs': [], 'calls': int(result.calls_used),
+                'gradient_calls': int(result.gradient_calls),
+                'seconds': time.perf_counter() - start}
     if result.status != 'succeeded':
         raise RuntimeError(f'run failed: {result.status}: {result.message}')
     final = np.asarray(curve.designs[-n:])
@@ -169,21 +173,32 @@ def summarise(runs: list[dict]) -> list[dict]:
 
     ``vs_unguided``: mean ground-truth energy of the final batch minus the unguided batch's
     (same backend, steps, goal and base points), mean +- standard error over goals.
+    ``failed``: runs whose simulator failed (e.g. non-finite gradients), left out of the
+    figures.
     """
+    done = [r for r in runs if 'failed' not in r]
     base = {(r['backend'], r['steps'], r['goal_index']): np.mean(r['final_gt'])
-            for r in runs if r['guidance'] == 'none'}
+            for r in done if r['guidance'] == 'none'}
     rows = []
     keys = sorted({(r['backend'], r['guidance'], r['scale'], r['steps']) for r in runs})
-    for backend, variant, scale, steps in keys:
-        sel = [r for r in runs if (r['backend'], r['guidance'], r['scale'], r['steps'])
-               == (backend, variant, scale, steps)]
+    for key in keys:
+        backend, variant, scale, steps = key
+        of_key = [r for r in runs if (r['backend'], r['guidance'], r['scale'], r['steps']) == key]
+        sel = [r for r in of_key if 'failed' not in r]
+        failed = len(of_key) - len(sel)
+        if not sel:
+            rows.append({'backend': backend, 'guidance': variant, 'scale': scale,
+                         'steps': steps, 'n': 0, 'failed': failed, 'mean_gt': None,
+                         'best_gt': None, 'mean_own': None, 'vs_unguided': None, 'calls': 0})
+            continue
         mean = np.asarray([np.mean(r['final_gt']) for r in sel])
         own = np.asarray([np.mean(r['final_energies']) for r in sel])  # the backend's score
         best = np.asarray([np.min(r['final_gt']) for r in sel])
         diff = np.asarray([np.mean(r['final_gt']) - base[(backend, steps, r['goal_index'])]
                            for r in sel if (backend, steps, r['goal_index']) in base])
         rows.append({'backend': backend, 'guidance': variant, 'scale': scale, 'steps': steps,
-                     'n': len(sel), 'mean_gt': float(mean.mean()), 'best_gt': float(best.mean()),
+                     'n': len(sel), 'failed': failed, 'mean_gt': float(mean.mean()),
+                     'best_gt': float(best.mean()),
                      'mean_own': float(own.mean()),
                      'vs_unguided': [float(diff.mean()),
                                      float(diff.std(ddof=1) / np.sqrt(len(diff)))
@@ -195,15 +210,20 @@ def summarise(runs: list[dict]) -> list[dict]:
 
 def table(rows: list[dict]) -> str:
     """Markdown table of :func:`summarise`'s rows."""
-    lines = ['| gradients | guidance | scale | steps | n | calls | mean GT energy | best GT '
-             'energy | mean energy on the gradients\' model | mean - unguided (paired) |',
-             '| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |']
+    lines = ['| gradients | guidance | scale | steps | n | failed | calls | mean GT energy | '
+             'best GT energy | mean energy on the gradients\' model | mean - unguided (paired) |',
+             '| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |']
     for r in rows:
         d = r['vs_unguided']
+        if not r['n']:  # every run of the setting failed
+            lines.append(f"| {r['backend']} | {r['guidance']} | {r['scale']:g} | {r['steps']} "
+                         f"| 0 | {r['failed']} | - | - | - | - | - |")
+            continue
         own = ('(same)' if r['backend'] == 'ground_truth' or 'mean_own' not in r
                else f"{r['mean_own']:.4f}")
         lines.append(f"| {r['backend']} | {r['guidance']} | {r['scale']:g} | {r['steps']} | "
-                     f"{r['n']} | {r['calls']} | {r['mean_gt']:.4f} | {r['best_gt']:.4f} | "
+                     f"{r['n']} | {r.get('failed', 0)} | {r['calls']} | {r['mean_gt']:.4f} | "
+                     f"{r['best_gt']:.4f} | "
                      f'{own} | '
                      + (f'{d[0]:+.4f} +- {d[1]:.4f}' if d and r['guidance'] != 'none' else '-')
                      + ' |')
@@ -236,5 +256,6 @@ def plot(rows: list[dict], path: Path) -> Path:
         ax.set_ylabel('mean GT energy - unguided (lower is better)')
         ax.set_title(f'energy guidance, {backend} gradients', fontsize=10)
         ax.grid(alpha=0.3, which='both')
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
     return save_figure(fig, path)
