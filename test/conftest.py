@@ -73,3 +73,14 @@ def two_mode_prior(tmp_path_factory):
 def two_mode_prior_file(two_mode_prior, tmp_path_factory):
     """Write the two-mode prior to a file (the ``weights`` option of the diffusion methods)."""
     return two_mode_prior[1].save(tmp_path_factory.mktemp('prior') / 'prior_contain.pt')
+
+
+@pytest.fixture(scope='session')
+def top5_prior_file(two_mode_prior, tmp_path_factory):
+    """Write the two-mode prior as if trained on the best 5 % of designs (percentiles <= 0.05)."""
+    from diffdesign_ros.diffusion.prior import Prior  # noqa: PLC0415
+
+    prior = two_mode_prior[1]
+    narrow = Prior.from_state({**prior.state(),
+                               'meta': {**prior.meta, 'percentile_range': [0.0, 0.05]}})
+    return narrow.save(tmp_path_factory.mktemp('top5') / 'prior_contain.pt')

@@ -294,13 +294,13 @@ def test_prior_files_round_trip_and_bad_files_fail_cleanly(two_mode_prior, tmp_p
         prior.sample(task, 2, percentile=1.5)
 
 
-def test_a_prior_knows_the_percentiles_of_its_data_and_refuses_others(two_mode_prior):
+def test_a_prior_knows_the_percentiles_of_its_data_and_refuses_others(two_mode_prior,
+                                                                     top5_prior_file):
     task, prior = two_mode_prior
     lo, hi = prior.percentile_range  # training recorded the data's cost percentiles
     assert 0 <= lo < 0.01 and 0.99 < hi <= 1
     # a prior trained on the best 5 % of designs (a cost cutoff) serves only those
-    narrow = Prior.from_state({**prior.state(), 'meta': {**prior.meta,
-                                                        'percentile_range': [0.0, 0.05]}})
+    narrow = Prior.load(top5_prior_file)
     assert narrow.percentile_range == (0.0, 0.05)
     assert np.allclose(narrow.cond(task, 0.05, 2).percentile.numpy(), 0.05)
     narrow.cond(task, 0.05 + PERCENTILE_MARGIN, 1)  # within the margin

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from diffdesign_ros.diffusion.prior import Prior, PriorError
+from diffdesign_ros.diffusion.prior import PriorError
 from diffdesign_ros.optim.methods import get_method, parse_options
 from diffdesign_ros.optim.run import RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
@@ -101,7 +101,8 @@ def test_energy_guidance_asks_gradients_at_every_step_and_costs_n_steps_plus_one
     assert energy(log.batches[-1]).mean() < energy(plain_log.batches[-1]).mean()
 
 
-def test_bad_options_and_priors_are_refused_before_the_run(two_mode_prior_file, tmp_path):
+def test_bad_options_and_priors_are_refused_before_the_run(two_mode_prior_file, top5_prior_file,
+                                                            tmp_path):
     m = get_method('diffusion_ps')
     for bad in ({'guidance': 'quadratic'}, {'cfg_scale': -1.0}, {'percentile': 2.0},
                 {'particles': 0}, {'guidance': 'cvx', 'guidance_scale': 2.0}, {'steps': 0}):
@@ -119,13 +120,9 @@ def test_bad_options_and_priors_are_refused_before_the_run(two_mode_prior_file, 
     with pytest.raises(PriorError, match='outside the range'):
         run_optimization(far, load_task('contain', goal=(0.64, 0.16)),
                          lambda x, _i: (np.zeros(len(x)), len(x)))
-    served = Prior.load(two_mode_prior_file)  # a prior that learned the best 5 % only
-    narrow = Prior.from_state({**served.state(), 'meta': {**served.meta,
-                                                         'percentile_range': [0.0, 0.05]}})
-    narrow_file = narrow.save(tmp_path / 'narrow.pt')
-    calls = []
+    calls = []  # a prior that learned the best 5 % only, asked for the median
     worse = RunSpec(task='contain', method='diffusion_ps', budget=8,
-                    options={'weights': str(narrow_file), 'percentile': 0.5})
+                    options={'weights': str(top5_prior_file), 'percentile': 0.5})
     with pytest.raises(PriorError, match='percentile 0.5 is outside'):
         run_optimization(worse, load_task('contain'),
                          lambda x, _i: (calls.append(len(x)), (np.zeros(len(x)), len(x)))[1])

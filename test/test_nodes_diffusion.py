@@ -106,18 +106,14 @@ def test_bad_priors_are_refused_without_a_bag(graph, two_mode_prior_file, tmp_pa
     assert _bags(graph) - before == {res[3]['bag_path'].rsplit('/', 1)[-1]}
 
 
-def test_sample_designs_equals_the_prior_in_process(graph, two_mode_prior_file, tmp_path):
+def test_sample_designs_equals_the_prior_in_process(graph, two_mode_prior_file, top5_prior_file,
+                                                     tmp_path):
     from diffdesign_ros.diffusion.prior import Prior
     from diffdesign_ros.physics.tasks import load_task
 
     task = load_task('contain')
     args = {'percentile': 0.1, 'cfg_scale': 1.5, 'sampler': 'ddim', 'steps': 8, 'seed': 7}
     good = {'task': 'contain', 'n': 12, 'weights': str(two_mode_prior_file), **args}
-    # a prior trained on the best 5 % of designs only (a cost cutoff)
-    served = Prior.load(two_mode_prior_file)
-    narrow = Prior.from_state({**served.state(), 'meta': {**served.meta,
-                                                         'percentile_range': [0.0, 0.05]}})
-    narrow_file = narrow.save(tmp_path / 'prior_narrow.pt')
     reqs = [
         good,
         good,                                                   # same seed: same designs
@@ -136,7 +132,7 @@ def test_sample_designs_equals_the_prior_in_process(graph, two_mode_prior_file, 
         {**good, 'weights': str(tmp_path / 'missing.pt')},
         {**good, 'task': 'contain_shift'},                      # prior of another task
         {**good, 'goal': [0.36, 0.16]},                         # outside the prior's range
-        {**good, 'weights': str(narrow_file)},                  # a percentile it never saw
+        {**good, 'weights': str(top5_prior_file)},              # a percentile it never saw
         good,                                                   # still serving
     ]
     via = {'task': 'contain', 'n': 3, 'weights': str(two_mode_prior_file), **args}

@@ -219,10 +219,9 @@ def table(rows: list[dict]) -> str:
             lines.append(f"| {r['backend']} | {r['guidance']} | {r['scale']:g} | {r['steps']} "
                          f"| 0 | {r['failed']} | - | - | - | - | - |")
             continue
-        own = ('(same)' if r['backend'] == 'ground_truth' or 'mean_own' not in r
-               else f"{r['mean_own']:.4f}")
+        own = '(same)' if r['backend'] == 'ground_truth' else f"{r['mean_own']:.4f}"
         lines.append(f"| {r['backend']} | {r['guidance']} | {r['scale']:g} | {r['steps']} | "
-                     f"{r['n']} | {r.get('failed', 0)} | {r['calls']} | {r['mean_gt']:.4f} | "
+                     f"{r['n']} | {r['failed']} | {r['calls']} | {r['mean_gt']:.4f} | "
                      f"{r['best_gt']:.4f} | "
                      f'{own} | '
                      + (f'{d[0]:+.4f} +- {d[1]:.4f}' if d and r['guidance'] != 'none' else '-')
