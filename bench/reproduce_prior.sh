@@ -9,8 +9,9 @@
 # drawn with seed 0 from the in-distribution range (24 goals; 16 with the shift); the held-out
 # evaluation goals of `diffdesign study efficiency` use seed 4242. The tasks without a goal c
 # (ramp, obstacle, bimodal, multitool) get 16 runs a method (run seeds 0-15) and no validation
-# split (there is no c to hold out). Adam is not in the data: a ground-truth gradient costs about
-# 1.2 s a design on this CPU, 5x a CEM run's whole budget per step.
+# split (there is no c to hold out). Adam is not in the data: a ground-truth gradient costs 9-10x
+# a forward rollout (`diffdesign bench grad`), and Adam's best on Contain is worse than random
+# search's at the same calls (BENCHMARKS.md).
 #
 # Usage: bash bench/reproduce_prior.sh [OUT] [TASK ...]   (OUT = data folder, default
 #        data/prior; TASK default: every task)
