@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -140,6 +141,20 @@ def test_campaign_resumes_after_a_crash(tmp_path):
     assert (summary['skipped_complete'], summary['moved_partial'], summary['ran']) == (1, 1, 3)
     assert all(read_run(tmp_path / r.run_id).complete for r in plan_campaign(cfg))
     assert len(list((tmp_path / '.partial').iterdir())) == 1  # kept, not deleted
+
+
+def test_a_complete_bag_of_another_budget_is_an_error_not_reused(tmp_path):
+    cfg = CampaignConfig(tasks=('contain',), methods=('random',), goals_per_task=1, budget=16,
+                         options={'random': {'batch': 8}})
+    run_campaign(cfg, tmp_path, progress=False, simulator=StubSimulator())
+    for other in ({'budget': 32}, {'options': {'random': {'batch': 4}}}):
+        sim = StubSimulator()
+        with pytest.raises(ValueError, match=f'another {next(iter(other))}'):
+            run_campaign(dataclasses.replace(cfg, **other), tmp_path, progress=False,
+                         simulator=sim)
+        assert sim.calls == 0
+    again = run_campaign(cfg, tmp_path, progress=False, simulator=StubSimulator())
+    assert (again['skipped_complete'], again['ran']) == (1, 0)
 
 
 def test_campaign_skips_runs_another_process_has_claimed(tmp_path):

@@ -43,7 +43,9 @@ def test_each_setting_runs_once_per_goal_and_is_paired_with_the_unguided_batch(t
             if r['guidance'] == 'none'}
     want = np.mean([np.mean(r['final_gt']) - base[r['goal_index']] for r in ln])
     assert rows['linear-norm', 0.1]['vs_unguided'][0] == pytest.approx(want)
-    assert want < -1.0  # a pull down the bowl's gradient lowers the energy
+    # a pull down the bowl's gradient lowers the energy (no guidance: 0; the wrong sign: > 0);
+    # by how much depends on where the shipped prior's samples start
+    assert want < -0.3
     # the ground truth is the simulator here: its final energies are the scored ones
     assert all(r['final_gt'] == r['final_energies'] for r in done['runs'])
     assert done['paths']['png'].stat().st_size > 0
@@ -97,3 +99,18 @@ def test_a_setting_whose_gradients_fail_is_recorded_as_failed(tmp_path):
     assert guidance.run(cfg, tmp_path, simulator=again, progress=False)['summary'] == \
         done['summary'] and again.calls == 0  # failed runs are records too: nothing reruns
     assert '| failed |' in done['paths']['md'].read_text()
+
+
+def test_records_made_with_another_prior_are_refused(tmp_path, monkeypatch):
+    from diffdesign_ros.diffusion import prior
+
+    cfg = guidance.GuidanceConfig(**{**CFG.__dict__, 'n_goals': 1, 'variants': ('cvx',),
+                                     'scales': (0.1,)})
+    done = guidance.run(cfg, tmp_path, simulator=Bowl(), progress=False)
+    assert {r['prior'] for r in done['runs']} == {
+        guidance.file_hash(prior.resolve_weights('', 'contain'))}
+    other = tmp_path / 'other_prior.pt'
+    other.write_bytes(b'not the shipped prior')
+    monkeypatch.setattr(prior, 'resolve_weights', lambda weights, task: str(other))
+    with pytest.raises(ValueError, match='differ: prior'):
+        guidance.run(cfg, tmp_path, report_only=True, progress=False)

@@ -4,7 +4,8 @@ The paper trains its prior on optimisation trajectories of Adam and CEM started 
 tools for many task parameters c, of mixed quality. :func:`run_campaign` plans the runs
 (tasks x task parameters c x methods x seeds), gives each a deterministic run id and bag
 directory, and runs the missing ones in process with the same run loop and recorder as the
-design server. It is resumable: a run whose bag is complete is skipped; a run whose bag is
+design server. It is resumable: a run whose bag is complete is skipped (a complete bag of
+another budget, method, seed or options under the same name is an error); a run whose bag is
 incomplete (the campaign was killed) is moved aside to ``<out>/.partial/`` and run again.
 Processes that share one ``out`` split its runs: each run is claimed while it runs
 (:mod:`diffdesign_ros.experiments.claims`), and a run claimed by another live process is skipped.
@@ -13,6 +14,7 @@ Processes that share one ``out`` split its runs: each run is claimed while it ru
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,7 +24,7 @@ from diffdesign_ros.bags import BagError, RunRecorder, move_aside, read_run
 from diffdesign_ros.experiments.claims import busy_label, claim, claim_path
 from diffdesign_ros.experiments.in_process import evaluators, require_gradients
 from diffdesign_ros.optim.methods import get_method
-from diffdesign_ros.optim.run import RunResult, RunSpec, run_optimization
+from diffdesign_ros.optim.run import RunResult, RunSpec, parse_options_json, run_optimization
 from diffdesign_ros.physics.tasks import load_task
 
 
@@ -94,14 +96,30 @@ def plan_campaign(cfg: CampaignConfig) -> list[PlannedRun]:
     return plan
 
 
-def _status(bag: Path) -> str:
-    """``'missing'``, ``'complete'`` or ``'partial'`` (exists but no result / unreadable)."""
+def _status(bag: Path, spec: RunSpec) -> str:
+    """``'missing'``, ``'complete'`` or ``'partial'`` (exists but no result / unreadable).
+
+    Raises ValueError for a complete bag of another run (other method, budget, seed or
+    options): reusing it would put that run into the dataset under this plan's name.
+    """
     if not bag.exists():
         return 'missing'
     try:
-        return 'complete' if read_run(bag).complete else 'partial'
+        log = read_run(bag)
     except BagError:
         return 'partial'
+    if not log.complete:
+        return 'partial'
+    recorded = {'method': log.method, 'budget': log.budget, 'seed': log.seed,
+                'options': parse_options_json(log.options_json)}
+    planned = {'method': spec.method, 'budget': spec.budget, 'seed': spec.seed,
+               'options': json.loads(json.dumps(spec.options))}
+    differ = [k for k in planned if recorded[k] != planned[k]]
+    if differ:
+        raise ValueError(f'{bag} is a complete run with another {", ".join(differ)} '
+                         f'(recorded {[recorded[k] for k in differ]}, planned '
+                         f'{[planned[k] for k in differ]}); use another --out or remove it')
+    return 'complete'
 
 
 def run_campaign(cfg: CampaignConfig, out_dir: str | Path, *, progress: bool = True,
@@ -140,7 +158,7 @@ def run_campaign(cfg: CampaignConfig, out_dir: str | Path, *, progress: bool = T
 
 def _run_planned(item: PlannedRun, bag: Path, sim, summary: dict) -> RunResult | None:
     """Run one claimed run unless its bag is complete (then None); count it in ``summary``."""
-    status = _status(bag)
+    status = _status(bag, item.spec)
     if status == 'complete':
         summary['skipped_complete'] += 1
         summary['bags'].append(str(bag))

@@ -15,7 +15,6 @@ processes on one ``out`` split the work.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -27,7 +26,7 @@ from diffdesign_ros.experiments.baselines import BaselineConfig
 from diffdesign_ros.experiments.baselines import heldout_goals as baseline_goals
 from diffdesign_ros.experiments.claims import claim, claim_path
 from diffdesign_ros.experiments.in_process import evaluators
-from diffdesign_ros.experiments.records import load_record, save_record
+from diffdesign_ros.experiments.records import file_hash, load_record, save_record
 from diffdesign_ros.experiments.reports import save_figure
 from diffdesign_ros.optim.run import RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
@@ -105,10 +104,6 @@ def run_id_of(variant: str, label: str, gi: int) -> str:
     return f'{variant}-{label}-c{gi:02d}'
 
 
-def _file_hash(path: str) -> str:
-    return 'sha256:' + hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
-
-
 def run_settings(cfg: StudyConfig, variant: str, label: str, goal) -> dict:
     """Everything a run's figures depend on (JSON types only), stored with its record.
 
@@ -124,7 +119,7 @@ def run_settings(cfg: StudyConfig, variant: str, label: str, goal) -> dict:
     if method.startswith('diffusion'):
         from diffdesign_ros.diffusion.prior import resolve_weights  # noqa: PLC0415
 
-        settings['prior'] = _file_hash(resolve_weights(opts.get('weights', ''), variant))
+        settings['prior'] = file_hash(resolve_weights(opts.get('weights', ''), variant))
     return json.loads(json.dumps(settings))
 
 

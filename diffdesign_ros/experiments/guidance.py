@@ -25,7 +25,7 @@ import numpy as np
 from diffdesign_ros.diffusion.guidance import GUIDANCE_VARIANTS
 from diffdesign_ros.experiments.efficiency import Curve, heldout_goals
 from diffdesign_ros.experiments.in_process import evaluators
-from diffdesign_ros.experiments.records import load_record, save_record
+from diffdesign_ros.experiments.records import file_hash, load_record, save_record
 from diffdesign_ros.experiments.reports import save_figure
 
 
@@ -113,6 +113,28 @@ def _run_one(settings: dict, gi: int, simulator, ground_truth) -> dict:
             'seconds': time.perf_counter() - start}
 
 
+def _model_settings(backend: str, simulator) -> dict:
+    """Name the weights a run depends on: the shipped Contain prior, and the learned model.
+
+    A record made with other weights is then refused by :func:`.records.load_record` instead
+    of being reported as this prior's. The learned model is the simulator's weights file (the
+    shipped one when there is no simulator yet, as in a report); a stand-in simulator without
+    a file names none.
+    """
+    from diffdesign_ros.diffusion.prior import resolve_weights  # noqa: PLC0415
+
+    names = {'prior': file_hash(resolve_weights('', 'contain'))}
+    if backend == 'learned':
+        if simulator is None:
+            from diffdesign_ros.learned.simulator import DEFAULT_WEIGHTS  # noqa: PLC0415
+
+            weights = DEFAULT_WEIGHTS
+        else:
+            weights = getattr(simulator, 'weights_path', None)
+        names['model'] = None if weights is None else file_hash(weights)
+    return names
+
+
 def run(cfg: GuidanceConfig, out: str | Path, *, simulator=None, ground_truth=None,
         progress: bool = True, report_only: bool = False) -> dict:
     """Run (or only report) the sweep; write ``guidance.{json,md,png}``.
@@ -134,6 +156,7 @@ def run(cfg: GuidanceConfig, out: str | Path, *, simulator=None, ground_truth=No
             from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
 
             ground_truth = GroundTruthSimulator()
+    models = _model_settings(cfg.backend, simulator)
     jobs = [(gi, g, s) for gi, g in enumerate(heldout_goals('contain', cfg.n_goals))
             for s in cfg.settings()]
     it = jobs
@@ -144,7 +167,7 @@ def run(cfg: GuidanceConfig, out: str | Path, *, simulator=None, ground_truth=No
     runs, missing = [], []
     for gi, goal, (variant, scale, steps) in it:
         settings = {'goal': list(goal), 'guidance': variant, 'scale': scale, 'steps': steps,
-                    'batch': cfg.batch, 'backend': cfg.backend}
+                    'batch': cfg.batch, 'backend': cfg.backend, **models}
         name = f'{cfg.backend}-{variant}-w{scale:g}-s{steps}-c{gi:02d}'
         path = out / 'runs' / f'{name}.json'
         record = load_record(path, settings)

@@ -7,8 +7,14 @@ it, and a record measured under other settings is an error, never silently mixed
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
+
+
+def file_hash(path: str | Path) -> str:
+    """Return ``sha256:`` and the first 16 hex digits of a file's hash (names weights)."""
+    return 'sha256:' + hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
 def model_key(tag):
