@@ -5,7 +5,9 @@
 # `train prior --resume` continues a stopped run (rerun this script after a kill).
 #
 # Training data: runs from the flat tool, as the paper's data are: CEM (192 calls, population
-# 16) and random search (64 calls, batches of 16) on the ground truth. Contain's goals c are
+# 16) and random search (batches of 16) on the ground truth. Random search runs 1024 calls a
+# goal on Contain and 64 on the other tasks: Contain's prior trained on 64 ends 0.010 worse
+# after 64 calls on 32 held-out goals (docs/decisions/contain-prior-data.md). Contain's goals c are
 # drawn with seed 0 from the in-distribution range (24 goals; 16 with the shift); the held-out
 # evaluation goals of `diffdesign study efficiency` use seed 4242. The tasks without a goal c
 # (ramp, obstacle, bimodal, multitool) get 16 runs a method (run seeds 0-15) and no validation
@@ -25,14 +27,14 @@ dd=.venv/bin/diffdesign
 weights=diffdesign_ros/diffusion/weights
 for task in "${tasks[@]}"; do
   case $task in
-    contain) runs=(--goals 24); val=(--val-goals 4) ;;
-    contain_shift) runs=(--goals 16); val=(--val-goals 4) ;;
-    *) runs=(--seeds 16); val=(--val-goals 0) ;;
+    contain) runs=(--goals 24); val=(--val-goals 4); random_calls=1024 ;;
+    contain_shift) runs=(--goals 16); val=(--val-goals 4); random_calls=64 ;;
+    *) runs=(--seeds 16); val=(--val-goals 0); random_calls=64 ;;
   esac
   $dd dataset generate --out "$out/bags" --tasks "$task" "${runs[@]}" --methods cem \
     --budget 192 --options '{"cem": {"population": 16}}' --quiet
   $dd dataset generate --out "$out/bags" --tasks "$task" "${runs[@]}" --methods random \
-    --budget 64 --options '{"random": {"batch": 16}}' --quiet
+    --budget "$random_calls" --options '{"random": {"batch": 16}}' --quiet
   $dd dataset build "$out"/bags/"$task"-c*/ --out "$out/$task.npz"
   resume=()
   [ -f "$out/train_$task/checkpoint.pt" ] && resume=(--resume)
