@@ -147,9 +147,10 @@ def test_a_complete_bag_of_another_budget_is_an_error_not_reused(tmp_path):
     cfg = CampaignConfig(tasks=('contain',), methods=('random',), goals_per_task=1, budget=16,
                          options={'random': {'batch': 8}})
     run_campaign(cfg, tmp_path, progress=False, simulator=StubSimulator())
-    for other in ({'budget': 32}, {'options': {'random': {'batch': 4}}}):
+    for other, what in (({'budget': 32}, 'budget'), ({'options': {'random': {'batch': 4}}},
+                        'options'), ({'seed': 1}, 'goal'), ({'backend': 'learned'}, 'backend')):
         sim = StubSimulator()
-        with pytest.raises(ValueError, match=f'another {next(iter(other))}'):
+        with pytest.raises(ValueError, match=f'another {what}'):
             run_campaign(dataclasses.replace(cfg, **other), tmp_path, progress=False,
                          simulator=sim)
         assert sim.calls == 0

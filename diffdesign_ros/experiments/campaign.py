@@ -5,8 +5,9 @@ tools for many task parameters c, of mixed quality. :func:`run_campaign` plans t
 (tasks x task parameters c x methods x seeds), gives each a deterministic run id and bag
 directory, and runs the missing ones in process with the same run loop and recorder as the
 design server. It is resumable: a run whose bag is complete is skipped (a complete bag of
-another budget, method, seed or options under the same name is an error); a run whose bag is
-incomplete (the campaign was killed) is moved aside to ``<out>/.partial/`` and run again.
+another goal, backend, budget, method, seed or options under the same name is an error); a
+run whose bag is incomplete (the campaign was killed) is moved aside to ``<out>/.partial/``
+and run again.
 Processes that share one ``out`` split its runs: each run is claimed while it runs
 (:mod:`diffdesign_ros.experiments.claims`), and a run claimed by another live process is skipped.
 """
@@ -99,8 +100,8 @@ def plan_campaign(cfg: CampaignConfig) -> list[PlannedRun]:
 def _status(bag: Path, spec: RunSpec) -> str:
     """``'missing'``, ``'complete'`` or ``'partial'`` (exists but no result / unreadable).
 
-    Raises ValueError for a complete bag of another run (other method, budget, seed or
-    options): reusing it would put that run into the dataset under this plan's name.
+    Raises ValueError for a complete bag of another run (other goal, backend, method, budget,
+    seed or options): reusing it would put that run into the dataset under this plan's name.
     """
     if not bag.exists():
         return 'missing'
@@ -110,9 +111,11 @@ def _status(bag: Path, spec: RunSpec) -> str:
         return 'partial'
     if not log.complete:
         return 'partial'
-    recorded = {'method': log.method, 'budget': log.budget, 'seed': log.seed,
+    recorded = {'goal': [round(g, 6) for g in log.goal], 'backend': log.backend,
+                'method': log.method, 'budget': log.budget, 'seed': log.seed,
                 'options': parse_options_json(log.options_json)}
-    planned = {'method': spec.method, 'budget': spec.budget, 'seed': spec.seed,
+    planned = {'goal': [round(g, 6) for g in spec.goal or ()], 'backend': spec.backend,
+               'method': spec.method, 'budget': spec.budget, 'seed': spec.seed,
                'options': json.loads(json.dumps(spec.options))}
     differ = [k for k in planned if recorded[k] != planned[k]]
     if differ:
