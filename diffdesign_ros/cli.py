@@ -22,7 +22,6 @@ Examples::
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -270,12 +269,13 @@ def cmd_baselines(args: argparse.Namespace) -> int:
                          checkpoints=tuple(checkpoints), seed=args.seed,
                          backends=backends, budgets=budgets, options=options)
     cfg.validate()
+    from diffdesign_ros.experiments.records import file_hash  # noqa: PLC0415
     from diffdesign_ros.learned.simulator import DEFAULT_WEIGHTS  # noqa: PLC0415
 
     weights = Path(args.weights or DEFAULT_WEIGHTS)
     if not weights.is_file():
         raise ValueError(f'--weights: no such file: {weights}')
-    tag = f'{weights.name} sha256:{hashlib.sha256(weights.read_bytes()).hexdigest()[:16]}'
+    tag = f'{weights.name} {file_hash(weights)}'
     # --report runs nothing: the weights' hash is enough to match the stored runs
     model = None if args.report else make_simulator('learned', weights=str(weights))
     summary = run_baselines(cfg, model, bag_dir=args.bags, runs_dir=Path(args.out) / 'runs',
