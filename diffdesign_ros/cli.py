@@ -410,7 +410,8 @@ def cmd_study(args: argparse.Namespace) -> int:
     variants = args.variants or list(ef.EVERY_TASK if every else ('contain', 'contain_shift'))
     budgets = ([f'adam={ef.ADAM_STUDY_BUDGET}'] if every and 'adam' in methods else []) + (
         args.budget or [])
-    cfg = ef.study_config(methods, budgets, args.options, variants, args.goals)
+    cfg = ef.study_config(methods, budgets, args.options, variants, args.goals,
+                          ef.HELDOUT_SEED if args.goal_seed is None else args.goal_seed)
     out = Path(args.out or ('docs/figures/cost_vs_calls' if every else 'out/efficiency'))
     result = ef.run_study(cfg, out, progress=not args.quiet, report_only=args.report)
     _print_study({**result, 'paths': ef.save(result['runs'], out)})
@@ -426,6 +427,12 @@ def _print_study(done: dict) -> None:
     if done.get('busy'):
         print(f'{len(done["busy"])} run(s) in progress in another process: '
               + ', '.join(done['busy']))
+    if done.get('unverified'):
+        print(f'{len(done["unverified"])} run(s) reported from their records alone: their '
+              'prior files are not here, so the prior each record names is not checked: '
+              + ', '.join(done['unverified'][:6])
+              + (f' and {len(done["unverified"]) - 6} more' if len(done['unverified']) > 6
+                 else ''))
     print(done['paths']['md'].read_text(), end='')
     for kind, path in done['paths'].items():
         print(f'wrote {kind}: {path}')
@@ -513,6 +520,11 @@ def _add_study_parser(sub) -> None:
                    help='tasks (default contain contain_shift; cost-vs-calls: every task)')
     p.add_argument('--goals', type=int,
                    help='held-out goals (or runs) per variant (default 8; guidance 2)')
+    p.add_argument('--goal-seed', type=int,
+                   help='efficiency, cost-vs-calls: seed of the draw of the held-out goals '
+                   '(default 4242, the evaluation goals; the training campaigns use 0). '
+                   'Another seed gives goals of their own, to choose a setting on without '
+                   'choosing on the evaluation goals')
     p.add_argument('--bags', default='data/prior/bags',
                    help='data-quality: folder of the campaign bags (bench/reproduce_prior.sh)')
     p.add_argument('--rounds', type=int, default=4, help='retrain-loop: priors evaluated')

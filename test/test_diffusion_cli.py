@@ -88,6 +88,11 @@ def test_study_records_resume_and_refuse_other_settings(tmp_path):
         ef.run_study(other, tmp_path, simulator=sim, progress=False)
     paths = ef.save(first['runs'], tmp_path / 'report')
     assert paths['png'].stat().st_size > 0 and 'random' in paths['md'].read_text()
+    # another goal seed: goals of their own, not the evaluation goals
+    own = ef.study_config(['random'], ['random=40'], None, ['contain'], 1, seed=777)
+    drawn = ef.run_study(own, tmp_path / 'own', simulator=sim, progress=False)['runs']
+    assert drawn[0]['goal'] == list(ef.heldout_goals('contain', 1, 777)[0])
+    assert drawn[0]['goal'] != first['runs'][0]['goal']
 
 
 class _GradSim(_CountingSim):

@@ -91,3 +91,31 @@ def test_conditioning_resumes_after_a_kill(tmp_path):
     pairs = len(conditioning.CFG_SCALES) * len(conditioning.PERCENTILES)
     done = _kill_and_resume(run, 2 * pairs * 16, 16 * pairs + 40, tmp_path)
     assert np.isfinite([np.mean(r['energies']) for r in done['runs']]).all()
+
+
+def test_a_report_without_the_prior_file_uses_its_records_and_names_them(tmp_path):
+    import shutil
+
+    from diffdesign_ros.diffusion.prior import default_weights
+
+    weights = tmp_path / 'variant.pt'
+    shutil.copy(default_weights('contain'), weights)
+    opts = f'{{"variant": {{"weights": "{weights}", "steps": 4, "particles": 8}}}}'
+    cfg = ef.study_config(['random', 'variant=diffusion_ps'], ['random=16', 'variant=16'],
+                          opts, ['contain'], 1)
+    done = ef.run_study(cfg, tmp_path / 'study', simulator=Bowl(), progress=False)
+    assert not done['unverified'] and len(done['runs']) == 2
+    weights.unlink()  # the variant's weights are not kept, its records are
+    with pytest.raises(ValueError):  # a run cannot be made without them
+        ef.run_study(cfg, tmp_path / 'study', simulator=Bowl(), progress=False)
+    report = ef.run_study(cfg, tmp_path / 'study', progress=False, report_only=True)
+    assert report['runs'] == done['runs'] and not report['missing']
+    assert report['unverified'] == [ef.run_id_of('contain', 'variant', 0)]
+    # any other setting still has to match the record
+    other = ef.study_config(['variant=diffusion_ps'], ['variant=32'], opts, ['contain'], 1)
+    with pytest.raises(ValueError, match='other settings'):
+        ef.run_study(other, tmp_path / 'study', progress=False, report_only=True)
+    # a run never made stays missing
+    more = ef.study_config(['variant=diffusion_ps'], ['variant=16'], opts, ['contain'], 2)
+    assert ef.run_study(more, tmp_path / 'study', progress=False,
+                        report_only=True)['missing'] == [ef.run_id_of('contain', 'variant', 1)]

@@ -107,19 +107,25 @@ def run_id_of(variant: str, label: str, gi: int) -> str:
 def run_settings(cfg: StudyConfig, variant: str, label: str, goal) -> dict:
     """Everything a run's figures depend on (JSON types only), stored with its record.
 
-    A diffusion run's prior is named by the hash of its weights file.
+    A diffusion run's prior is named by the hash of its weights file (ValueError if absent).
     """
-    opts = dict(cfg.options.get(label, {}))
-    method = cfg.method_of(label)
-    settings = {'variant': variant, 'label': label, 'method': method,
-                'goal': None if goal is None else list(goal),
-                'budget': cfg.budget_of(variant, label), 'options': opts}
-    if cfg.keep_designs:
-        settings['keep_designs'] = True
-    if method.startswith('diffusion'):
+    settings = _settings_but_prior(cfg, variant, label, goal)
+    if settings['method'].startswith('diffusion'):
         from diffdesign_ros.diffusion.prior import resolve_weights  # noqa: PLC0415
 
-        settings['prior'] = file_hash(resolve_weights(opts.get('weights', ''), variant))
+        weights = settings['options'].get('weights', '')
+        settings['prior'] = file_hash(resolve_weights(weights, variant))
+    return settings
+
+
+def _settings_but_prior(cfg: StudyConfig, variant: str, label: str, goal) -> dict:
+    """Return a run's settings without its prior's hash (JSON types only)."""
+    settings = {'variant': variant, 'label': label, 'method': cfg.method_of(label),
+                'goal': None if goal is None else list(goal),
+                'budget': cfg.budget_of(variant, label),
+                'options': dict(cfg.options.get(label, {}))}
+    if cfg.keep_designs:
+        settings['keep_designs'] = True
     return json.loads(json.dumps(settings))
 
 
@@ -196,17 +202,20 @@ def run_study(cfg: StudyConfig, out: str | Path, *, simulator=None, progress: bo
         from tqdm import tqdm  # noqa: PLC0415
 
         it = tqdm(jobs, desc='study', unit='run')
-    runs, missing, busy = [], [], []
+    runs, missing, busy, unverified = [], [], [], []
     for variant, label, gi, goal in it:
         run_id = run_id_of(variant, label, gi)
+        path = runs_dir / f'{run_id}.json'
         try:
             settings = run_settings(cfg, variant, label, goal)
         except ValueError:  # a diffusion run whose prior is not there (yet)
             if not report_only:
                 raise
-            missing.append(run_id)
-            continue
-        path = runs_dir / f'{run_id}.json'
+            settings = _record_of_absent_prior(path, cfg, variant, label, goal)
+            if settings is None:
+                missing.append(run_id)
+                continue
+            unverified.append(run_id)
         run = load_record(path, settings)
         if run is None and report_only:
             missing.append(run_id)
@@ -221,7 +230,26 @@ def run_study(cfg: StudyConfig, out: str | Path, *, simulator=None, progress: bo
         runs.append({**settings, 'goal_index': gi, **run})
         if progress:
             it.set_postfix(run=run_id, best=f'{run["best"][-1]:.3f}')
-    return {'runs': runs, 'missing': missing, 'busy': busy}
+    return {'runs': runs, 'missing': missing, 'busy': busy, 'unverified': unverified}
+
+
+def _record_of_absent_prior(path: Path, cfg: StudyConfig, variant: str, label: str,
+                            goal) -> dict | None:
+    """Return the settings of a finished run whose prior file is not here (report only).
+
+    The record is taken if every setting but the prior's hash matches, and that hash is the
+    record's own: a report from records alone (the weights of a study's variants need not be
+    kept) names these runs as unverified. None: no such record.
+    """
+    if not path.is_file():
+        return None
+    try:
+        stored = json.loads(path.read_text())['settings']
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f'{path}: not a baseline run record ({exc}); remove it') from None
+    if not isinstance(stored, dict) or 'prior' not in stored:
+        return None
+    return {**_settings_but_prior(cfg, variant, label, goal), 'prior': stored['prior']}
 
 
 def best_at(run: dict, calls: int) -> float:
@@ -319,8 +347,13 @@ ADAM_STUDY_BUDGET = 64
 
 
 def study_config(methods: list[str], budgets: list[str] | None, options: str | None,
-                 variants: list[str], n_goals: int) -> StudyConfig:
-    """Build a config from command-line items (``LABEL=METHOD``, ``LABEL=CALLS``, JSON)."""
+                 variants: list[str], n_goals: int,
+                 seed: int = HELDOUT_SEED) -> StudyConfig:
+    """Build a config from command-line items (``LABEL=METHOD``, ``LABEL=CALLS``, JSON).
+
+    ``seed`` draws the held-out goals (default: the evaluation goals, 4242; another seed gives
+    a separate set, e.g. to choose between priors without touching the evaluation goals).
+    """
     labels, specs = [], {}
     for item in methods:
         label, _, method = item.partition('=')
@@ -343,7 +376,7 @@ def study_config(methods: list[str], budgets: list[str] | None, options: str | N
     opts = {label: dict(given.get(label, DEFAULT_OPTIONS.get(specs.get(label, label), {})))
             for label in labels}
     cfg = StudyConfig(variants=tuple(variants), methods=tuple(labels), budgets=budget,
-                      options=opts, specs=specs, n_goals=n_goals)
+                      options=opts, specs=specs, n_goals=n_goals, seed=int(seed))
     cfg.validate()
     return cfg
 
