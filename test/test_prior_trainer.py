@@ -263,6 +263,27 @@ def test_a_retrain_writes_a_new_version_whose_file_loads(bags, prior_file, tmp_p
     assert json.loads(v2.to_json())['path'] == str(v2.path)
 
 
+def test_the_same_fine_tuning_on_the_same_data_writes_the_same_file(bags, prior_file,
+                                                                    tmp_path):
+    import hashlib
+    import time as clock
+
+    import torch
+
+    fine = retrain.FinetuneConfig(steps=20, batch=32, seed=3)
+    ds = build_dataset(bags['gt'])
+    base = Prior.load(prior_file)
+    torch.set_num_threads(1)
+    first = retrain.finetune_prior(base, ds, fine).save(tmp_path / 'a.pt')
+    clock.sleep(1.1)  # a clock in the file would differ now
+    second = retrain.finetune_prior(base, ds, fine).save(tmp_path / 'b.pt')
+    digest = [hashlib.sha256(p.read_bytes()).hexdigest() for p in (first, second)]
+    assert digest[0] == digest[1]
+    # the round names its data; other data name another
+    other = retrain.finetune_prior(base, build_dataset(bags['gt'][:2]), fine)
+    assert other.meta['finetune'][-1]['data'] != Prior.load(first).meta['finetune'][-1]['data']
+
+
 # -------------------------------------------------------------------------------- SIGKILL
 def _write_until_killed(weights_dir: Path, prior: Prior, kill_at: int) -> int:
     """Write one version in a forked child that SIGKILLs itself before its ``kill_at``-th step.

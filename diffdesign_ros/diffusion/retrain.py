@@ -523,6 +523,7 @@ def finetune_prior(prior: Prior, ds: Dataset, cfg: FinetuneConfig | None = None)
     PriorError if ``ds`` does not fit the prior.
     """
     from diffdesign_ros.diffusion.train import (  # noqa: PLC0415
+        _data_hash,
         _loss,
         examples_from,
         percentile_range,
@@ -576,10 +577,11 @@ def finetune_prior(prior: Prior, ds: Dataset, cfg: FinetuneConfig | None = None)
     new_lo, new_hi = percentile_range(ds.percentiles)
     old_lo, old_hi = prior.percentile_range
     meta['percentile_range'] = [min(old_lo, new_lo), max(old_hi, new_hi)]
+    # the data's hash, not a wall-clock time: the same round on the same data makes the same
+    # file, so a script reproduces fine-tuned weights bit for bit
     meta['finetune'] = [*meta.get('finetune', []), {
         **asdict(cfg), 'examples': int(n), 'runs': len(ds.runs),
-        'final_loss': float(loss.item()), 'time': time.strftime('%Y-%m-%dT%H:%M:%SZ',
-                                                                  time.gmtime())}]
+        'final_loss': float(loss.item()), 'data': _data_hash(ex)}]
     for p in ema.parameters():
         p.requires_grad_(False)
     return Prior(ema.eval(), prior.sde, list(prior.task_names), prior.lower.copy(),
