@@ -1,17 +1,30 @@
 #!/usr/bin/env bash
 # Contain without shift on 32 held-out goals (seed 4242; the first 8 are the cost-vs-calls
 # study's): CEM and random search to 1000 calls, the shipped prior's `diffusion` and
-# `diffusion_ps` to 64, and the same two methods with the prior shipped before it
-# (`*_256`: trained on 256 designs a goal, CEM 192 + random search 64; kept as
-# docs/figures/contain_32_goals/prior_contain_256.pt). Eight goals cannot tell a
-# difference of 0.005 from 0; 32 can. Resumable: records in docs/figures/contain_32_goals/runs/
-# are reused, rerun after a kill; two processes split the runs. About 45 min on 2 cores.
+# `diffusion_ps` to 64, and the same two methods with three other priors:
+#   *_256   the prior shipped before the deeper data (256 designs a goal, CEM 192 + random
+#           search 64; kept as docs/figures/contain_32_goals/prior_contain_256.pt)
+#   *_base  the shipped recipe before its two fine-tuning rounds (10000 steps, 4 goals held
+#           out; bench/reproduce_prior.sh writes data/prior/prior_contain_base.pt)
+#   *_30k   the same trained 30000 steps (bench/contain_prior_selection.sh writes it)
+# A label whose file is not here is run where it is and reported from its records alone.
+# Eight goals cannot tell a difference of 0.005 from 0; 32 can. Resumable: records in
+# docs/figures/contain_32_goals/runs/ are reused, rerun after a kill; two processes split the
+# runs. About 45 min on 2 cores.
 #
 # Usage: bash bench/contain_32_goals.sh [--report]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 old='{"weights": "docs/figures/contain_32_goals/prior_contain_256.pt"}'
+labels=(cem random diffusion diffusion_ps diffusion_256=diffusion diffusion_ps_256=diffusion_ps)
+options="\"diffusion_256\": $old, \"diffusion_ps_256\": $old"
+for pair in base:data/prior/prior_contain_base.pt 30k:data/selftrain/len/prior_s30000_v4.pt; do
+  tag=${pair%%:*} file=${pair#*:}
+  if [ -f "$file" ] || [ "${1:-}" = --report ]; then
+    labels+=(diffusion_$tag=diffusion diffusion_ps_$tag=diffusion_ps)
+    options+=", \"diffusion_$tag\": {\"weights\": \"$file\"}"
+    options+=", \"diffusion_ps_$tag\": {\"weights\": \"$file\"}"
+  fi
+done
 .venv/bin/diffdesign study cost-vs-calls --out docs/figures/contain_32_goals --variants contain \
-  --goals 32 --quiet --methods cem random diffusion diffusion_ps diffusion_256=diffusion \
-  diffusion_ps_256=diffusion_ps --options "{\"diffusion_256\": $old, \"diffusion_ps_256\": $old}" \
-  "$@"
+  --goals 32 --quiet --methods "${labels[@]}" --options "{$options}" "$@"

@@ -11,7 +11,11 @@
 # drawn with seed 0 from the in-distribution range (24 goals; 16 with the shift); the held-out
 # evaluation goals of `diffdesign study efficiency` use seed 4242. The tasks without a goal c
 # (ramp, obstacle, bimodal, multitool) get 16 runs a method (run seeds 0-15) and no validation
-# split (there is no c to hold out). Adam is not in the data: a ground-truth gradient costs 9-10x
+# split (there is no c to hold out). Each prior trains 10000 steps with its validation goals
+# held out; Contain's is then fine-tuned twice on every goal, the validation goals included:
+# on 16 goals of their own (seed 777, bench/contain_prior_selection.sh) and on the 32
+# evaluation goals this lowers the best after 64 calls and leaves the typical sample no worse
+# (docs/decisions/contain-prior-data.md). Adam is not in the data: a ground-truth gradient costs 9-10x
 # a forward rollout (`diffdesign bench grad`), and Adam's best on Contain is worse than random
 # search's at the same calls (BENCHMARKS.md).
 #
@@ -27,10 +31,12 @@ dd=.venv/bin/diffdesign
 weights=diffdesign_ros/diffusion/weights
 for task in "${tasks[@]}"; do
   case $task in
-    contain) runs=(--goals 24); val=(--val-goals 4); random_calls=1024 ;;
-    contain_shift) runs=(--goals 16); val=(--val-goals 4); random_calls=64 ;;
-    *) runs=(--seeds 16); val=(--val-goals 0); random_calls=64 ;;
+    contain) runs=(--goals 24); val=(--val-goals 4); random_calls=1024; finetunes=2 ;;
+    contain_shift) runs=(--goals 16); val=(--val-goals 4); random_calls=64; finetunes=0 ;;
+    *) runs=(--seeds 16); val=(--val-goals 0); random_calls=64; finetunes=0 ;;
   esac
+  prior=$weights/prior_$task.pt
+  [ "$finetunes" -gt 0 ] && prior=$out/prior_${task}_base.pt
   $dd dataset generate --out "$out/bags" --tasks "$task" "${runs[@]}" --methods cem \
     --budget 192 --options '{"cem": {"population": 16}}' --quiet
   $dd dataset generate --out "$out/bags" --tasks "$task" "${runs[@]}" --methods random \
@@ -39,6 +45,15 @@ for task in "${tasks[@]}"; do
   resume=()
   [ -f "$out/train_$task/checkpoint.pt" ] && resume=(--resume)
   $dd train prior --data "$out/$task.npz" --run-dir "$out/train_$task" "${val[@]}" \
-    --out "$weights/prior_$task.pt" "${resume[@]}"
+    --out "$prior" "${resume[@]}"
+  # fine-tuning on every goal's bags, the validation goals' included (2000 steps at the
+  # prior_trainer's learning rates, seeds 1, 2, ...)
+  for ((r = 1; r <= finetunes; r++)); do
+    next=$out/prior_${task}_ft$r.pt
+    [ "$r" -eq "$finetunes" ] && next=$weights/prior_$task.pt
+    $dd train prior --bags "$out"/bags/"$task"-c*/ --init-from "$prior" --seed "$r" \
+      --steps 2000 --batch 256 --lr 3e-4 --lr-final 3e-5 --ema 0.99 --quiet --out "$next"
+    prior=$next
+  done
 done
 sha256sum "$weights"/prior_*.pt
