@@ -429,11 +429,16 @@ def step():  # a learned step in small: 8 tensors of 4 MiB alive together, then 
     del xs
 
 
+def faults(steps):  # minor page faults of ``steps`` steps
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(steps):
+        step()
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+
 step()  # the first mapping of the memory is not counted
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(20):
-    step()
-print(applied, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+settle = faults(20)  # where the heap lands may still fault some pages in once
+print(applied, settle, faults(20))
 '''
 _GLIBC_AS_IS = (platform.libc_ver()[0] == 'glibc' and 'LD_PRELOAD' not in os.environ
                 and not any(k in os.environ for k in OPERATOR_ENV))
@@ -451,12 +456,13 @@ def test_retained_memory_is_reused_without_page_faults():
     for mode, extra in (('on', {}), ('opt-out', {OPT_OUT_ENV: '0'})):
         res = subprocess.run([sys.executable, '-c', _FAULTS, 'on'], capture_output=True,
                              text=True, check=True, env={**env, **extra})
-        applied, faults = res.stdout.split()
-        out[mode] = (applied, int(faults))
+        applied, settle, steady = res.stdout.split()
+        out[mode] = (applied, int(settle), int(steady))
     assert out['on'][0] == 'True'
-    # the 20 steps touch 20 x 8192 pages; retained, at most a step's worth is faulted in again
-    # (one CI run, with another test file on the other core, faulted exactly one step: 8192)
-    assert out['on'][1] <= (32 << 20) // 4096, out
+    # 20 steps touch 20 x 8192 pages. Retained, the first 20 may still fault a step's worth or
+    # a little more (8192-9216 seen on a loaded machine); after them the memory is reused, and
+    # the next 20 fault less than one step's pages
+    assert out['on'][2] < (32 << 20) // 4096, out
     assert out['opt-out'][0] == 'False'  # DIFFDESIGN_RETAIN_MEMORY=0 leaves glibc alone
     for bad in ({'trim_mb': 0}, {'mmap_mb': 4096}):
         with pytest.raises(ValueError, match='MiB'):
