@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from diffdesign_ros.experiments.efficiency import best_at
+
 BASELINES = ('random', 'cem')
 
 
@@ -48,18 +50,12 @@ def load_runs(study: Path, variant: str = '') -> dict[str, dict[int, dict]]:
     return by
 
 
-def best_after(run: dict, calls: int) -> float:
-    """Best energy after at most ``calls`` calls (NaN before the first batch)."""
-    c, b = np.asarray(run['calls']), np.asarray(run['best'])
-    return float(b[c <= calls][-1]) if (c <= calls).any() else float('nan')
-
-
 def figures(run: dict, label: str, args: argparse.Namespace) -> dict[str, float]:
     """Return the run's figures by name."""
     calls = args.baseline_calls if label in BASELINES else args.calls
     first = np.asarray(run.get('energies', [])[:args.first], float)
     nan = float('nan')
-    return {f'best@{calls}': best_after(run, calls),
+    return {f'best@{calls}': best_at(run, calls),
             f'mean of first {args.first}': float(first.mean()) if first.size else nan,
             f'median of first {args.first}': float(np.median(first)) if first.size else nan}
 
