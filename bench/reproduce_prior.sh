@@ -15,9 +15,9 @@
 # held out; Contain's is then fine-tuned twice on every goal, the validation goals included:
 # on 16 goals of their own (seed 777, bench/contain_prior_selection.sh) and on the 32
 # evaluation goals this lowers the best after 64 calls and leaves the typical sample no worse
-# (docs/decisions/contain-prior-data.md). Adam is not in the data: a ground-truth gradient costs 9-10x
-# a forward rollout (`diffdesign bench grad`), and Adam's best on Contain is worse than random
-# search's at the same calls (BENCHMARKS.md).
+# (docs/decisions/contain-prior-data.md). Adam is not in the data: a ground-truth gradient
+# costs 9-10x a forward rollout (`diffdesign bench grad`), and Adam's best on Contain is worse
+# than random search's at the same calls (BENCHMARKS.md).
 #
 # Usage: bash bench/reproduce_prior.sh [OUT] [TASK ...]   (OUT = data folder, default
 #        data/prior; TASK default: every task)

@@ -418,21 +418,24 @@ def cmd_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def _first_names(ids: list[str], most: int = 6) -> str:
+    """Return the first ``most`` run ids and how many more there are."""
+    more = f' and {len(ids) - most} more' if len(ids) > most else ''
+    return ', '.join(ids[:most]) + more
+
+
 def _print_study(done: dict) -> None:
     """Print what is not finished (or runs elsewhere), the study's table and its files."""
-    names = done['missing']
-    if names:
-        print(f'{len(names)} run(s) not finished yet, left out: ' + ', '.join(names[:6])
-              + (f' and {len(names) - 6} more' if len(names) > 6 else ''))
+    if done['missing']:
+        print(f'{len(done["missing"])} run(s) not finished yet, left out: '
+              + _first_names(done['missing']))
     if done.get('busy'):
         print(f'{len(done["busy"])} run(s) in progress in another process: '
               + ', '.join(done['busy']))
     if done.get('unverified'):
         print(f'{len(done["unverified"])} run(s) reported from their records alone: their '
               'prior files are not here, so the prior each record names is not checked: '
-              + ', '.join(done['unverified'][:6])
-              + (f' and {len(done["unverified"]) - 6} more' if len(done['unverified']) > 6
-                 else ''))
+              + _first_names(done['unverified']))
     print(done['paths']['md'].read_text(), end='')
     for kind, path in done['paths'].items():
         print(f'wrote {kind}: {path}')
