@@ -318,3 +318,26 @@ def test_one_step_decoder_shares_the_sampler_signature():
     x1 = torch.randn((4, 3), dtype=torch.float64)
     cond = Cond.repeat(0, (0, 0), True, 0.0, 4, dtype=torch.float64)
     assert torch.allclose(one_step(m, SDE, x1, cond, 5), ddim_sample(m, SDE, x1, cond, 1))
+
+
+def test_top_design_weights_give_their_share_of_each_batch():
+    from diffdesign_ros.diffusion.train import draw_batch, top_weights
+
+    pct = np.arange(1000) / 1000.0  # 11 examples at or below 0.01
+    w = top_weights(pct, 0.01, 0.35)
+    top = pct <= 0.01
+    assert w[top].sum() / w.sum() == pytest.approx(0.35, abs=1e-12)
+    assert torch.all(w[~torch.as_tensor(top)] == 1.0)
+    idx = draw_batch(len(pct), 20000, torch.Generator().manual_seed(0), w)
+    assert top[idx.numpy()].mean() == pytest.approx(0.35, abs=0.02)  # 6 standard errors
+    # off: no weights, and the draws are the uniform ones of before
+    assert top_weights(pct, 0.0, 0.0) is None
+    assert torch.equal(draw_batch(1000, 64, torch.Generator().manual_seed(1), None),
+                       torch.randint(1000, (64,), generator=torch.Generator().manual_seed(1)))
+    for bad in ((0.01, 0.0), (0.0, 0.3), (0.01, 1.0), (-0.1, 0.3)):
+        with pytest.raises(ValueError):
+            top_weights(pct, *bad)
+    with pytest.raises(ValueError, match='needs some on each side'):
+        top_weights(pct + 0.5, 0.01, 0.35)  # no top design at all
+    with pytest.raises(ValueError, match='needs some on each side'):
+        top_weights(np.zeros(10), 0.01, 0.35)  # nothing but top designs

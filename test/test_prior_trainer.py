@@ -284,6 +284,20 @@ def test_the_same_fine_tuning_on_the_same_data_writes_the_same_file(bags, prior_
     assert other.meta['finetune'][-1]['data'] != Prior.load(first).meta['finetune'][-1]['data']
 
 
+def test_a_fine_tuning_round_records_its_top_design_share_only_when_it_uses_one(bags,
+                                                                               prior_file):
+    ds = build_dataset(bags['gt'])
+    base = Prior.load(prior_file)
+    plain = retrain.finetune_prior(base, ds, retrain.FinetuneConfig(steps=5, batch=16))
+    assert 'top_share' not in plain.meta['finetune'][-1]  # rounds without keep their records
+    top = retrain.finetune_prior(base, ds, retrain.FinetuneConfig(
+        steps=5, batch=16, top_percentile=0.1, top_share=0.5))
+    assert top.meta['finetune'][-1]['top_share'] == 0.5
+    assert top.meta['finetune'][-1]['top_percentile'] == 0.1
+    with pytest.raises(ValueError, match='set both or neither'):
+        retrain.finetune_prior(base, ds, retrain.FinetuneConfig(steps=5, top_share=0.5))
+
+
 # -------------------------------------------------------------------------------- SIGKILL
 def _write_until_killed(weights_dir: Path, prior: Prior, kill_at: int) -> int:
     """Write one version in a forked child that SIGKILLs itself before its ``kill_at``-th step.

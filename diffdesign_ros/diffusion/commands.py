@@ -42,7 +42,8 @@ def cmd_train_prior(args: argparse.Namespace) -> int:
 
         cfg = FinetuneConfig(steps=args.steps, batch=args.batch, lr=args.lr,
                              lr_final=min(args.lr_final, args.lr), ema=args.ema,
-                             p_uncond=args.p_uncond, seed=args.seed)
+                             p_uncond=args.p_uncond, seed=args.seed,
+                             top_percentile=args.top_percentile, top_share=args.top_share)
         prior = finetune_prior(Prior.load(args.init_from), ds, cfg)
         path = prior.save(args.out)
         last = prior.meta['finetune'][-1]
@@ -53,7 +54,8 @@ def cmd_train_prior(args: argparse.Namespace) -> int:
     cfg = PriorTrainConfig(steps=args.steps, batch=args.batch, lr=args.lr,
                            lr_final=args.lr_final, ema=args.ema, p_uncond=args.p_uncond,
                            hidden=args.hidden, layers=args.layers, embed=args.embed,
-                           val_goals=args.val_goals, val_every=args.val_every, seed=args.seed)
+                           val_goals=args.val_goals, val_every=args.val_every, seed=args.seed,
+                           top_percentile=args.top_percentile, top_share=args.top_share)
     prior = train_prior(ds, cfg, args.run_dir, resume=args.resume, progress=not args.quiet)
     path = prior.save(args.out)
     last = prior.meta['history'][-1] if prior.meta['history'] else {}
@@ -121,7 +123,8 @@ def add_train_parser(tsub) -> None:
     p.add_argument('--init-from', metavar='PRIOR',
                    help='fine-tune this prior file instead of training a new one (what the '
                    'prior_trainer node does: --steps, --batch, --lr, --lr-final, --ema, '
-                   '--p-uncond, --seed apply; the model options are the file\'s)')
+                   '--p-uncond, --seed, --top-percentile, --top-share apply; the model '
+                   'options are the file\'s)')
     p.add_argument('--out', required=True, help='output prior file (.pt)')
     p.add_argument('--run-dir', default='out/prior_train', help='checkpoint folder')
     p.add_argument('--resume', action='store_true', help='continue from --run-dir')
@@ -139,6 +142,13 @@ def add_train_parser(tsub) -> None:
                    help='goals c (with all their designs) held out for validation')
     p.add_argument('--val-every', type=int, default=1000)
     p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--top-percentile', type=float, default=0.0,
+                   help='with --top-share: designs at or below this cost percentile of their '
+                   'goal are the top designs (default 0: batches drawn uniformly)')
+    p.add_argument('--top-share', type=float, default=0.0,
+                   help='expected share of the top designs in each batch, e.g. 0.35 with '
+                   '--top-percentile 0.01 (percentile 0, what sampling asks for, is 1 %% of '
+                   'uniform batches)')
     p.add_argument('--threads', type=int, default=1, help='torch threads (0: torch default)')
     p.add_argument('--quiet', action='store_true')
     p.set_defaults(func=cmd_train_prior)

@@ -493,6 +493,9 @@ class FinetuneConfig:
         p_uncond: probability of the null condition (classifier-free guidance dropout).
         grad_clip: clip of the gradient norm.
         seed: seed of batches and noise.
+        top_percentile: with ``top_share``, the cost percentile of the top designs (0: off).
+        top_share: their expected share of each batch
+            (:func:`~diffdesign_ros.diffusion.train.top_weights`).
 
     """
 
@@ -504,15 +507,20 @@ class FinetuneConfig:
     p_uncond: float = 0.15
     grad_clip: float = 1.0
     seed: int = 0
+    top_percentile: float = 0.0
+    top_share: float = 0.0
 
     def validate(self) -> None:
         """Raise ValueError for settings a round cannot use."""
+        from diffdesign_ros.diffusion.train import check_top  # noqa: PLC0415
+
         if self.steps < 1 or self.batch < 1:
             raise ValueError('steps and batch must be >= 1')
         if not 0 < self.lr_final <= self.lr:
             raise ValueError('need 0 < lr_final <= lr')
         if not 0 <= self.ema < 1 or not 0 <= self.p_uncond < 1:
             raise ValueError('ema and p_uncond must be in [0, 1)')
+        check_top(self.top_percentile, self.top_share)
 
 
 def finetune_prior(prior: Prior, ds: Dataset, cfg: FinetuneConfig | None = None) -> Prior:
@@ -525,8 +533,11 @@ def finetune_prior(prior: Prior, ds: Dataset, cfg: FinetuneConfig | None = None)
     from diffdesign_ros.diffusion.train import (  # noqa: PLC0415
         _data_hash,
         _loss,
+        config_record,
+        draw_batch,
         examples_from,
         percentile_range,
+        top_weights,
     )
 
     cfg = cfg or FinetuneConfig()
@@ -552,13 +563,14 @@ def finetune_prior(prior: Prior, ds: Dataset, cfg: FinetuneConfig | None = None)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     n = len(ex.x)
+    weights = top_weights(ex.cond.percentile.numpy(), cfg.top_percentile, cfg.top_share)
     loss = torch.zeros(())
     for step in range(cfg.steps):
         frac = step / max(1, cfg.steps - 1)
         lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * frac))
         for group in opt.param_groups:
             group['lr'] = lr
-        idx = torch.randint(n, (cfg.batch,), generator=gen)
+        idx = draw_batch(n, cfg.batch, gen, weights)
         loss = _loss(model, prior.sde, ex.take(idx), gen, cfg.p_uncond)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -580,7 +592,7 @@ def finetune_prior(prior: Prior, ds: Dataset, cfg: FinetuneConfig | None = None)
     # the data's hash, not a wall-clock time: the same round on the same data makes the same
     # file, so a script reproduces fine-tuned weights bit for bit
     meta['finetune'] = [*meta.get('finetune', []), {
-        **asdict(cfg), 'examples': int(n), 'runs': len(ds.runs),
+        **config_record(cfg), 'examples': int(n), 'runs': len(ds.runs),
         'final_loss': float(loss.item()), 'data': _data_hash(ex)}]
     for p in ema.parameters():
         p.requires_grad_(False)

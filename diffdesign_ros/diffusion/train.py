@@ -49,6 +49,10 @@ class PriorTrainConfig:
         val_goals: (task, c) groups held out for validation (0: none).
         val_every: steps between validations and checkpoints.
         seed: seed of initialisation, batches, noise and the validation split.
+        top_percentile: with ``top_share``, the cost percentile at or below which an example
+            is one of the top designs of its goal (0: every example is drawn alike).
+        top_share: expected share of the top designs in each batch (0: their share in the
+            data; see :func:`top_weights`).
 
     """
 
@@ -65,6 +69,8 @@ class PriorTrainConfig:
     val_goals: int = 4
     val_every: int = 1000
     seed: int = 0
+    top_percentile: float = 0.0
+    top_share: float = 0.0
 
     def validate(self) -> None:
         """Raise ValueError for settings a run cannot use."""
@@ -77,6 +83,59 @@ class PriorTrainConfig:
             raise ValueError('ema and p_uncond must be in [0, 1)')
         if self.val_goals < 0:
             raise ValueError(f'val_goals must be >= 0, got {self.val_goals}')
+        check_top(self.top_percentile, self.top_share)
+
+
+def check_top(top_percentile: float, top_share: float) -> None:
+    """Raise ValueError unless both are off (0) or both in (0, 1)."""
+    if not (0 <= top_percentile < 1 and 0 <= top_share < 1):
+        raise ValueError(f'top_percentile and top_share must be in [0, 1), got '
+                         f'{top_percentile} and {top_share}')
+    if (top_percentile > 0) != (top_share > 0):
+        raise ValueError('top_percentile and top_share go together: set both or neither')
+
+
+def top_weights(percentiles: np.ndarray, top_percentile: float,
+                top_share: float) -> torch.Tensor | None:
+    """Batch-sampling weights ``[M]`` that give the top designs ``top_share`` of a batch.
+
+    Examples with a cost percentile ``<= top_percentile`` (the best designs of their goal c)
+    get weight ``f``, the others 1, with ``f`` chosen so that they make up ``top_share`` of the
+    draws in expectation: ``f n_top / (f n_top + n_rest) = top_share``. A prior conditioned on
+    percentile 0 is asked for these designs, yet uniform batches show it a percentile below
+    0.01 in 1 % of its examples. None (uniform draws) when ``top_share`` is 0. ValueError when
+    no example, or every example, is a top design.
+    """
+    check_top(top_percentile, top_share)
+    if top_share == 0:
+        return None
+    top = np.asarray(percentiles, np.float64) <= top_percentile
+    n_top, n_rest = int(top.sum()), int((~top).sum())
+    if n_top == 0 or n_rest == 0:
+        raise ValueError(f'{n_top} of {top.size} examples have a cost percentile <= '
+                         f'{top_percentile}: top_share needs some on each side')
+    f = top_share * n_rest / ((1 - top_share) * n_top)
+    return torch.as_tensor(np.where(top, f, 1.0), dtype=torch.float64)
+
+
+def draw_batch(n: int, batch: int, gen: torch.Generator,
+               weights: torch.Tensor | None) -> torch.Tensor:
+    """Draw ``batch`` indices of ``n`` examples, uniformly or by ``weights`` ``[n]``."""
+    if weights is None:
+        return torch.randint(n, (batch,), generator=gen)
+    return torch.multinomial(weights, batch, replacement=True, generator=gen)
+
+
+def config_record(cfg) -> dict:
+    """Return a training config's settings as a dict, the top-design sampling only where on.
+
+    Files trained without it keep their earlier records (and bytes) this way.
+    """
+    d = asdict(cfg)
+    if not d.get('top_share'):
+        d.pop('top_percentile', None)
+        d.pop('top_share', None)
+    return d
 
 
 @dataclass
@@ -202,7 +261,7 @@ def train_prior(ds: Dataset, cfg: PriorTrainConfig, run_dir: str | Path, *,
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     step, history = 0, []
-    ident = {'config': asdict(cfg), 'sde': asdict(sde), 'data': _data_hash(ex)}
+    ident = {'config': config_record(cfg), 'sde': asdict(sde), 'data': _data_hash(ex)}
     ckpt = run_dir / 'checkpoint.pt'
     if resume:
         if not ckpt.is_file():
@@ -223,12 +282,13 @@ def train_prior(ds: Dataset, cfg: PriorTrainConfig, run_dir: str | Path, *,
 
         bar = tqdm(total=cfg.steps, initial=step, desc='train prior', unit='step')
     n_train = len(train_ex.x)
+    weights = top_weights(train_ex.cond.percentile.numpy(), cfg.top_percentile, cfg.top_share)
     while step < cfg.steps:
         frac = step / max(1, cfg.steps - 1)
         lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * frac))
         for group in opt.param_groups:
             group['lr'] = lr
-        idx = torch.randint(n_train, (cfg.batch,), generator=gen)
+        idx = draw_batch(n_train, cfg.batch, gen, weights)
         loss = _loss(model, sde, train_ex.take(idx), gen, cfg.p_uncond)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -257,9 +317,10 @@ def train_prior(ds: Dataset, cfg: PriorTrainConfig, run_dir: str | Path, *,
     lo = feats[has_goal].min(0) if has_goal.any() else np.full(2, np.nan)
     hi = feats[has_goal].max(0) if has_goal.any() else np.full(2, np.nan)
     val_groups = sorted({str(k) for k in np.unique(ex.group[is_val])})
-    meta = {'train': asdict(cfg), 'examples': int(n_train), 'val_examples': int(len(val_ex.x)),
-            'val_groups': val_groups, 'history': history, 'data': ident['data'],
-            'runs': len(ds.runs), 'percentile_range': percentile_range(ds.percentiles)}
+    meta = {'train': config_record(cfg), 'examples': int(n_train),
+            'val_examples': int(len(val_ex.x)), 'val_groups': val_groups, 'history': history,
+            'data': ident['data'], 'runs': len(ds.runs),
+            'percentile_range': percentile_range(ds.percentiles)}
     for p in ema.parameters():
         p.requires_grad_(False)
     return Prior(ema.eval(), sde, list(ds.task_names), scaler.lower, scaler.upper, lo, hi, meta)
