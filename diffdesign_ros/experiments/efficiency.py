@@ -282,7 +282,8 @@ def plot(runs: list[dict], path: str | Path, checkpoints: tuple[int, ...]) -> Pa
     summary = summarise(runs, checkpoints)
     variants = sorted({r['variant'] for r in runs})
     labels = sorted({r['label'] for r in runs})
-    colours = {m: plt.get_cmap('tab10')(i % 10) for i, m in enumerate(labels)}  # one per method
+    cmap, n = (plt.get_cmap('tab10'), 10) if len(labels) <= 10 else (plt.get_cmap('tab20'), 20)
+    colours = {m: cmap(i % n) for i, m in enumerate(labels)}  # one per method, none repeated
     cols = min(3, max(1, len(variants)))
     rows = -(-max(1, len(variants)) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(6.2 * cols, 4.3 * rows), squeeze=False)
