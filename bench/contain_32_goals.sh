@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # Contain without shift on 32 held-out goals (seed 4242; the first 8 are the cost-vs-calls
 # study's): CEM and random search to 1000 calls, the shipped prior's `diffusion` and
-# `diffusion_ps` to 64, and the same two methods with three other priors:
+# `diffusion_ps` to 64, and the same two methods with four other priors:
 #   *_256   the prior shipped before the deeper data (256 designs a goal, CEM 192 + random
 #           search 64; kept as docs/figures/contain_32_goals/prior_contain_256.pt)
-#   *_base  the shipped recipe before its two fine-tuning rounds (10000 steps, 4 goals held
+#   *_base  the shipped recipe before its fine-tuning rounds (10000 steps, 4 goals held
 #           out; bench/reproduce_prior.sh writes data/prior/prior_contain_base.pt)
 #   *_30k   the same trained 30000 steps (bench/contain_prior_selection.sh writes it)
+#   *_ft2   the shipped recipe before its last fine-tuning round, the one weighted toward each
+#           goal's best designs (bench/reproduce_prior.sh writes data/prior/prior_contain_ft2.pt)
 # A label whose file is not here is run where it is and reported from its records alone.
 # Eight goals cannot tell a difference of 0.005 from 0; 32 can. Resumable: records in
 # docs/figures/contain_32_goals/runs/ are reused, rerun after a kill; two processes split the
@@ -18,7 +20,8 @@ cd "$(dirname "$0")/.."
 old='{"weights": "docs/figures/contain_32_goals/prior_contain_256.pt"}'
 labels=(cem random diffusion diffusion_ps diffusion_256=diffusion diffusion_ps_256=diffusion_ps)
 options="\"diffusion_256\": $old, \"diffusion_ps_256\": $old"
-for pair in base:data/prior/prior_contain_base.pt 30k:data/selftrain/len/prior_s30000_v4.pt; do
+for pair in base:data/prior/prior_contain_base.pt 30k:data/selftrain/len/prior_s30000_v4.pt \
+  ft2:data/prior/prior_contain_ft2.pt; do
   tag=${pair%%:*} file=${pair#*:}
   if [ -f "$file" ] || [ "${1:-}" = --report ]; then
     labels+=(diffusion_$tag=diffusion diffusion_ps_$tag=diffusion_ps)

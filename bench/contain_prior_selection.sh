@@ -14,6 +14,10 @@
 #                       fine-tunes the previous prior on the campaign and every round's bags
 #                       (2000 steps, the prior_trainer's learning rates)
 #   diffusion_ps_ctrl<n> its control: the same fine-tuning on the campaign's bags alone
+#                       (diffusion_ps_ctrl2 is the prior shipped before the top-design round)
+#   diffusion_ps_top    ctrl2 fine-tuned once more (seed 3) with batches weighted toward each
+#                       goal's best designs: the best 0.25 % are 35 % of a batch (the shipped
+#                       prior, bit for bit)
 #
 # Records: docs/figures/contain_prior_selection/ (resumable; the weights stay in
 # data/selftrain/). About 60 min on 2 cores with the campaign in place.
@@ -46,12 +50,15 @@ if [ "${1:-}" != --report ]; then
       --init-from "$ctrl" --seed $r "${finetune[@]}" --out $d/prior_ctrl$r.pt
     prev=$d/prior_r$r.pt ctrl=$d/prior_ctrl$r.pt
   done
+  [ -f $d/prior_top.pt ] || $dd train prior --bags data/prior/bags/contain-c*/ \
+    --init-from "$ctrl" --seed 3 "${finetune[@]}" --top-percentile 0.0025 --top-share 0.35 \
+    --out $d/prior_top.pt
 fi
 labels=(random) options=()
 for sv in 10000_v4 30000_v4 100000_v4 10000_v0 30000_v0; do
   labels+=(ps_s$sv=diffusion_ps) options+=("\"ps_s$sv\": {\"weights\": \"$d/len/prior_s$sv.pt\"}")
 done
-for n in r1 r2 ctrl1 ctrl2; do
+for n in r1 r2 ctrl1 ctrl2 top; do
   labels+=(diffusion_ps_$n=diffusion_ps)
   options+=("\"diffusion_ps_$n\": {\"weights\": \"$d/prior_$n.pt\"}")
 done

@@ -12,10 +12,11 @@
 # evaluation goals of `diffdesign study efficiency` use seed 4242. The tasks without a goal c
 # (ramp, obstacle, bimodal, multitool) get 16 runs a method (run seeds 0-15) and no validation
 # split (there is no c to hold out). Each prior trains 10000 steps with its validation goals
-# held out; Contain's is then fine-tuned twice on every goal, the validation goals included:
-# on 16 goals of their own (seed 777, bench/contain_prior_selection.sh) and on the 32
-# evaluation goals this lowers the best after 64 calls and leaves the typical sample no worse
-# (docs/decisions/contain-prior-data.md). Adam is not in the data: a ground-truth gradient
+# held out; Contain's is then fine-tuned twice on every goal, the validation goals included,
+# and a third time with its batches weighted toward each goal's best designs (the best 0.25 %,
+# 35 % of a batch): on 16 goals of their own (seed 777, bench/contain_prior_selection.sh) and on
+# the 32 evaluation goals these lower the best after 64 calls and leave the typical sample no
+# worse (docs/decisions/contain-prior-data.md). Adam is not in the data: a ground-truth gradient
 # costs 9-10x a forward rollout (`diffdesign bench grad`), and Adam's best on Contain is worse
 # than random search's at the same calls (BENCHMARKS.md).
 #
@@ -31,7 +32,7 @@ dd=.venv/bin/diffdesign
 weights=diffdesign_ros/diffusion/weights
 for task in "${tasks[@]}"; do
   case $task in
-    contain) runs=(--goals 24); val=(--val-goals 4); random_calls=1024; finetunes=2 ;;
+    contain) runs=(--goals 24); val=(--val-goals 4); random_calls=1024; finetunes=3 ;;
     contain_shift) runs=(--goals 16); val=(--val-goals 4); random_calls=64; finetunes=0 ;;
     *) runs=(--seeds 16); val=(--val-goals 0); random_calls=64; finetunes=0 ;;
   esac
@@ -47,12 +48,16 @@ for task in "${tasks[@]}"; do
   $dd train prior --data "$out/$task.npz" --run-dir "$out/train_$task" "${val[@]}" \
     --out "$prior" "${resume[@]}"
   # fine-tuning on every goal's bags, the validation goals' included (2000 steps at the
-  # prior_trainer's learning rates, seeds 1, 2, ...)
+  # prior_trainer's learning rates, seeds 1, 2, ...); the last round weights the batches toward
+  # the best designs of each goal, which sampling at percentile 0 asks for
   for ((r = 1; r <= finetunes; r++)); do
-    next=$out/prior_${task}_ft$r.pt
-    [ "$r" -eq "$finetunes" ] && next=$weights/prior_$task.pt
+    next=$out/prior_${task}_ft$r.pt top=()
+    if [ "$r" -eq "$finetunes" ]; then
+      next=$weights/prior_$task.pt top=(--top-percentile 0.0025 --top-share 0.35)
+    fi
     $dd train prior --bags "$out"/bags/"$task"-c*/ --init-from "$prior" --seed "$r" \
-      --steps 2000 --batch 256 --lr 3e-4 --lr-final 3e-5 --ema 0.99 --quiet --out "$next"
+      --steps 2000 --batch 256 --lr 3e-4 --lr-final 3e-5 --ema 0.99 --quiet --out "$next" \
+      "${top[@]}"
     prior=$next
   done
 done
