@@ -143,7 +143,15 @@ def main(argv=None) -> int:
     if args.k < 2:
         ap.error('--k must be >= 2')
     goals = sorted(set(runs[a]) & set(runs[b]))
-    rows = json.loads(args.out.read_text())['goals'] if args.out and args.out.exists() else {}
+    settings = {'study': str(args.study), 'pair': args.pair, 'variant': args.variant,
+                'k': args.k, 'sigmas': args.sigmas, 'lattice': args.lattice}
+    rows = {}
+    if args.out and args.out.exists():
+        stored = json.loads(args.out.read_text())
+        if stored['settings'] != settings:
+            ap.error(f'{args.out} was made with other settings ({stored["settings"]}): '
+                     'remove it or write to another --out')
+        rows = stored['goals']
     sim = GroundTruthSimulator()
     for gi in tqdm([g for g in goals if str(g) not in rows], desc='goals', unit='goal'):
         row = {}
@@ -154,10 +162,8 @@ def main(argv=None) -> int:
             row[m] = {'recorded': run['best'], **evaluate(task, run['design'], args, rng, sim)}
         rows[str(gi)] = row
         if args.out:
-            args.out.write_text(json.dumps({'settings': {
-                'study': str(args.study), 'pair': args.pair, 'variant': args.variant,
-                'k': args.k, 'sigmas': args.sigmas, 'lattice': args.lattice},
-                'goals': rows}, indent=1) + '\n')
+            args.out.write_text(json.dumps({'settings': settings, 'goals': rows},
+                                           indent=1) + '\n')
     print(report(rows, a, b))
     return 0
 

@@ -7,8 +7,8 @@
 # docs/decisions/contain-prior-data.md.
 #
 #   ps_s<steps>_v<k>    trained from scratch for <steps> optimiser steps, k goals held out
-#                       for the validation loss (ps_s10000_v4 is the shipped prior, bit for
-#                       bit)
+#                       for the validation loss (ps_s10000_v4 is the shipped recipe's base
+#                       prior, bit for bit)
 #   diffusion_ps_r<n>   self-training: round n runs `diffusion_ps` (256 calls) with the
 #                       previous prior on the 24 training goals, recorded to bags, then
 #                       fine-tunes the previous prior on the campaign and every round's bags
@@ -16,8 +16,8 @@
 #   diffusion_ps_ctrl<n> its control: the same fine-tuning on the campaign's bags alone
 #                       (diffusion_ps_ctrl2 is the prior shipped before the top-design round)
 #   diffusion_ps_top    ctrl2 fine-tuned once more (seed 3) with batches weighted toward each
-#                       goal's best designs: the best 0.25 % are 35 % of a batch (the shipped
-#                       prior, bit for bit)
+#                       goal's best designs: those at cost percentile <= 0.0025 (4 a goal)
+#                       are 35 % of a batch (the shipped prior, bit for bit)
 #
 # Records: docs/figures/contain_prior_selection/ (resumable; the weights stay in
 # data/selftrain/). About 60 min on 2 cores with the campaign in place.

@@ -82,12 +82,21 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.nearest < 1 or args.top < 1:
         ap.error('--nearest and --top must be >= 1')
-    against = [(a.partition('@')[0], int(a.partition('@')[2] or 0)) for a in args.against]
+    against = []
+    for item in args.against:
+        label, _, calls = item.partition('@')
+        if not label or not calls.isdigit() or int(calls) < 1:
+            ap.error(f'--against takes LABEL@CALLS with CALLS >= 1, got {item!r}')
+        against.append((label, int(calls)))
     runs = study_runs(args.study, args.variant)
-    missing = sorted({lab for lab, _ in against} - set().union(*map(set, runs.values())))
+    labels = set().union(*map(set, runs.values())) - {'goal'}
+    missing = sorted({lab for lab, _ in against} - labels)
     if missing:
-        ap.error(f'labels {missing} are not in {args.study}')
-    goals, best = top_by_goal(Dataset.load(args.data), args.variant, args.top)
+        ap.error(f'labels {missing} are not in {args.study} (it has {sorted(labels)})')
+    ds = Dataset.load(args.data)
+    if args.variant not in ds.task_names:
+        ap.error(f'{args.data} holds {list(ds.task_names)}, not {args.variant}')
+    goals, best = top_by_goal(ds, args.variant, args.top)
     sim = GroundTruthSimulator()
     rows = {}
     for gi in tqdm(sorted(runs), desc='goals', unit='goal'):

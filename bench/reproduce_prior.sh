@@ -13,12 +13,13 @@
 # (ramp, obstacle, bimodal, multitool) get 16 runs a method (run seeds 0-15) and no validation
 # split (there is no c to hold out). Each prior trains 10000 steps with its validation goals
 # held out; Contain's is then fine-tuned twice on every goal, the validation goals included,
-# and a third time with its batches weighted toward each goal's best designs (the best 0.25 %,
-# 35 % of a batch): on 16 goals of their own (seed 777, bench/contain_prior_selection.sh) and on
-# the 32 evaluation goals these lower the best after 64 calls and leave the typical sample no
-# worse (docs/decisions/contain-prior-data.md). Adam is not in the data: a ground-truth gradient
-# costs 9-10x a forward rollout (`diffdesign bench grad`), and Adam's best on Contain is worse
-# than random search's at the same calls (BENCHMARKS.md).
+# and a third time with its batches weighted toward each goal's best designs (cost percentile
+# <= 0.0025, 35 % of a batch): on 16 goals of their own (seed 777,
+# bench/contain_prior_selection.sh) and on the 32 evaluation goals these lower the best after
+# 64 calls and leave the typical sample no worse (docs/decisions/contain-prior-data.md). Adam
+# is not in the data: a ground-truth gradient costs 9-10x a forward rollout (`diffdesign bench
+# grad`), and Adam's best on Contain is worse than random search's at the same calls
+# (BENCHMARKS.md).
 #
 # Usage: bash bench/reproduce_prior.sh [OUT] [TASK ...]   (OUT = data folder, default
 #        data/prior; TASK default: every task)

@@ -337,7 +337,10 @@ def test_top_design_weights_give_their_share_of_each_batch():
     for bad in ((0.01, 0.0), (0.0, 0.3), (0.01, 1.0), (-0.1, 0.3)):
         with pytest.raises(ValueError):
             top_weights(pct, *bad)
-    with pytest.raises(ValueError, match='needs some on each side'):
-        top_weights(pct + 0.5, 0.01, 0.35)  # no top design at all
-    with pytest.raises(ValueError, match='needs some on each side'):
-        top_weights(np.zeros(10), 0.01, 0.35)  # nothing but top designs
+    with pytest.raises(ValueError, match='no design is at or below'):
+        top_weights(pct + 0.5, 0.01, 0.35)
+    with pytest.raises(ValueError, match='every design is at or below'):
+        top_weights(np.zeros(10), 0.01, 0.35)
+    # float32 percentiles (as training stores them): a design at exactly P is a top design
+    p32 = np.array([0.1, 0.5, 0.9], np.float32)
+    assert top_weights(p32, 0.1, 0.5)[0] == 2.0

@@ -21,10 +21,15 @@ def cmd_train_prior(args: argparse.Namespace) -> int:
     from diffdesign_ros.bags.dataset import Dataset, DatasetFilter, build_dataset  # noqa: PLC0415
     from diffdesign_ros.bags.recorder import BagError  # noqa: PLC0415
     from diffdesign_ros.diffusion.retrain import bag_dirs  # noqa: PLC0415
-    from diffdesign_ros.diffusion.train import PriorTrainConfig, train_prior  # noqa: PLC0415
+    from diffdesign_ros.diffusion.train import (  # noqa: PLC0415
+        PriorTrainConfig,
+        check_top,
+        train_prior,
+    )
 
     if bool(args.data) == bool(args.bags):
         raise ValueError('give --data (a dataset .npz) or --bags (run bag directories)')
+    check_top(args.top_percentile, args.top_share)  # before reading any data
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.data:
@@ -147,8 +152,8 @@ def add_train_parser(tsub) -> None:
                    'goal are the top designs (default 0: batches drawn uniformly)')
     p.add_argument('--top-share', type=float, default=0.0,
                    help='expected share of the top designs in each batch, e.g. 0.35 with '
-                   '--top-percentile 0.01 (percentile 0, what sampling asks for, is 1 %% of '
-                   'uniform batches)')
+                   '--top-percentile 0.0025 (sampling asks for percentile 0; in uniform '
+                   'batches percentiles <= 0.01 are about 1 %% of the examples)')
     p.add_argument('--threads', type=int, default=1, help='torch threads (0: torch default)')
     p.add_argument('--quiet', action='store_true')
     p.set_defaults(func=cmd_train_prior)

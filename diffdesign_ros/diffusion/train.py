@@ -92,7 +92,8 @@ def check_top(top_percentile: float, top_share: float) -> None:
         raise ValueError(f'top_percentile and top_share must be in [0, 1), got '
                          f'{top_percentile} and {top_share}')
     if (top_percentile > 0) != (top_share > 0):
-        raise ValueError('top_percentile and top_share go together: set both or neither')
+        raise ValueError('top_percentile and top_share go together (--top-percentile, '
+                         '--top-share): set both or neither')
 
 
 def top_weights(percentiles: np.ndarray, top_percentile: float,
@@ -104,16 +105,21 @@ def top_weights(percentiles: np.ndarray, top_percentile: float,
     draws in expectation: ``f n_top / (f n_top + n_rest) = top_share``. A prior conditioned on
     percentile 0 is asked for these designs, yet uniform batches show it a percentile below
     0.01 in 1 % of its examples. None (uniform draws) when ``top_share`` is 0. ValueError when
-    no example, or every example, is a top design.
+    no example, or every example, is a top design. The comparison is made in the dtype of
+    ``percentiles`` (float32 in the training examples), so "at or below" holds as stored.
     """
     check_top(top_percentile, top_share)
     if top_share == 0:
         return None
-    top = np.asarray(percentiles, np.float64) <= top_percentile
+    p = np.asarray(percentiles)
+    top = p <= np.asarray(top_percentile, p.dtype)  # "at or below" in the percentiles' dtype
     n_top, n_rest = int(top.sum()), int((~top).sum())
-    if n_top == 0 or n_rest == 0:
-        raise ValueError(f'{n_top} of {top.size} examples have a cost percentile <= '
-                         f'{top_percentile}: top_share needs some on each side')
+    if n_top == 0:
+        raise ValueError(f'no design is at or below cost percentile {top_percentile}: raise '
+                         'the top percentile')
+    if n_rest == 0:
+        raise ValueError(f'every design is at or below cost percentile {top_percentile} (a '
+                         'dataset cut to the top?): nothing to weight them against')
     f = top_share * n_rest / ((1 - top_share) * n_top)
     return torch.as_tensor(np.where(top, f, 1.0), dtype=torch.float64)
 
