@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from diffdesign_ros.diffusion.prior import load_prior
+from diffdesign_ros.diffusion.prior import default_weights, load_prior
 from diffdesign_ros.experiments.efficiency import heldout_goals
+from diffdesign_ros.experiments.records import file_hash
 from diffdesign_ros.physics import GroundTruthSimulator, load_task
 
 SETTINGS = (('ddim', 8), ('ddim', 16), ('ddim', 32), ('dpm2m', 6), ('dpm2m', 8), ('dpm2m', 10),
@@ -80,8 +81,9 @@ def main(argv=None) -> int:
               f"{s['ms_median']:.1f} |")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({'settings': vars(args), 'summary': summary,
-                                               'rows': rows}, indent=1))
+        priors = {v: file_hash(default_weights(v)) for v in args.variants}  # what was measured
+        Path(args.json).write_text(json.dumps({'settings': vars(args), 'priors': priors,
+                                               'summary': summary, 'rows': rows}, indent=1))
     return 0
 
 
