@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from diffdesign_ros.diffusion.normalize import DesignScaler
 from diffdesign_ros.physics.energy import energy
 from diffdesign_ros.physics.kinematics import collider_segments
 from diffdesign_ros.physics.mpm_taichi import TaichiMPMSolver
@@ -59,10 +60,9 @@ def load_best(study: Path, variant: str) -> dict[str, dict[int, dict]]:
 def jitter_designs(task, design: np.ndarray, sigma: float, k: int,
                    rng: np.random.Generator) -> np.ndarray:
     """``k`` copies ``[k, D]`` of ``design`` ``[D]`` moved by ``N(0, sigma^2)`` in unit coords."""
-    lo, hi = task.lower, task.upper
-    u = 2.0 * (design - lo) / (hi - lo) - 1.0
-    moved = np.clip(u + sigma * rng.standard_normal((k, design.size)), -1.0, 1.0)
-    return lo + (moved + 1.0) / 2.0 * (hi - lo)
+    scaler = DesignScaler.of(task)
+    u = scaler.to_unit(design[None])
+    return scaler.from_unit(u + sigma * rng.standard_normal((k, design.size)))  # clipped
 
 
 def jitter_lattice(task, k: int, amplitude: float, rng: np.random.Generator) -> np.ndarray:
