@@ -33,28 +33,13 @@ import numpy as np
 from tqdm import tqdm
 
 from diffdesign_ros.diffusion.normalize import DesignScaler
+from diffdesign_ros.experiments.records import runs_by_label
+from diffdesign_ros.experiments.reports import mean_se
 from diffdesign_ros.physics.energy import energy
 from diffdesign_ros.physics.kinematics import collider_segments
 from diffdesign_ros.physics.mpm_taichi import TaichiMPMSolver
 from diffdesign_ros.physics.simulator import GroundTruthSimulator
 from diffdesign_ros.physics.tasks import load_task
-
-
-def load_best(study: Path, variant: str) -> dict[str, dict[int, dict]]:
-    """Return label -> goal index -> ``{'goal', 'best', 'design'}`` of a study's records."""
-    by: dict[str, dict[int, dict]] = {}
-    for path in sorted((study / 'runs').glob(f'{variant}-*.json')):
-        blob = json.loads(path.read_text())
-        settings, run = blob['settings'], blob['run']
-        if settings['variant'] != variant:
-            continue
-        gi = int(path.stem.rsplit('-c', 1)[1])
-        by.setdefault(settings['label'], {})[gi] = {
-            'goal': settings.get('goal'), 'best': run['best'][-1],
-            'design': np.asarray(run['best_design'], float)}
-    if not by:
-        raise ValueError(f'{study}/runs holds no run records of variant {variant}')
-    return by
 
 
 def jitter_designs(task, design: np.ndarray, sigma: float, k: int,
@@ -97,12 +82,6 @@ def evaluate(task, design: np.ndarray, args, rng, sim) -> dict:
     return out
 
 
-def mean_se(a) -> str:
-    """``mean +- standard error`` of ``a``."""
-    a = np.asarray(a, float)
-    return f'{a.mean():+.4f} +- {a.std(ddof=1) / np.sqrt(a.size):.4f}'
-
-
 def report(rows: dict, a: str, b: str) -> str:
     """Markdown table of the paired figures of ``rows`` (goal -> label -> evaluation)."""
     goals = sorted(rows, key=int)
@@ -136,7 +115,7 @@ def main(argv=None) -> int:
     ap.add_argument('--out', type=Path, help='JSON of every energy (resumes from it)')
     args = ap.parse_args(argv)
     a, _, b = args.pair.partition(':')
-    runs = load_best(args.study, args.variant)
+    runs = runs_by_label(args.study, args.variant)
     missing = [m for m in (a, b) if m not in runs]
     if not b or missing:
         ap.error(f'pair must be A:B of labels in {sorted(runs)}; missing {missing}')
@@ -159,7 +138,8 @@ def main(argv=None) -> int:
             run = runs[m][gi]
             task = load_task(args.variant, goal=run['goal'] and tuple(run['goal']))
             rng = np.random.default_rng(gi)
-            row[m] = {'recorded': run['best'], **evaluate(task, run['design'], args, rng, sim)}
+            row[m] = {'recorded': run['best'][-1],
+                      **evaluate(task, np.asarray(run['best_design'], float), args, rng, sim)}
         rows[str(gi)] = row
         if args.out:
             args.out.write_text(json.dumps({'settings': settings, 'goals': rows},

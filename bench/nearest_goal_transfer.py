@@ -29,6 +29,8 @@ from tqdm import tqdm
 
 from diffdesign_ros.bags.dataset import Dataset
 from diffdesign_ros.experiments.efficiency import best_at
+from diffdesign_ros.experiments.records import runs_by_label
+from diffdesign_ros.experiments.reports import mean_se
 from diffdesign_ros.physics.simulator import GroundTruthSimulator
 from diffdesign_ros.physics.tasks import load_task
 
@@ -44,27 +46,6 @@ def top_by_goal(ds: Dataset, task_name: str, top: int) -> tuple[np.ndarray, np.n
             raise ValueError(f'goal {g.tolist()} has {len(mine)} designs, fewer than --top')
         best.append(ds.designs[mine[np.argsort(ds.energies[mine], kind='stable')[:top]]])
     return goals, np.stack(best)
-
-
-def study_runs(study: Path, variant: str) -> dict[int, dict]:
-    """Goal index -> ``{'goal', label: run}`` of a study's records of ``variant``."""
-    out: dict[int, dict] = {}
-    for path in sorted((study / 'runs').glob(f'{variant}-*.json')):
-        blob = json.loads(path.read_text())
-        if blob['settings']['variant'] != variant:
-            continue
-        gi = int(path.stem.rsplit('-c', 1)[1])
-        out.setdefault(gi, {'goal': blob['settings']['goal']})[
-            blob['settings']['label']] = blob['run']
-    if not out:
-        raise ValueError(f'{study}/runs holds no run records of variant {variant}')
-    return out
-
-
-def mean_se(a) -> str:
-    """``mean +- standard error`` of ``a``."""
-    a = np.asarray(a, float)
-    return f'{a.mean():+.4f} +- {a.std(ddof=1) / np.sqrt(a.size):.4f}'
 
 
 def main(argv=None) -> int:
@@ -88,11 +69,14 @@ def main(argv=None) -> int:
         if not label or not calls.isdigit() or int(calls) < 1:
             ap.error(f'--against takes LABEL@CALLS with CALLS >= 1, got {item!r}')
         against.append((label, int(calls)))
-    runs = study_runs(args.study, args.variant)
-    labels = set().union(*map(set, runs.values())) - {'goal'}
-    missing = sorted({lab for lab, _ in against} - labels)
+    by = runs_by_label(args.study, args.variant)
+    missing = sorted({lab for lab, _ in against} - set(by))
     if missing:
-        ap.error(f'labels {missing} are not in {args.study} (it has {sorted(labels)})')
+        ap.error(f'labels {missing} are not in {args.study} (it has {sorted(by)})')
+    runs: dict[int, dict] = {}  # goal index -> {'goal', label: run}
+    for label, per_goal in by.items():
+        for gi, run in per_goal.items():
+            runs.setdefault(gi, {'goal': run['goal']})[label] = run
     ds = Dataset.load(args.data)
     if args.variant not in ds.task_names:
         ap.error(f'{args.data} holds {list(ds.task_names)}, not {args.variant}')

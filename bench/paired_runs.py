@@ -15,39 +15,15 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from diffdesign_ros.experiments.efficiency import best_at
+from diffdesign_ros.experiments.records import runs_by_label
 
 BASELINES = ('random', 'cem')
-
-
-def load_runs(study: Path, variant: str = '') -> dict[str, dict[int, dict]]:
-    """Return label -> goal index -> run (calls, best, energies) of a study's variant.
-
-    ``variant`` '' takes every record; ValueError if that mixes variants under one label.
-    """
-    by: dict[str, dict[int, dict]] = {}
-    seen: dict[str, set] = {}
-    for path in sorted((study / 'runs').glob('*.json')):
-        blob = json.loads(path.read_text())
-        settings = blob['settings']
-        if variant and settings['variant'] != variant:
-            continue
-        gi = int(path.stem.rsplit('-c', 1)[1])
-        by.setdefault(settings['label'], {})[gi] = blob['run']
-        seen.setdefault(settings['label'], set()).add(settings['variant'])
-    mixed = sorted(k for k, v in seen.items() if len(v) > 1)
-    if mixed:
-        raise ValueError(f'labels {mixed} ran on several variants: name one with --variant')
-    if not by:
-        raise ValueError(f'{study}/runs holds no run records' + (
-            f' of variant {variant}' if variant else ''))
-    return by
 
 
 def figures(run: dict, label: str, args: argparse.Namespace) -> dict[str, float]:
@@ -74,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
                    help='designs of the first batches for the mean and median (default 16)')
     args = p.parse_intermixed_args(argv)
     try:
-        by = load_runs(args.study, args.variant)
+        by = runs_by_label(args.study, args.variant)
     except (OSError, ValueError) as exc:
         print(f'paired_runs: {exc}', file=sys.stderr)
         return 2

@@ -69,3 +69,22 @@ def test_the_nearest_goals_give_their_best_designs_in_order():
         assert np.array_equal(best[k], designs[order])
     with pytest.raises(ValueError, match='fewer than --top'):
         transfer.top_by_goal(ds, 'contain', 6)
+
+
+def test_a_studys_records_are_read_by_label_with_their_goals(tmp_path):
+    from diffdesign_ros.experiments.records import runs_by_label, save_record
+
+    run = {'calls': [16], 'best': [-0.3], 'best_design': [0.0] * 16}
+    for variant, label, gi, goal in (('contain', 'random', 0, [0.4, 0.2]),
+                                     ('contain', 'random', 1, [0.5, 0.2]),
+                                     ('ramp', 'random', 0, None)):
+        save_record(tmp_path / 'runs' / f'{variant}-{label}-c{gi:02d}.json',
+                    {'variant': variant, 'label': label, 'goal': goal}, run)
+    by = runs_by_label(tmp_path, 'contain')
+    assert sorted(by['random']) == [0, 1] and by['random'][1]['goal'] == [0.5, 0.2]
+    assert by['random'][0]['best'] == [-0.3]
+    assert runs_by_label(tmp_path, 'ramp')['random'][0]['goal'] is None
+    with pytest.raises(ValueError, match='several variants'):
+        runs_by_label(tmp_path)
+    with pytest.raises(ValueError, match='no run records'):
+        runs_by_label(tmp_path, 'obstacle')

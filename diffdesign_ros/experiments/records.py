@@ -44,6 +44,32 @@ def load_record(path: Path, settings: dict) -> dict | None:
     return run
 
 
+def runs_by_label(study: str | Path, variant: str = '') -> dict[str, dict[int, dict]]:
+    """Return label -> goal index -> run of a study's records (``<study>/runs/*.json``).
+
+    Each run is the record's ``run`` with its ``goal`` added (None for a task without one).
+    ``variant`` '' takes every record; ValueError if that mixes variants under one label, or
+    if no record is there.
+    """
+    by: dict[str, dict[int, dict]] = {}
+    seen: dict[str, set] = {}
+    for path in sorted((Path(study) / 'runs').glob('*.json')):
+        blob = json.loads(path.read_text())
+        settings, run = blob['settings'], blob['run']
+        if variant and settings['variant'] != variant:
+            continue
+        gi = int(path.stem.rsplit('-c', 1)[1])
+        by.setdefault(settings['label'], {})[gi] = {**run, 'goal': settings.get('goal')}
+        seen.setdefault(settings['label'], set()).add(settings['variant'])
+    mixed = sorted(k for k, v in seen.items() if len(v) > 1)
+    if mixed:
+        raise ValueError(f'labels {mixed} ran on several variants: name one with --variant')
+    if not by:
+        raise ValueError(f'{study}/runs holds no run records' + (
+            f' of variant {variant}' if variant else ''))
+    return by
+
+
 def save_record(path: Path, settings: dict, run: dict) -> None:
     """Write the run and its settings to ``path`` atomically (temporary file, rename)."""
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -1,8 +1,16 @@
-"""What the experiments' reports share: writing their figures."""
+"""What the experiments' reports share: writing their figures, formatting paired figures."""
 
 from __future__ import annotations
 
 from pathlib import Path
+
+import numpy as np
+
+
+def mean_se(a) -> str:
+    """Return ``mean +- standard error`` of the values ``a`` (e.g. paired differences)."""
+    a = np.asarray(a, float)
+    return f'{a.mean():+.4f} +- {a.std(ddof=1) / np.sqrt(a.size):.4f}'
 
 
 def save_figure(fig, path: str | Path) -> Path:
