@@ -32,6 +32,8 @@ setup(
         'pillow==13.0.0',
         'pyyaml==6.0.4',
         'tqdm==4.70.1',
+        'cma==4.5.0',
+        'botorch==0.18.1',
     ],
     zip_safe=True,
     maintainer='diffdesign maintainers',

@@ -204,6 +204,39 @@ def test_cancel_ends_within_one_iteration_and_is_recorded(graph):
     assert len(log.iterations) == res['iterations']
 
 
+@pytest.mark.parametrize('method, options, sizes', [
+    ('cmaes', {'population': 8}, [8, 8, 4]),
+    ('bo', {'init_points': 8, 'batch': 8}, [8, 8, 4]),
+])
+def test_peers_over_dds_spend_the_budget_repeat_under_a_seed_and_refuse_bad_options(
+        graph, method, options, sizes):
+    """CMA-ES and BO through the Optimize action: exact budget, seeded, INVALID_OPTIONS."""
+    good = {'task': 'contain', 'method': method, 'budget': 20, 'seed': 4,
+            'options_json': json.dumps(options)}
+    goals = [good, good, {**good, 'seed': 5},
+             {**good, 'options_json': json.dumps({**options, 'init': 'centre'})}]
+    res = run_child('goals', {'goals': goals}, graph.env)['results']
+    assert [r['error_code'] for r in res] == [R_NONE] * 3 + [R_INVALID_OPTIONS], res
+    assert [r['calls_used'] for r in res[:3]] == [20] * 3
+    assert res[0]['best_design'] == res[1]['best_design'] != res[2]['best_design']
+    assert res[3]['aborted'] and "init must be 'flat' or 'random'" in res[3]['error_msg']
+    assert res[3]['calls_used'] == 0 and not res[3]['bag_path']  # refused before any call
+    log = read_run(res[0]['bag_path'])
+    assert log.complete and log.method == method and log.budget == 20
+    assert [len(it.energies) for it in log.iterations] == sizes
+
+
+def test_cmaes_cancel_ends_within_one_iteration_and_is_recorded(graph):
+    out = run_child('optimize', {'task': 'contain', 'method': 'cmaes', 'budget': 2000,
+                                 'options': {'population': 8}, 'cancel_after': 2}, graph.env)
+    res = out['result']
+    assert res['status'] == 'canceled' and res['error_code'] == R_CANCELED, res
+    assert 2 <= res['iterations'] <= 3 and res['calls_used'] == 8 * res['iterations']
+    log = read_run(res['bag_path'])
+    assert log.complete and log.result['error_code'] == R_CANCELED
+    assert len(log.iterations) == res['iterations']
+
+
 def test_simulator_publishes_states_for_rviz(graph):
     from diffdesign_ros.physics.tasks import load_task
 

@@ -334,10 +334,13 @@ def table(runs: list[dict], at: tuple[int, ...]) -> str:
 
 #: Options of the methods unless given: baselines from random designs, diffusion defaults.
 DEFAULT_OPTIONS = {'cem': {'population': 16, 'init': 'random'}, 'random': {'batch': 16},
-                   'adam': {'batch': 8, 'lr': 0.03, 'init': 'random'}}
+                   'adam': {'batch': 8, 'lr': 0.03, 'init': 'random'},
+                   'cmaes': {'population': 16, 'sigma0': 0.3, 'init': 'flat'},
+                   'bo': {'batch': 16, 'init_points': 32, 'init': 'flat'}}
 DEFAULT_BUDGET = 64
-#: Baselines run to 1000 calls unless told otherwise (the paper's comparison).
-BASELINE_BUDGETS = {'cem': 1000, 'random': 1000, 'adam': 1000}
+#: Baselines and peers run to 1000 calls unless told otherwise (the paper's comparison); BO to
+#: 500 (its GP is refit to every design at every batch).
+BASELINE_BUDGETS = {'cem': 1000, 'random': 1000, 'adam': 1000, 'cmaes': 1000, 'bo': 500}
 CHECKPOINTS = (16, 32, 48, 64, 100, 250, 500, 1000)
 #: The tasks of the cost-vs-calls study (the paper's five, Contain with and without shift).
 EVERY_TASK = ('contain', 'contain_shift', 'ramp', 'obstacle', 'bimodal', 'multitool')

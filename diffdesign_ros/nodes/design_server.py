@@ -1,11 +1,12 @@
 """design_server node: the ``optimize`` action (one bag per run) and ``sample_designs``.
 
 Action ``optimize`` (diffdesign_msgs/action/Optimize): a goal names a task, a method of
-:data:`diffdesign_ros.optim.METHODS` (``cem``, ``random``, ``adam``, ``diffusion``,
-``diffusion_ps``), a simulator-call budget, a seed and method options (JSON). Each iteration
-asks the evaluator's ``evaluate`` service for the energies (Adam, energy-guided diffusion: and
-gradients) of the method's candidates, publishes feedback, and publishes and records the
-batches on ``~/candidates`` / ``~/energies`` (plus ``~/goal``, ``~/task``, ``~/result``).
+:data:`diffdesign_ros.optim.METHODS` (``cem``, ``random``, ``adam``, ``cmaes``, ``bo``,
+``diffusion``, ``diffusion_ps``, ``diffusion_refine``), a simulator-call budget, a seed and
+method options (JSON). Each iteration asks the evaluator's ``evaluate`` service for the
+energies (Adam, energy-guided diffusion, the Adam refiner: and gradients) of the method's
+candidates, publishes feedback, and publishes and records the batches on ``~/candidates`` /
+``~/energies`` (plus ``~/goal``, ``~/task``, ``~/result``).
 Invalid goals are accepted and then aborted with an error code and message (nav2 style), so
 the caller always learns why; a goal refused before it runs leaves no bag. Checks, in order,
 before anything runs (the first that fails answers):

@@ -308,6 +308,28 @@ def _register_diffusion() -> None:
 _register_diffusion()
 
 
+def _register_peers() -> None:
+    from diffdesign_ros.optim import peers  # noqa: PLC0415
+
+    METHODS['cmaes'] = Method(
+        'cmaes', peers.CMAESOptions, peers.cmaes_init, peers.cmaes_ask, peers.cmaes_tell,
+        'CMA-ES (pycma) in unit coordinates over the bounds, IPOP restarts',
+        batch_field='population')
+    METHODS['bo'] = Method(
+        'bo', peers.BOOptions, peers.bo_init, peers.bo_ask, peers.bo_tell,
+        'Bayesian optimisation (BoTorch): GP with ARD, q-LogNEI batches, optional trust region')
+    from diffdesign_ros.optim import refine  # noqa: PLC0415
+
+    METHODS['diffusion_refine'] = Method(
+        'diffusion_refine', refine.RefineOptions, refine.refine_init, refine.refine_ask,
+        refine.refine_tell, "the prior's particle samples, then a local search (CMA-ES or Adam)",
+        wants_gradient=refine.refine_wants_gradient, gradient_needed=refine.gradient_needed,
+        batch_field='largest_batch')
+
+
+_register_peers()
+
+
 def get_method(name: str) -> Method:
     """Look a method up by name; ValueError listing the known ones otherwise."""
     if name not in METHODS:

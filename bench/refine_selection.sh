@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# How diffusion_refine splits its budget and starts its local search, chosen on 8 Contain
+# goals of their own (seed 777, never the evaluation goals): calls on the prior (samples),
+# CMA-ES's initial step (sigma_scale) and Adam on exact gradients instead of CMA-ES, each to 256
+# calls beside diffusion_ps (64) and CMA-ES from the flat tool (1000). Resumable records in
+# docs/figures/refine_selection/runs/; `--report` runs nothing.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out=docs/figures/refine_selection
+methods=(diffusion_ps cmaes refine_s16=diffusion_refine refine_s32=diffusion_refine
+         refine_s64=diffusion_refine refine_s32_half=diffusion_refine
+         refine_s32_double=diffusion_refine refine_adam=diffusion_refine)
+options='{"refine_s16": {"samples": 16}, "refine_s32": {"samples": 32},
+ "refine_s64": {"samples": 64}, "refine_s32_half": {"samples": 32, "sigma_scale": 0.5},
+ "refine_s32_double": {"samples": 32, "sigma_scale": 2.0},
+ "refine_adam": {"samples": 32, "refiner": "adam"}}'
+budgets=(refine_s16=256 refine_s32=256 refine_s64=256 refine_s32_half=256 refine_s32_double=256
+         refine_adam=256)
+.venv/bin/diffdesign study cost-vs-calls --out $out --variants contain --goals 8 --goal-seed 777 \
+  --methods "${methods[@]}" --options "$options" --budget "${budgets[@]}" --quiet "$@"
