@@ -23,7 +23,7 @@ import numpy as np
 from diffdesign_ros.experiments.efficiency import best_at
 from diffdesign_ros.experiments.records import runs_by_label
 
-BASELINES = ('random', 'cem')
+BASELINES = ('random', 'cem', 'cmaes', 'bo')
 
 
 def figures(run: dict, label: str, args: argparse.Namespace) -> dict[str, float]:

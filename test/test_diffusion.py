@@ -225,8 +225,13 @@ def test_particle_weights_are_the_softmax_and_a_seeded_run_repeats():
                                  rng=np.random.default_rng(seed))
     a, b = run(7), run(7)
     assert np.array_equal(a.energies, b.energies) and len(a.energies) == 96
-    first_round_best = a.energies[:16].min()
-    assert a.best()[1] < first_round_best  # resampling near good particles improves the best
+    # the control: fresh base points every round (no resampling), as many as the run's
+    fresh = ((np.random.default_rng(7).standard_normal((96, 2)) - 2) ** 2).sum(1)
+    # later rounds sit near the archive's good particles: their typical energy falls far below
+    # both the first round's and fresh draws' (a minimum over more draws would not show this)
+    last = a.energies[-16:].mean()
+    assert last < 0.25 * a.energies[:16].mean() and last < 0.25 * fresh[-16:].mean()
+    assert np.linalg.norm(a.base[-16:] - a.best()[0], axis=1).max() < 1.5  # concentrated
     assert a.best()[1] == a.energies.min()
     assert not np.array_equal(run(8).energies, a.energies)
     empty = Archive.empty(2)
@@ -295,19 +300,38 @@ def test_prior_files_round_trip_and_bad_files_fail_cleanly(two_mode_prior, tmp_p
 
 
 def test_a_prior_knows_the_percentiles_of_its_data_and_refuses_others(two_mode_prior,
-                                                                     top5_prior_file):
+                                                                     tmp_path):
+    import dataclasses
+
+    from conftest import two_mode_dataset
+
+    from diffdesign_ros.diffusion.retrain import FinetuneConfig, finetune_prior
+    from diffdesign_ros.diffusion.train import PriorTrainConfig, train_prior
+
     task, prior = two_mode_prior
-    lo, hi = prior.percentile_range  # training recorded the data's cost percentiles
-    assert 0 <= lo < 0.01 and 0.99 < hi <= 1
+    data = two_mode_dataset(task)  # the fixture prior's training data
+    # training recorded exactly its data's cost percentiles (not the (0, 1) of older files)
+    assert prior.percentile_range == (data.percentiles.min(), data.percentiles.max())
     # a prior trained on the best 5 % of designs (a cost cutoff) serves only those
-    narrow = Prior.load(top5_prior_file)
-    assert narrow.percentile_range == (0.0, 0.05)
-    assert np.allclose(narrow.cond(task, 0.05, 2).percentile.numpy(), 0.05)
-    narrow.cond(task, 0.05 + PERCENTILE_MARGIN, 1)  # within the margin
-    with pytest.raises(PriorError, match=r'percentile 0.5 is outside .*\[0, 0.05\]'):
+    keep = data.percentiles <= 0.05
+    cut = dataclasses.replace(data, **{f: getattr(data, f)[keep] for f in (
+        'designs', 'energies', 'percentiles', 'task_index', 'goals', 'run_index',
+        'iteration')})
+    cfg = PriorTrainConfig(steps=20, batch=32, hidden=16, layers=1, embed=8, val_goals=1,
+                           val_every=20)
+    narrow = train_prior(cut, cfg, tmp_path / 'cut', progress=False)
+    lo, hi = cut.percentiles.min(), cut.percentiles.max()
+    assert narrow.percentile_range == (lo, hi) and hi <= 0.05
+    assert np.allclose(narrow.cond(task, hi, 2).percentile.numpy(), hi)
+    narrow.cond(task, hi + PERCENTILE_MARGIN, 1)  # within the margin
+    with pytest.raises(PriorError, match=r'percentile 0.5 is outside .*\[0.*, 0.0.*\]'):
         narrow.cond(task, 0.5, 2)
     with pytest.raises(PriorError, match='outside'):
-        narrow.sample(task, 2, percentile=0.07)
+        narrow.sample(task, 2, percentile=hi + 2 * PERCENTILE_MARGIN)
+    # fine-tuning widens the range to the union of the prior's and the new data's, never less
+    ft = FinetuneConfig(steps=2, batch=16)
+    assert finetune_prior(narrow, data, ft).percentile_range == prior.percentile_range
+    assert finetune_prior(prior, cut, ft).percentile_range == prior.percentile_range
     # files from before the record was kept were trained on every design
     old = Prior.from_state({**prior.state(), 'meta': {}})
     assert old.percentile_range == (0.0, 1.0)

@@ -83,9 +83,17 @@ def test_particle_sampling_rounds_resample_the_archive(two_mode_prior_file):
     opts = {'particles': 8, 'steps': 8, 'sigma': 0.2, 'tau': 0.05}
     result, log = _run('diffusion_ps', 48, opts, two_mode_prior_file)
     assert result.calls_used == 48 and len(log.batches) == 6
+    # the control: plain sampling, same seed, budget and batch (fresh base points every batch)
+    _, plain = _run('diffusion', 48, {'batch': 8, 'steps': 8}, two_mode_prior_file)
+    np.testing.assert_array_equal(log.batches[0], plain.batches[0])  # round 1: the same draw
     energy, _ = _energy(load_task('contain'))
-    first, later = energy(log.batches[0]).min(), min(energy(b).min() for b in log.batches[1:])
-    assert later < first  # rounds near the archive's good particles find better designs
+    later = np.mean([energy(b).mean() for b in log.batches[1:]])
+    control = np.mean([energy(b).mean() for b in plain.batches[1:]])
+    # resampled rounds sit near the archive's good particles: their typical design is better
+    # and they are closer together than fresh draws (the two modes are far apart)
+    assert later < control - 0.25 * abs(control), (later, control)
+    spread = np.mean([b.std(0).mean() for b in log.batches[1:]])
+    assert spread < 0.5 * np.mean([b.std(0).mean() for b in plain.batches[1:]])
     done, log_k = _run('diffusion_ps', 100, {**opts, 'rounds': 2}, two_mode_prior_file)
     assert done.calls_used == 16 and len(log_k.batches) == 2  # K rounds, then the run ends
 

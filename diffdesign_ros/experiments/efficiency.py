@@ -341,7 +341,7 @@ DEFAULT_BUDGET = 64
 #: Baselines and peers run to 1000 calls unless told otherwise (the paper's comparison); BO to
 #: 500 (its GP is refit to every design at every batch).
 BASELINE_BUDGETS = {'cem': 1000, 'random': 1000, 'adam': 1000, 'cmaes': 1000, 'bo': 500}
-CHECKPOINTS = (16, 32, 48, 64, 100, 250, 500, 1000)
+CHECKPOINTS = (16, 32, 48, 64, 100, 128, 256, 500, 1000)
 #: The tasks of the cost-vs-calls study (the paper's five, Contain with and without shift).
 EVERY_TASK = ('contain', 'contain_shift', 'ramp', 'obstacle', 'bimodal', 'multitool')
 #: Adam's calls in the cost-vs-calls study: a ground-truth gradient costs about 10x a forward
@@ -407,6 +407,48 @@ def calls_to_reference(runs: list[dict], levels: dict) -> dict:
     return out
 
 
+#: The methods that search without a prior (the paper's baselines and the peers).
+SEARCH_METHODS = ('cmaes', 'bo', 'cem', 'random')
+#: The prior's levels the searches are measured against: (label, calls).
+PRIOR_LEVELS = (('diffusion_ps', 16), ('diffusion_ps', 64), ('diffusion_refine', 64))
+
+
+def calls_to_prior(runs: list[dict], levels=PRIOR_LEVELS) -> dict:
+    """Per ``variant/search label/prior label@calls``: the calls each goal's search needed.
+
+    A search run (a method of :data:`SEARCH_METHODS`) reaches the level of the prior's run on
+    the same goal after ``calls`` calls at its first batch whose best is at or below it; None
+    where it never does within its budget. Goals without a prior run are left out.
+    """
+    prior = {(r['variant'], r['goal_index'], r['label']): r for r in runs}
+    out = {}
+    for r in runs:
+        if r['method'] not in SEARCH_METHODS:
+            continue
+        for label, at in levels:
+            ref = prior.get((r['variant'], r['goal_index'], label))
+            if ref is None:
+                continue
+            level = best_at(ref, at)
+            hit = [c for c, b in zip(r['calls'], r['best'], strict=True) if b <= level + 1e-12]
+            key = f'{r["variant"]}/{r["label"]}/{label}@{at}'
+            out.setdefault(key, []).append(hit[0] if hit else None)
+    return out
+
+
+def reach_summary(calls: list[int | None]) -> tuple[str, str]:
+    """Return the ``(median, never)`` cells of a table row of :func:`calls_to_prior`.
+
+    The median is over goals, an unreached goal counting as never (``'never'`` where half
+    or more never reach); ``never`` is the share of goals never reached.
+    """
+    never = sum(c is None for c in calls)
+    ranked = sorted(np.inf if c is None else c for c in calls)
+    median = float(np.median(ranked)) if ranked else float('nan')
+    cell = 'never' if not np.isfinite(median) else f'{median:g}'
+    return cell, f'{never}/{len(calls)}'
+
+
 #: A run "fails" if its best improves on its own first batch by less than this (the baselines'
 #: fail margin): the paper's measure of how often Adam gets stuck.
 FAIL_MARGIN = BaselineConfig.fail_margin
@@ -443,6 +485,17 @@ def save(runs: list[dict], out: str | Path) -> dict[str, Path]:
         got = [c for c in calls if c is not None]
         lines.append(f'| {v} | {m} | {len(got)}/{len(calls)} | '
                      + ' '.join('-' if c is None else str(c) for c in calls) + ' |')
+    prior_reach = calls_to_prior(runs)
+    lines += ['', 'Calls each search needs to reach the prior\'s level on the same goal (the '
+              'prior\'s best', 'after 16 or 64 calls): median over goals, and the goals it '
+              'never reaches within its budget:', '',
+              '| task | search | prior level | median calls | never | calls (per goal) |',
+              '| --- | --- | --- | ---: | ---: | --- |']
+    for key, calls in sorted(prior_reach.items()):
+        v, m, level = key.split('/', 2)
+        median, never = reach_summary(calls)
+        lines.append(f'| {v} | {m} | {level} | {median} | {never} | '
+                     + ' '.join('-' if c is None else str(c) for c in calls) + ' |')
     lines += ['', f'Gain of each run\'s best after {GAIN_AT} calls on its own first batch '
               f'(fails: gain < {FAIL_MARGIN}):', '', '| task | method | n | gain, mean +- std | '
               'fails |',
@@ -454,6 +507,7 @@ def save(runs: list[dict], out: str | Path) -> dict[str, Path]:
                      f'{sum(x < FAIL_MARGIN for x in g)}/{len(g)} |')
     (out / 'efficiency.md').write_text('\n'.join(lines) + '\n')
     blob = {'summary': summarise(runs, CHECKPOINTS), 'calls_to_reference': reach,
+            'calls_to_prior': prior_reach,
             'gains': gain, 'fail_margin': FAIL_MARGIN,
             'reference_levels': {f'{v}/c{g:02d}': e for (v, g), e in levels.items()},
             'runs': runs}
