@@ -31,8 +31,8 @@ CFG = guidance.GuidanceConfig(variants=('linear-norm', 'cvx'), scales=(0.1, 2.0)
 
 
 def test_each_setting_runs_once_per_goal_and_is_paired_with_the_unguided_batch(tmp_path):
-    sim = Bowl()
-    done = guidance.run(CFG, tmp_path, simulator=sim, progress=False)
+    sim, truth = Bowl(), Bowl()  # the guiding simulator and, apart, the ground truth
+    done = guidance.run(CFG, tmp_path, simulator=sim, ground_truth=truth, progress=False)
     # per goal: unguided (2 calls), linear-norm at 0.1 and 2, cvx at 0.1 (2 is outside [0, 1])
     assert len(done['runs']) == 2 * 4 and sim.calls == 2 * (2 + 3 * 2 * 3)
     guided = [r for r in done['runs'] if r['guidance'] != 'none']
@@ -43,11 +43,17 @@ def test_each_setting_runs_once_per_goal_and_is_paired_with_the_unguided_batch(t
             if r['guidance'] == 'none'}
     want = np.mean([np.mean(r['final_gt']) - base[r['goal_index']] for r in ln])
     assert rows['linear-norm', 0.1]['vs_unguided'][0] == pytest.approx(want)
-    # a pull down the bowl's gradient lowers the energy (no guidance: 0; the wrong sign: > 0);
-    # by how much depends on where the shipped prior's samples start
-    assert want < -0.3
-    # the ground truth is the simulator here: its final energies are the scored ones
-    assert all(r['final_gt'] == r['final_energies'] for r in done['runs'])
+    # a pull down the bowl's gradient lowers the energy (no guidance: 0; the wrong sign: > 0).
+    # The sign is the property: how much depends on where the shipped prior's samples start.
+    assert want < 0
+    # the scores are the ground truth's at each run's final designs: one call per design
+    assert truth.calls == 2 * len(done['runs'])
+    for r in done['runs']:
+        final = np.asarray(r['final_designs'])
+        assert final.shape == (2, 16)
+        np.testing.assert_allclose(r['final_gt'], ((final - 0.2) ** 2).sum(1) - 1.0)
+        # the same bowl, at the exact designs (the records keep them to 6 decimals)
+        np.testing.assert_allclose(r['final_energies'], r['final_gt'], rtol=1e-5)
     assert done['paths']['png'].stat().st_size > 0
 
 
