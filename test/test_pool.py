@@ -117,16 +117,42 @@ def test_a_shard_whose_worker_goes_down_is_rerun_on_another():
     pool.close()
 
 
-def test_no_worker_up_fails_the_batch_after_unavailable_timeout_not_later():
+class FakeClock:
+    """A clock the test sets; it counts its reads so a test can wait for the watchdog's."""
+
+    def __init__(self) -> None:
+        """Start at 0 s with no read."""
+        self.now, self.reads = 0.0, 0
+        self.cond = threading.Condition()
+
+    def __call__(self) -> float:
+        """Return the time set, counting the read."""
+        with self.cond:
+            self.reads += 1
+            self.cond.notify_all()
+            return self.now
+
+    def wait_reads(self, n: int) -> None:
+        """Block until the clock has been read ``n`` more times (a hang guard of 30 s)."""
+        with self.cond:
+            want = self.reads + n
+            assert self.cond.wait_for(lambda: self.reads >= want, timeout=30), 'clock unread'
+
+
+def test_no_worker_up_fails_the_batch_after_unavailable_timeout_not_before():
     up = {'a': False}
-    pool = Pool(failed_code=FAILED, unavailable_timeout=0.5)
+    clock = FakeClock()
+    pool = Pool(failed_code=FAILED, unavailable_timeout=0.5, clock=clock)
     pool.add_worker('a', worker([], 'a'), ready=lambda: up['a'])
     done = Waiter()
-    start = time.monotonic()
     pool.submit(None, designs(4), done)
+    clock.wait_reads(5)  # the watchdog has looked several times at t = 0: starved since 0
+    clock.now = 0.5
+    clock.wait_reads(5)  # at the timeout, not past it
+    assert not done.batches and pool.queued() == 1  # still waiting for a worker
+    clock.now = 0.51
     (batch,) = done.wait(timeout=30)
-    assert batch.error[0] == FAILED and 'no simulator reachable' in batch.error[1]
-    assert time.monotonic() - start < 25  # far below any rollout timeout
+    assert batch.error[0] == FAILED and 'no simulator reachable for 0.5 s' in batch.error[1]
     assert pool.queued() == 0
     pool.close()
 

@@ -102,12 +102,14 @@ class Pool:
         retry_pause: seconds a worker that went down is not given shards (it is asked again
             for readiness after that).
         log: ``log(message)`` for retries and failures.
+        clock: seconds of a monotonic clock (the timeouts' time; tests pass their own).
 
     """
 
     def __init__(self, *, failed_code: int, shard_size: int = 64, max_attempts: int = 3,
                  unavailable_timeout: float = 5.0, retry_pause: float = 1.0,
-                 log: Callable[[str], None] = lambda _m: None) -> None:
+                 log: Callable[[str], None] = lambda _m: None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         """Start the watchdog thread; add workers with :meth:`add_worker`."""
         if shard_size < 1 or max_attempts < 1 or unavailable_timeout <= 0:
             raise ValueError('shard_size and max_attempts must be >= 1, '
@@ -121,6 +123,7 @@ class Pool:
         self._cond = threading.Condition()
         self._closed = False
         self._starved_since: float | None = None
+        self._clock = clock
         self._watchdog = threading.Thread(target=self._watch, name='pool-watchdog', daemon=True)
         self._watchdog.start()
 
@@ -153,7 +156,7 @@ class Pool:
 
     def workers_up(self) -> list[str]:
         """Names of the workers that would take a shard now."""
-        now = time.monotonic()
+        now = self._clock()
         with self._cond:
             workers = list(self._workers.values())
         return sorted(w.name for w in workers if w.up(now))
@@ -198,7 +201,7 @@ class Pool:
             while True:
                 if self._closed or worker.removed:
                     return None
-                if self._queue and worker.up(time.monotonic()):
+                if self._queue and worker.up(self._clock()):
                     worker.busy = True
                     return self._queue.popleft()
                 # Readiness is a DDS graph query: ask again every 0.2 s.
@@ -220,7 +223,7 @@ class Pool:
         try:
             out = worker.call(batch.payload, batch.designs[shard.start:shard.stop])
         except WorkerDown as exc:
-            worker.down_until = time.monotonic() + self.retry_pause
+            worker.down_until = self._clock() + self.retry_pause
             if shard.attempts >= self.max_attempts:
                 self._fail(batch, self.failed_code, f'designs {shard.start}-{shard.stop - 1}: '
                            f'{shard.attempts} attempts failed, the last on {worker.name}: {exc}')
@@ -285,7 +288,7 @@ class Pool:
                     return
                 waiting = bool(self._queue)
                 workers = list(self._workers.values())
-            now = time.monotonic()
+            now = self._clock()
             if not waiting or any(w.busy or w.up(now) for w in workers):
                 self._starved_since = None
             elif self._starved_since is None:
