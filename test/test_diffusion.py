@@ -323,7 +323,8 @@ def test_a_prior_knows_the_percentiles_of_its_data_and_refuses_others(two_mode_p
     lo, hi = cut.percentiles.min(), cut.percentiles.max()
     assert narrow.percentile_range == (lo, hi) and hi <= 0.05
     assert np.allclose(narrow.cond(task, hi, 2).percentile.numpy(), hi)
-    narrow.cond(task, hi + PERCENTILE_MARGIN, 1)  # within the margin
+    edge = narrow.cond(task, hi + PERCENTILE_MARGIN, 1)  # within the margin: served as asked
+    assert np.allclose(edge.percentile.numpy(), hi + PERCENTILE_MARGIN)
     with pytest.raises(PriorError, match=r'percentile 0.5 is outside .*\[0.*, 0.0.*\]'):
         narrow.cond(task, 0.5, 2)
     with pytest.raises(PriorError, match='outside'):

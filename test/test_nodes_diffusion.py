@@ -167,9 +167,11 @@ def test_sample_designs_equals_the_prior_in_process(graph, two_mode_prior_file, 
     dpm6 = prior.sample(task, 2, **{**args, 'sampler': 'dpm2m', 'steps': 6})
     np.testing.assert_allclose(designs(got[4]), dpm6, **tol)
     assert not np.allclose(dpm6, dpm12, **tol)
-    assert all(r['seconds'] > 0 for r in got)
     assert 'no diffusion prior' in got[14]['error_msg']
     # the Python client function
     via_out = out['via_client']
-    assert via_out['error_code'] == S_NONE and via_out['round_trip_seconds'] > 0
+    assert via_out['error_code'] == S_NONE
+    # the server's compute time is a part of the client's round trip (a field that reported
+    # another clock, or the two swapped, breaks it)
+    assert 0 < via_out['seconds'] <= via_out['round_trip_seconds'], via_out
     np.testing.assert_allclose(via_out['designs'], prior.sample(task, 3, **args), **tol)

@@ -409,6 +409,8 @@ def test_a_reader_polling_during_writes_never_loads_a_half_written_file(prior_fi
         if done:
             break
     assert seen == sorted(seen) and seen[-1] == 21
+    # the reader read while the writer wrote: it saw versions between the first and the last
+    assert len(set(seen)) > 2 and min(seen) < 21, sorted(set(seen))
 
 
 # -------------------------------------------------------------------------------- CLI

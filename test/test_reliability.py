@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 from rosutil import ROOT, run_domain
 from test_nodes import CHILD, Graph, _parse, run_child
@@ -180,32 +182,71 @@ def test_goals_refused_up_front_by_the_table_of_checks(pool_graph):
         assert r['error_code'] == 1 and 0 < len(r['error_msg']) <= 500, r['error_msg'][:80]
 
 
+def simulated_designs(g: Graph) -> int:
+    """Designs both simulators have rolled out so far (their ``simulated B design(s)`` lines)."""
+    return sum(int(n) for name in ('simulator', 'simulator_2')
+               for n in re.findall(r'simulated (\d+) design', log_of(g, name)))
+
+
 def test_cancel_takes_effect_while_an_evaluation_is_pending(pool_graph):
-    """Cancel right after the first iteration: the second iteration's evaluation is dropped."""
-    proc = start_optimize({'task': 'contain', 'method': 'cem', 'budget': 640,
-                           'options': {'population': 64}, 'cancel_after': 1},
-                          pool_graph.env)
+    """Cancel right after the first iteration: the second iteration's evaluation is dropped.
+
+    The simulators' logs show the evaluator's side: the second batch was dispatched (its 256
+    designs are simulated in the end: the evaluation was in flight) and was still being
+    simulated when the canceled result came back (the run did not wait for it), without a
+    third batch. A batch takes 32 shards of 8 designs, a cancel one poll of the pending call.
+    """
+    g = pool_graph
+    before = simulated_designs(g)
+    proc = start_optimize({'task': 'contain', 'method': 'cem', 'budget': 2560,
+                           'options': {'population': 256}, 'cancel_after': 1}, g.env)
     res = finish(proc, wait_feedback(proc, 1))
+    at_result = simulated_designs(g) - before
     assert res['status'] == 'canceled' and res['error_code'] == R_CANCELED, res
-    assert res['iterations'] == 1 and res['calls_used'] == 64, res
+    assert res['iterations'] == 1 and res['calls_used'] == 256, res
     log = read_run(res['bag_path'])
     assert log.complete and len(log.iterations) == 1
     assert log.result['error_code'] == R_CANCELED
+    assert at_result < 512, at_result  # the answer did not wait for the second batch
+    deadline = time.monotonic() + 120  # a hang guard: the shards finish in seconds
+    while simulated_designs(g) - before < 512:
+        assert time.monotonic() < deadline, (at_result, simulated_designs(g) - before)
+        time.sleep(0.2)
+    time.sleep(1.0)  # nothing more comes: a third batch would add 256
+    assert simulated_designs(g) - before == 512, (at_result, g.logs())
+
+
+#: Largest growth of a node's RSS per goal (Theil-Sen slope over the rounds after settling).
+#: Measured without a leak: 4-88 KiB a goal, the design server's falling as its caches fill
+#: (rclpy keeps finished goals' results for its result timeout); with a planted leak of
+#: 512 KiB a goal the design server's slope is 477. One allocator step of a few MiB does not
+#: move the median of the pairwise slopes.
+MAX_KIB_PER_GOAL = 256
 
 
 def test_node_memory_stays_flat_over_goals(pool_graph):
-    """A short soak: every node's RSS after 12 more goals within 5 % of before."""
+    """A soak of 32 goals of batch 16 after 16 settling ones: RSS slope < MAX_KIB_PER_GOAL."""
+    from scipy.stats import theilslopes
+
     procs = pool_graph.graph.procs
-    goal = {'method': 'cem', 'budget': 8, 'options_json': '{"population": 4}'}
-    run_child('goals', {'goals': [dict(goal, seed=s) for s in range(4)]}, pool_graph.env)
-    before = {name: rss_kib(p.pid) for name, p in procs.items()}
-    for k in range(3):
-        res = run_child('goals', {'goals': [dict(goal, seed=10 + 4 * k + s)
+    goal = {'method': 'cem', 'budget': 32, 'options_json': '{"population": 16}'}
+
+    def round_of(k: int) -> None:
+        res = run_child('goals', {'goals': [dict(goal, seed=100 + 4 * k + s)
                                             for s in range(4)]}, pool_graph.env)['results']
         assert all(r['error_code'] == R_NONE for r in res), res
-    after = {name: rss_kib(p.pid) for name, p in procs.items()}
-    growth = {name: after[name] / before[name] - 1 for name in before}
-    assert all(g < 0.05 for g in growth.values()), (growth, before, after)
+
+    for k in range(4):  # settling: imports, caches, first bags
+        round_of(k)
+    rss = {name: [rss_kib(p.pid)] for name, p in procs.items()}
+    rounds = 8
+    for k in range(rounds):
+        round_of(4 + k)
+        for name, p in procs.items():
+            rss[name].append(rss_kib(p.pid))
+    goals = 4 * np.arange(rounds + 1)
+    slope = {name: float(theilslopes(v, goals)[0]) for name, v in rss.items()}
+    assert all(s < MAX_KIB_PER_GOAL for s in slope.values()), (slope, rss)
 
 
 def test_a_simulator_killed_mid_run_its_shards_go_to_the_other_and_it_rejoins(pool_graph):
@@ -243,8 +284,12 @@ def test_all_simulators_killed_the_goal_is_answered_without_waiting_for_a_timeou
         g.graph.procs[name].wait(timeout=30)
     res = finish(proc, lines, timeout=120)
     assert res['status'] == 'aborted' and res['error_code'] == R_SIMULATION_FAILED, res
-    assert 'no simulator reachable' in res['error_msg'] or 'attempts failed' in \
-        res['error_msg'], res
+    # the fault path, not a timeout: the pool's watchdog (no simulator up), or the shard's
+    # every attempt (the pool's max_attempts, 3) ended by a simulator that left the graph
+    assert re.search(r'no simulator reachable for 5 s \(2 known\)', res['error_msg']) or \
+        re.search(r'3 attempts failed, the last on /\S+: (/\S+ disappeared while the call was '
+                  r'pending|service /\S+ is not available)', res['error_msg']), res
+    assert 'timed out' not in res['error_msg'], res
     log = read_run(res['bag_path'])
     assert log.complete and len(log.iterations) == res['iterations'] >= 1
     restart(g, 'simulator', 'simulator_2')
@@ -266,10 +311,15 @@ def test_an_evaluator_killed_mid_run_ends_the_goal_fast_and_is_used_again(pool_g
                            'options': {'population': 8}}, g.env)
     lines = wait_feedback(proc, 1)
     joined = log_of(g, 'evaluator').count('joined the pool')
+    asked = log_of(g, 'design_server').count('asking again when it is back')
     g.graph.kill('evaluator')
     res = finish(proc, lines, timeout=120)
     assert res['status'] == 'aborted' and res['error_code'] == R_SIMULATION_FAILED, res
-    assert 'evaluate' in res['error_msg'], res
+    # the fault path, not a timeout: the evaluator left the graph mid-call, the design server
+    # asked once more, and the evaluator was not there (or left again)
+    assert re.fullmatch(r'iteration \d+: (service /?evaluate is not available|/?evaluate '
+                        r'disappeared while the call was pending)', res['error_msg']), res
+    assert log_of(g, 'design_server').count('asking again when it is back') == asked + 1
     log = read_run(res['bag_path'])
     assert log.complete and len(log.iterations) == res['iterations'] >= 1
     g.graph.restart('evaluator')
