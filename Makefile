@@ -40,10 +40,10 @@ test: setup interfaces  ## run the test suite (TEST_WORKERS=2; extra pytest args
 lint: setup  ## ruff over the repo
 	$(VENV)/bin/ruff check .
 
-run: interfaces  ## the main job: nodes up, CEM on Contain (256 calls), result + bag, nodes down
+run: interfaces  ## the main job: nodes up, diffusion_refine beside CMA-ES on Contain (128 calls), nodes down
 	mkdir -p out
-	$(VENV)/bin/diffdesign optimize --up --task contain --method cem --budget 256 \
-		--png out/contain_cem.png
+	$(VENV)/bin/diffdesign optimize --up --task contain --goal 0.45 0.2 --budget 128 \
+		--method diffusion_refine --vs cmaes --png out/contain_refine.png
 
 demo-sim: setup  ## simulate Contain with the flat tool -> out/contain_flat.{gif,png} (no ROS)
 	mkdir -p out

@@ -10,8 +10,12 @@
 # gradient costs about 10x a forward rollout: an Adam run of 1000 calls takes 8-20 minutes
 # (host-dependent), which is why it is a part of its own.
 #
-# Usage: bash bench/cost_vs_calls.sh [contain|others|adam-others|adam-long|report]
-#        (default: all but adam-long)
+# The peers and the prior handed to a local search: `refine` (diffusion_refine to 256 calls on
+# every task), `cmaes` (CMA-ES from the flat tool, sigma0 0.3, to 1000 calls on every task) and
+# `bo` (BoTorch, q-LogNEI batches of 16, to 500 calls; its GP refit costs seconds a batch).
+#
+# Usage: bash bench/cost_vs_calls.sh [contain|others|adam-others|adam-long|refine|cmaes|bo|report]
+#        (default: all but adam-long, refine, cmaes and bo)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 dd=.venv/bin/diffdesign
@@ -39,7 +43,18 @@ if [ "$part" = adam-long ]; then
   $dd study cost-vs-calls --out $out --variants contain contain_shift --quiet \
     --methods adam1000=adam --budget adam1000=1000 > /dev/null
 fi
+every=(contain contain_shift "${others[@]}")
+if [ "$part" = refine ]; then
+  $dd study cost-vs-calls --out $out --variants "${every[@]}" --quiet \
+    --methods diffusion_refine --budget diffusion_refine=256 > /dev/null
+fi
+if [ "$part" = cmaes ]; then
+  $dd study cost-vs-calls --out $out --variants "${every[@]}" --quiet --methods cmaes > /dev/null
+fi
+if [ "$part" = bo ]; then
+  $dd study cost-vs-calls --out $out --variants "${every[@]}" --quiet --methods bo > /dev/null
+fi
 # The report of every finished run (runs nothing).
 $dd study cost-vs-calls --out $out --report --quiet --methods "${methods[@]}" adam \
-  adam1000=adam --options "$options" --budget "${short[@]}" adam1000=0 contain/adam1000=1000 \
-  contain_shift/adam1000=1000
+  adam1000=adam diffusion_refine cmaes bo --options "$options" --budget "${short[@]}" \
+  adam1000=0 contain/adam1000=1000 contain_shift/adam1000=1000 diffusion_refine=256

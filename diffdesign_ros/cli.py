@@ -142,6 +142,37 @@ def cmd_up(args: argparse.Namespace) -> int:
                                            simulators=args.simulators, trainer=args.trainer))
 
 
+def _json_object(text: str | None, flag: str) -> dict | None:
+    """Parse a JSON-object flag (None if not given); ValueError naming the flag otherwise."""
+    if not text:
+        return None
+    value = json.loads(text)
+    if not isinstance(value, dict):
+        raise ValueError(f'{flag} must be a JSON object')
+    return value
+
+
+def _print_result(result: dict) -> None:
+    print(f'status      {result["status"]} (error code {result["error_code"]}'
+          f'{": " + result["error_msg"] if result["error_msg"] else ""})')
+    print(f'best energy {result["best_energy"]:.6f}')
+    print(f'calls used  {result["calls_used"]} in {result["iterations"]} iteration(s)')
+    print(f'best design {np.array2string(np.asarray(result["best_design"]), precision=4)}')
+    print(f'bag         {result["bag_path"] or "(not recorded)"}')
+
+
+def _render_best(args: argparse.Namespace, method: str, result: dict, path: str) -> None:
+    from diffdesign_ros.physics.render import save_png  # noqa: PLC0415
+    from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
+    from diffdesign_ros.physics.tasks import resolve_task  # noqa: PLC0415
+
+    task = resolve_task(args.task, args.goal)
+    roll = GroundTruthSimulator().rollout(task, np.asarray([result['best_design']]))
+    print('wrote', save_png(path, task, roll.final_positions[0], roll.segments[0],
+                            roll.n_tool_segments,
+                            f'{task.name} {method} E={result["best_energy"]:.3f}'))
+
+
 def cmd_optimize(args: argparse.Namespace) -> int:
     """Send an optimize goal to the design server, show progress, print the result."""
     from diffdesign_ros.nodes.client import optimize  # noqa: PLC0415
@@ -151,40 +182,47 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     # --up had started already).
     ensure_ros_environment()
 
-    options = json.loads(args.options) if args.options else None
-    if options is not None and not isinstance(options, dict):
-        raise ValueError('--options must be a JSON object')
+    options = _json_object(args.options, '--options')
+    vs_options = _json_object(args.vs_options, '--vs-options')
     kwargs = dict(seed=args.seed, goal=tuple(args.goal) if args.goal else None,
-                  backend=args.backend, options=options, progress=not args.quiet,
+                  backend=args.backend, progress=not args.quiet,
                   server_timeout=args.server_timeout)
+    if args.vs:  # refused before the first run spends its budget
+        from diffdesign_ros.optim.methods import get_method, parse_options  # noqa: PLC0415
+
+        parse_options(get_method(args.vs), vs_options)
+    runs = [(args.method, options)] + ([(args.vs, vs_options)] if args.vs else [])
+
+    def run_all() -> list[dict]:
+        return [optimize(args.task, m, args.budget, options=o, **kwargs) for m, o in runs]
+
     if args.up:
         from diffdesign_ros.nodes.launcher import NodeGraph  # noqa: PLC0415
 
         with NodeGraph(args.params_file, log_dir=args.log_dir, echo=args.verbose,
                        simulators=args.simulators):
-            result = optimize(args.task, args.method, args.budget, **kwargs)
+            results = run_all()
     else:
-        result = optimize(args.task, args.method, args.budget, **kwargs)
+        results = run_all()
     if args.json:
-        print(json.dumps(result))
+        print(json.dumps(results[0] if not args.vs else
+                         {'method': results[0], 'vs': results[1]}))
     else:
-        print(f'status      {result["status"]} (error code {result["error_code"]}'
-              f'{": " + result["error_msg"] if result["error_msg"] else ""})')
-        print(f'best energy {result["best_energy"]:.6f}')
-        print(f'calls used  {result["calls_used"]} in {result["iterations"]} iteration(s)')
-        print(f'best design {np.array2string(np.asarray(result["best_design"]), precision=4)}')
-        print(f'bag         {result["bag_path"] or "(not recorded)"}')
-    if args.png and result['best_design']:
-        from diffdesign_ros.physics.render import save_png  # noqa: PLC0415
-        from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
-        from diffdesign_ros.physics.tasks import resolve_task  # noqa: PLC0415
-
-        task = resolve_task(args.task, args.goal)
-        roll = GroundTruthSimulator().rollout(task, np.asarray([result['best_design']]))
-        print('wrote', save_png(args.png, task, roll.final_positions[0], roll.segments[0],
-                                roll.n_tool_segments,
-                                f'{task.name} {args.method} E={result["best_energy"]:.3f}'))
-    return 0 if result['error_code'] == 0 else 1
+        for (method, _), result in zip(runs, results, strict=True):
+            if args.vs:
+                print(f'== {method} ({args.budget} calls, seed {args.seed})')
+            _print_result(result)
+        if args.vs and all(r['error_code'] == 0 for r in results):
+            diff = results[0]['best_energy'] - results[1]['best_energy']
+            print(f'== {args.method} minus {args.vs}: {diff:+.6f} (lower is better)')
+    if args.png:
+        for k, ((method, _), result) in enumerate(zip(runs, results, strict=True)):
+            if result['best_design']:
+                stem, dot, ext = args.png.rpartition('.')
+                path = args.png if k == 0 else f'{stem}_{method}.{ext}' if dot else \
+                    f'{args.png}_{method}'
+                _render_best(args, method, result, path)
+    return 0 if all(r['error_code'] == 0 for r in results) else 1
 
 
 def cmd_bag(args: argparse.Namespace) -> int:
@@ -572,7 +610,8 @@ def _add_ros_parsers(sub) -> None:
     p.add_argument('--task', required=True, help='task name (see `diffdesign tasks`)')
     p.add_argument('--goal', type=float, nargs=2, metavar=('X', 'Y'), help='goal c')
     p.add_argument('--method', default='cem',
-                   help='cem | random | adam | diffusion | diffusion_ps (default cem)')
+                   help='cem | random | adam | cmaes | bo | diffusion | diffusion_ps | '
+                   'diffusion_refine (default cem)')
     p.add_argument('--budget', type=int, default=256, help='simulator calls (default 256)')
     p.add_argument('--seed', type=int, default=0, help='run seed (default 0)')
     p.add_argument('--backend', default='', help="ground_truth | learned ('' = default)")
@@ -585,7 +624,13 @@ def _add_ros_parsers(sub) -> None:
     _add_simulators_arg(p)
     p.add_argument('--server-timeout', type=float, default=90.0,
                    help='seconds to wait for the design server (default 90)')
-    p.add_argument('--png', help='render the best design (ground truth) to a PNG')
+    p.add_argument('--vs', metavar='METHOD',
+                   help='then run METHOD on the same task, goal, budget and seed, and print '
+                   'both results and their difference (e.g. --method diffusion_refine --vs '
+                   'cmaes)')
+    p.add_argument('--vs-options', help='options of the --vs method as JSON')
+    p.add_argument('--png', help='render the best design (ground truth) to a PNG (the --vs '
+                   "method's to PNG_<method>.png)")
     p.add_argument('--json', action='store_true', help='print the result as JSON')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     p.set_defaults(func=cmd_optimize)
