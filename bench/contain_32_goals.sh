@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Contain without shift on 32 held-out goals (seed 4242; the first 8 are the cost-vs-calls
-# study's): CEM and random search to 1000 calls, the shipped prior's `diffusion` and
-# `diffusion_ps` to 64, and the same two methods with four other priors:
+# study's): CEM, random search and CMA-ES (the strongest peer) to 1000 calls, the shipped
+# prior's `diffusion` and `diffusion_ps` to 64 and `diffusion_refine` to 256, and the first
+# two with four other priors:
 #   *_256   the prior shipped before the deeper data (256 designs a goal, CEM 192 + random
 #           search 64; kept as docs/figures/contain_32_goals/prior_contain_256.pt)
 #   *_base  the shipped recipe before its fine-tuning rounds (10000 steps, 4 goals held
@@ -18,7 +19,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 old='{"weights": "docs/figures/contain_32_goals/prior_contain_256.pt"}'
-labels=(cem random diffusion diffusion_ps diffusion_256=diffusion diffusion_ps_256=diffusion_ps)
+labels=(cem random cmaes diffusion diffusion_ps diffusion_refine diffusion_256=diffusion
+        diffusion_ps_256=diffusion_ps)
 options="\"diffusion_256\": $old, \"diffusion_ps_256\": $old"
 for pair in base:data/prior/prior_contain_base.pt 30k:data/selftrain/len/prior_s30000_v4.pt \
   ft2:data/prior/prior_contain_ft2.pt; do
@@ -30,4 +32,5 @@ for pair in base:data/prior/prior_contain_base.pt 30k:data/selftrain/len/prior_s
   fi
 done
 .venv/bin/diffdesign study cost-vs-calls --out docs/figures/contain_32_goals --variants contain \
-  --goals 32 --quiet --methods "${labels[@]}" --options "{$options}" "$@"
+  --goals 32 --quiet --methods "${labels[@]}" --options "{$options}" \
+  --budget diffusion_refine=256 "$@"

@@ -418,14 +418,24 @@ def test_optimize_up_brings_the_graph_up_and_down_with_no_orphans(install_prefix
     proc = subprocess.run(
         [sys.executable, '-m', 'diffdesign_ros.cli', 'optimize', '--up', '--task', 'contain',
          '--method', 'random', '--budget', '8', '--options', '{"batch": 8}', '--json',
-         '--quiet', '--log-dir', str(tmp_path / 'logs')],
+         '--quiet', '--log-dir', str(tmp_path / 'logs'), '--vs', 'cmaes', '--vs-options',
+         '{"population": 4}'],
         env=env, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    res = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert res['error_code'] == 0 and res['calls_used'] == 8
+    both = json.loads(proc.stdout.strip().splitlines()[-1])
+    res, vs = both['method'], both['vs']  # the method, then the --vs method at its budget
+    assert res['error_code'] == vs['error_code'] == 0 and res['calls_used'] == 8
+    assert vs['calls_used'] == 8 and vs['iterations'] == 2  # population 4
+    assert read_run(vs['bag_path']).method == 'cmaes'
     assert Path(res['bag_path']).parent == tmp_path / 'bags'
     assert _wait_gone(tmp_path, 30) == []  # every node stopped; none orphaned
-    assert len(list((tmp_path / 'bags').iterdir())) == 1  # one design server served it
+    assert len(list((tmp_path / 'bags').iterdir())) == 2  # one design server served both
+    bad = subprocess.run(  # a --vs method that does not exist: refused before anything runs
+        [sys.executable, '-m', 'diffdesign_ros.cli', 'optimize', '--up', '--task', 'contain',
+         '--vs', 'annealing'], env=env, cwd=tmp_path, capture_output=True, text=True,
+        timeout=300)
+    assert bad.returncode == 2 and "unknown method 'annealing'" in bad.stderr, bad.stderr
+    assert len(list((tmp_path / 'bags').iterdir())) == 2
 
 
 def test_nodes_stop_when_the_launcher_is_killed(install_prefix, tmp_path):
