@@ -24,8 +24,6 @@
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-pytorch-pip</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
-  <exec_depend>python3-cma-pip</exec_depend>
-  <exec_depend>python3-botorch-pip</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>ament_index_python</exec_depend>

@@ -187,6 +187,8 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     kwargs = dict(seed=args.seed, goal=tuple(args.goal) if args.goal else None,
                   backend=args.backend, progress=not args.quiet,
                   server_timeout=args.server_timeout)
+    if args.vs_options and not args.vs:
+        raise ValueError('--vs-options needs --vs METHOD')
     if args.vs:  # refused before the first run spends its budget
         from diffdesign_ros.optim.methods import get_method, parse_options  # noqa: PLC0415
 
@@ -218,10 +220,9 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     if args.png:
         for k, ((method, _), result) in enumerate(zip(runs, results, strict=True)):
             if result['best_design']:
-                stem, dot, ext = args.png.rpartition('.')
-                path = args.png if k == 0 else f'{stem}_{method}.{ext}' if dot else \
-                    f'{args.png}_{method}'
-                _render_best(args, method, result, path)
+                png = Path(args.png)
+                path = png if k == 0 else png.with_name(f'{png.stem}_{method}{png.suffix}')
+                _render_best(args, method, result, str(path))
     return 0 if all(r['error_code'] == 0 for r in results) else 1
 
 

@@ -53,7 +53,7 @@ def test_each_setting_runs_once_per_goal_and_is_paired_with_the_unguided_batch(t
         assert final.shape == (2, 16)
         np.testing.assert_allclose(r['final_gt'], ((final - 0.2) ** 2).sum(1) - 1.0)
         # the same bowl, at the exact designs (the records keep them to 6 decimals)
-        np.testing.assert_allclose(r['final_energies'], r['final_gt'], rtol=1e-5)
+        np.testing.assert_allclose(r['final_energies'], r['final_gt'], rtol=1e-5, atol=1e-5)
     assert done['paths']['png'].stat().st_size > 0
 
 

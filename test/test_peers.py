@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from diffdesign_ros.optim import RunSpec, get_method, parse_options, run_optimization
+from diffdesign_ros.optim import RunSpec, get_method, parse_options, peers, run_optimization
 from diffdesign_ros.optim.refine import RefineOptions, cma_start
+from diffdesign_ros.optim.run import InvalidOptions, check_goal
 from diffdesign_ros.physics.tasks import load_task
 
 TASK = load_task('contain')
@@ -117,7 +118,9 @@ def test_cmaes_from_flat_starts_at_the_flat_tool():
     ('bo', {'max_points': 8, 'init_points': 16}),
     ('diffusion_refine', {'samples': 0}), ('diffusion_refine', {'refiner': 'bfgs'}),
     ('diffusion_refine', {'guidance': 'linear'}), ('diffusion_refine', {'elite': 1}),
-    ('diffusion_refine', {'population': 1}), ('diffusion_refine', {'lr': 0.0}),
+    ('diffusion_refine', {'population': 1}), ('diffusion_refine', {'refiner': 'adam', 'lr': 0.0}),
+    ('diffusion_refine', {'rounds': 1}), ('diffusion_refine', {'elite': 40, 'samples': 32}),
+    ('diffusion_refine', {'min_sigma': 2.0}), ('cmaes', {'max_population': 8}),
 ])
 def test_bad_options_are_refused(method, bad):
     with pytest.raises(ValueError):
@@ -162,3 +165,93 @@ def test_cma_start_is_the_best_design_and_the_elites_spread():
     assert stds[0] == pytest.approx(std0 / rms) and np.all(stds[1:] == 0.1)
     same = np.tile(u[1], (5, 1))  # no spread: the floor
     assert cma_start(TASK, TASK.lower + same * SPAN, energies, opts)[1] == 0.01
+
+
+def test_cmaes_restarts_double_the_population_up_to_its_cap_then_end_the_run():
+    log = Batches()
+    flat = lambda x, _i: (np.zeros(len(x)), len(x))  # noqa: E731 - pycma stops on flat fitness
+    spec = RunSpec(task='contain', method='cmaes', budget=2000, seed=0,
+                   options={'population': 16, 'restarts': 2, 'max_population': 24})
+    res = run_optimization(spec, TASK, flat, observers=(log,))
+    sizes = [len(d) for d in log.designs]
+    assert res.status == 'succeeded' and 'method finished' in res.message  # ended by itself
+    assert res.calls_used == sum(sizes) < 2000
+    # pycma stops on flat fitness, restarts twice (16 doubled, capped at 24), then the run ends
+    assert sizes[0] == 16 and len(sizes) >= 3 and sizes[1:] == [24] * (len(sizes) - 1)
+    opts = parse_options(get_method('cmaes'), spec.options)
+    assert get_method('cmaes').batch_size(opts) == 24  # what the goal check compares
+    with pytest.raises(InvalidOptions, match='max_batch is 20'):
+        check_goal('contain', (), '', 'cmaes', 100, '{"restarts": 2, "max_population": 24}', 0,
+                   max_batch=20)
+
+
+def test_peers_keep_to_the_bounds_when_the_optimum_lies_outside():
+    far = TASK.upper + SPAN  # beyond every upper bound: the best designs press against it
+
+    def outside(x, _i):
+        return (((x - far) / SPAN) ** 2).sum(1), len(x)
+
+    for method, budget in (('cmaes', 320), ('bo', 64)):
+        log = Batches()
+        spec = RunSpec(task='contain', method=method, budget=budget, seed=0,
+                       options={'init_points': 32} if method == 'bo' else {})
+        res = run_optimization(spec, TASK, outside, observers=(log,))
+        for d in log.designs:
+            TASK.validate_designs(d)
+        u = (res.best_design - TASK.lower) / SPAN  # random search's best: mean 0.67-0.70
+        assert u.mean() > 0.85 and u.min() > 0.5, (method, u)
+
+
+def test_trust_region_grows_after_successes_shrinks_after_failures_and_restarts():
+    task = load_task('contain')  # D = 16, batch 16: a failure tolerance of 1 batch
+    state = peers.bo_init(task, peers.BOOptions(init_points=4, batch=16, trust_region=True), 0)
+    rng = np.random.default_rng(0)
+
+    def tell(energy: float) -> None:
+        x = rng.uniform(task.lower, task.upper, (16, task.design_dim))
+        peers.bo_tell(state, x, np.full(16, energy))
+
+    peers.bo_tell(state, peers.from_unit(task, state.init_u), np.full(4, -0.1))  # the Sobol
+    assert state.length == peers.TR_LENGTH and len(state.init_u) == 0
+    for e in (-0.2, -0.3, -0.4):  # three successes: the side doubles
+        tell(e)
+    assert state.length == 2 * peers.TR_LENGTH and state.successes == 0
+    tell(-0.4)  # no improvement of 1e-3: a failure halves it
+    assert state.length == peers.TR_LENGTH
+    while state.length != peers.TR_LENGTH or not len(state.init_u):
+        tell(-0.4)  # failures until the side falls under TR_MIN: a restart
+    assert len(state.init_u) == 4 and state.since == len(state.u)  # fresh points, new GP data
+    assert state.length == peers.TR_LENGTH and state.failures == 0
+
+
+def test_a_failed_gp_fit_gives_a_uniform_batch_in_the_box(monkeypatch):
+    from botorch.exceptions.errors import ModelFittingError
+
+    def fail(*_a):
+        raise ModelFittingError('all attempts to fit the model have failed')
+
+    monkeypatch.setattr(peers, '_fit_gp', fail)
+    state = peers.bo_init(TASK, peers.BOOptions(init_points=4, batch=8), 0)
+    x = peers.from_unit(TASK, state.init_u)
+    peers.bo_tell(state, x, sphere(x, 0)[0])
+    batch = peers.bo_ask(state, 100)
+    assert batch.shape == (8, TASK.design_dim) and state.fallbacks == 1
+    TASK.validate_designs(batch)
+
+
+def test_bo_goals_in_threads_side_by_side_repeat_their_own_runs():
+    import threading
+
+    out = {}
+
+    def go(key, seed):
+        out[key] = _run('bo', 40, seed=seed, init_points=16, batch=8)[1].designs
+
+    threads = [threading.Thread(target=go, args=(k, s)) for k, s in (('a', 2), ('b', 3))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    alone = _run('bo', 40, seed=2, init_points=16, batch=8)[1].designs
+    for x, y in zip(out['a'], alone, strict=True):
+        np.testing.assert_array_equal(x, y)

@@ -126,14 +126,15 @@ class FakeClock:
         self.cond = threading.Condition()
 
     def __call__(self) -> float:
-        """Return the time set, counting the read."""
+        """Return the time set, counting the watchdog's reads."""
         with self.cond:
-            self.reads += 1
-            self.cond.notify_all()
+            if threading.current_thread().name == 'pool-watchdog':
+                self.reads += 1
+                self.cond.notify_all()
             return self.now
 
     def wait_reads(self, n: int) -> None:
-        """Block until the clock has been read ``n`` more times (a hang guard of 30 s)."""
+        """Block until the watchdog has read the clock ``n`` more times (a 30 s hang guard)."""
         with self.cond:
             want = self.reads + n
             assert self.cond.wait_for(lambda: self.reads >= want, timeout=30), 'clock unread'

@@ -427,8 +427,8 @@ def calls_to_prior(runs: list[dict], levels=PRIOR_LEVELS) -> dict:
             continue
         for label, at in levels:
             ref = prior.get((r['variant'], r['goal_index'], label))
-            if ref is None:
-                continue
+            if ref is None or ref['calls'][0] > at or ref['budget'] < at:
+                continue  # no prior run here, or none with a level after `at` calls
             level = best_at(ref, at)
             hit = [c for c, b in zip(r['calls'], r['best'], strict=True) if b <= level + 1e-12]
             key = f'{r["variant"]}/{r["label"]}/{label}@{at}'

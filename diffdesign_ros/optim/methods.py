@@ -314,7 +314,7 @@ def _register_peers() -> None:
     METHODS['cmaes'] = Method(
         'cmaes', peers.CMAESOptions, peers.cmaes_init, peers.cmaes_ask, peers.cmaes_tell,
         'CMA-ES (pycma) in unit coordinates over the bounds, IPOP restarts',
-        batch_field='population')
+        batch_field='largest_batch')
     METHODS['bo'] = Method(
         'bo', peers.BOOptions, peers.bo_init, peers.bo_ask, peers.bo_tell,
         'Bayesian optimisation (BoTorch): GP with ARD, q-LogNEI batches, optional trust region')

@@ -11,7 +11,9 @@ Each is a thin adapter over its library, called as that library's users call it:
   standardised outcomes) refit to every design so far, and a batch of ``batch`` designs that
   maximise q-LogNEI (``qLogNoisyExpectedImprovement``) by ``optimize_acqf``. With
   ``trust_region`` the acquisition is optimised inside a box around the best design whose
-  side grows after successes and shrinks after failures (TuRBO-1, Eriksson et al. 2019).
+  side grows after successes and shrinks after failures, and a collapsed box restarts from
+  fresh Sobol points with a GP of the designs told since (TuRBO-1, Eriksson et al. 2019).
+  A GP fit or acquisition that fails numerically gives a uniform batch in the box instead.
 
 Both spend the budget exactly: the run loop asks for at most the calls left, and a last
 population cut short is not told to the strategy (no iteration follows it).
@@ -59,7 +61,9 @@ class CMAESOptions:
         population: candidates per iteration (pycma's ``popsize``; the last may be fewer).
         sigma0: initial step size, in unit coordinates.
         init: initial mean, ``'flat'`` (the flat tool) or ``'random'`` (uniform draw).
-        restarts: restarts allowed after pycma's termination criteria (IPOP: population x2).
+        restarts: restarts allowed after pycma's termination criteria (IPOP: population x2,
+            at most ``max_population``); a strategy that stops with none left ends the run.
+        max_population: the largest population a restart may double to.
 
     """
 
@@ -67,6 +71,7 @@ class CMAESOptions:
     sigma0: float = 0.3
     init: str = 'flat'
     restarts: int = 9
+    max_population: int = 256
 
     def validate(self) -> None:
         """Raise ValueError for settings the method cannot run with."""
@@ -78,6 +83,16 @@ class CMAESOptions:
             raise ValueError(f"init must be 'flat' or 'random', got {self.init!r}")
         if self.restarts < 0:
             raise ValueError(f'restarts must be >= 0, got {self.restarts}')
+        if not self.population <= self.max_population <= 4096:
+            raise ValueError(f'max_population must be in [population, 4096], got '
+                             f'{self.max_population}')
+
+    @property
+    def largest_batch(self) -> int:
+        """Largest batch a run asks for (its restarts' populations included)."""
+        if not self.restarts:
+            return self.population
+        return min(self.max_population, self.population * 2 ** min(self.restarts, 12))
 
 
 @dataclass
@@ -130,10 +145,17 @@ def cmaes_init(task: Task, options: CMAESOptions, seed: int) -> CMAESState:
 
 
 def cmaes_ask(state: CMAESState, n: int) -> np.ndarray:
-    """Ask pycma for a population; return its first ``n`` as designs ``[min(P, n), D]``."""
-    if state.es.stop() and state.restarts < state.options.restarts:
+    """Ask pycma for a population; return its first ``n`` as designs ``[min(P, n), D]``.
+
+    A strategy that met pycma's termination criteria restarts from a uniform point with a
+    doubled population (IPOP); with no restart left the ask is empty, which ends the run (a
+    stopped strategy asked again diverges).
+    """
+    if state.es.stop():
+        if state.restarts >= state.options.restarts:
+            return np.zeros((0, state.task.design_dim))
         state.restarts += 1
-        state.population *= 2
+        state.population = min(2 * state.population, state.options.max_population)
         state.es = new_strategy(state.rng.uniform(0.0, 1.0, state.task.design_dim),
                                 state.options.sigma0, state.population, state.rng)
     state.asked = np.asarray(state.es.ask(), np.float64)
@@ -209,6 +231,10 @@ class BOState:
         length: trust-region side (``trust_region`` only).
         successes: consecutive batches that improved the best (trust region).
         failures: consecutive batches that did not (trust region).
+        since: index into ``u`` of the trust region's current start: a collapsed region
+            restarts from fresh Sobol points and a GP of the designs told since.
+        fallbacks: batches drawn uniformly in the box because the GP fit or the acquisition
+            failed (numerical trouble on near-duplicate designs).
 
     """
 
@@ -221,17 +247,23 @@ class BOState:
     length: float = TR_LENGTH
     successes: int = 0
     failures: int = 0
+    since: int = 0
+    fallbacks: int = 0
+
+
+def _sobol(dim: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Return ``n`` scrambled Sobol points of ``[0, 1]^dim`` seeded from ``rng``."""
+    import torch  # noqa: PLC0415
+
+    sobol = torch.quasirandom.SobolEngine(dim, scramble=True, seed=int(rng.integers(2 ** 31)))
+    return sobol.draw(n, dtype=torch.float64).numpy()
 
 
 def bo_init(task: Task, options: BOOptions, seed: int) -> BOState:
     """Draw the scrambled Sobol initial points (the flat tool first with ``init='flat'``)."""
-    import torch  # noqa: PLC0415
-
     options.validate()
     rng = np.random.default_rng(seed)
-    sobol = torch.quasirandom.SobolEngine(task.design_dim, scramble=True,
-                                          seed=int(rng.integers(2 ** 31)))
-    init_u = sobol.draw(options.init_points, dtype=torch.float64).numpy()
+    init_u = _sobol(task.design_dim, options.init_points, rng)
     if options.init == 'flat':
         init_u[0] = to_unit(task, task.flat_design(1)[0])
     d = task.design_dim
@@ -264,6 +296,20 @@ def _trust_box(best_u: np.ndarray, length: float, gp) -> tuple[np.ndarray, np.nd
     return np.clip(best_u - half, 0.0, 1.0), np.clip(best_u + half, 0.0, 1.0)
 
 
+def _numerical_failures() -> tuple[type[Exception], ...]:
+    """Return the errors of a GP fit or an acquisition on ill-conditioned data."""
+    import torch  # noqa: PLC0415
+    from botorch.exceptions.errors import (  # noqa: PLC0415
+        CandidateGenerationError,
+        ModelFittingError,
+        OptimizationGradientError,
+    )
+    from linear_operator.utils.errors import NotPSDError  # noqa: PLC0415
+
+    return (ModelFittingError, CandidateGenerationError, OptimizationGradientError,
+            NotPSDError, torch.linalg.LinAlgError)
+
+
 def bo_ask(state: BOState, n: int) -> np.ndarray:
     """Return the next initial points, else the batch maximising q-LogNEI under the GP."""
     import torch  # noqa: PLC0415
@@ -275,23 +321,29 @@ def bo_ask(state: BOState, n: int) -> np.ndarray:
     if len(state.init_u):
         k = min(o.batch, n, len(state.init_u))
         return from_unit(state.task, state.init_u[:k])
-    keep = np.argsort(state.energies, kind='stable')[:o.max_points]
+    u, energies = state.u[state.since:], state.energies[state.since:]
+    keep = np.argsort(energies, kind='stable')[:o.max_points]
     seed_mc, seed_torch = (int(s) for s in state.rng.integers(2 ** 31, size=2))
+    bounds = np.stack([np.zeros(state.task.design_dim), np.ones(state.task.design_dim)])
     # optimize_acqf draws from torch's global generator (its choice of starting points); goals
     # run in threads side by side, so one ask at a time seeds and uses it, and each run
     # repeats under its own seed.
-    with _TORCH_RNG, torch.random.fork_rng():
-        torch.manual_seed(seed_torch)
-        gp, x = _fit_gp(state.u[keep], state.energies[keep])
-        bounds = np.stack([np.zeros(state.task.design_dim), np.ones(state.task.design_dim)])
-        if o.trust_region:
-            bounds = np.stack(_trust_box(state.u[keep][0], state.length, gp))
-        acq = qLogNoisyExpectedImprovement(
-            gp, x, prune_baseline=True,
-            sampler=SobolQMCNormalSampler(torch.Size([MC_SAMPLES]), seed=seed_mc))
-        cand, _ = optimize_acqf(acq, torch.as_tensor(bounds), q=min(o.batch, n),
-                                num_restarts=o.num_restarts, raw_samples=o.raw_samples,
-                                options={'seed': seed_torch})
+    try:
+        with _TORCH_RNG, torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed_torch)
+            gp, x = _fit_gp(u[keep], energies[keep])
+            if o.trust_region:
+                bounds = np.stack(_trust_box(u[keep][0], state.length, gp))
+            acq = qLogNoisyExpectedImprovement(
+                gp, x, prune_baseline=True,
+                sampler=SobolQMCNormalSampler(torch.Size([MC_SAMPLES]), seed=seed_mc))
+            cand, _ = optimize_acqf(acq, torch.as_tensor(bounds), q=min(o.batch, n),
+                                    num_restarts=o.num_restarts, raw_samples=o.raw_samples,
+                                    options={'seed': seed_torch})
+    except _numerical_failures():  # the GP or the acquisition failed: a uniform batch
+        state.fallbacks += 1
+        return from_unit(state.task, state.rng.uniform(bounds[0], bounds[1],
+                                                       (min(o.batch, n), len(bounds[0]))))
     return from_unit(state.task, cand.detach().numpy())
 
 
@@ -303,8 +355,8 @@ def bo_tell(state: BOState, designs: np.ndarray, energies: np.ndarray,
     if from_init:
         state.init_u = state.init_u[len(designs):]
     elif state.options.trust_region:
-        if float(np.min(energies)) < float(state.energies.min()) - 1e-3 * abs(
-                float(state.energies.min())):
+        best = float(state.energies[state.since:].min())
+        if float(np.min(energies)) < best - 1e-3 * abs(best):
             state.successes, state.failures = state.successes + 1, 0
         else:
             state.successes, state.failures = 0, state.failures + 1
@@ -314,8 +366,10 @@ def bo_tell(state: BOState, designs: np.ndarray, energies: np.ndarray,
             state.length, state.successes = min(2.0 * state.length, TR_MAX), 0
         elif state.failures >= failure_tol:
             state.length, state.failures = state.length / 2.0, 0
-        if state.length < TR_MIN:  # a collapsed region restarts at its initial side
-            state.length = TR_LENGTH
+        if state.length < TR_MIN:  # a collapsed region restarts: fresh points, a new GP
+            state.length, state.successes, state.failures = TR_LENGTH, 0, 0
+            state.since = len(state.u) + len(designs)
+            state.init_u = _sobol(state.task.design_dim, state.options.init_points, state.rng)
     state.u = np.concatenate([state.u, u])
     state.energies = np.concatenate([state.energies, np.asarray(energies, np.float64)])
     return state

@@ -30,6 +30,8 @@ from diffdesign_ros.optim import methods, peers
 from diffdesign_ros.physics.tasks import Task
 
 REFINERS = ('cmaes', 'adam')
+#: Step of a CMA-ES restart (from a uniform point, far from the prior's designs): the peer's.
+RESTART_SIGMA = peers.CMAESOptions.sigma0
 
 
 @dataclass(frozen=True)
@@ -43,7 +45,8 @@ class RefineOptions(dm.DiffusionPSOptions):
         population: CMA-ES population.
         sigma_scale: CMA-ES's initial step as a multiple of the elites' RMS spread.
         min_sigma: smallest initial step of CMA-ES, in unit coordinates.
-        restarts: CMA-ES restarts after its termination criteria (from uniform points).
+        restarts: CMA-ES restarts after its termination criteria (from uniform points, step
+            0.3, IPOP); a strategy that stops with none left ends the run.
         lr: Adam's learning rate [design units].
         batch: designs Adam refines side by side (the best ones of the prior phase).
 
@@ -65,23 +68,38 @@ class RefineOptions(dm.DiffusionPSOptions):
         if self.guidance != 'none':
             raise ValueError('diffusion_refine samples the prior unguided (guidance none); its '
                              'local search follows the simulator instead')
+        if self.rounds:
+            raise ValueError('diffusion_refine spends `samples` calls on the prior; rounds must '
+                             'be 0')
         if self.samples < 1:
             raise ValueError(f'samples must be >= 1, got {self.samples}')
         if self.refiner not in REFINERS:
             raise ValueError(f'refiner must be one of {", ".join(REFINERS)}, '
                              f'got {self.refiner!r}')
-        if not 2 <= self.elite <= 4096:
-            raise ValueError(f'elite must be in [2, 4096], got {self.elite}')
-        peers.CMAESOptions(population=self.population, sigma0=max(self.min_sigma, 1e-9),
-                           restarts=self.restarts).validate()
-        if not self.sigma_scale > 0 or not 0 < self.min_sigma <= 1:
-            raise ValueError('sigma_scale must be > 0 and min_sigma in (0, 1]')
-        methods.AdamOptions(batch=self.batch, lr=self.lr).validate()
+        if self.refiner == 'cmaes':
+            if not 2 <= self.elite <= self.samples:
+                raise ValueError(f'elite must be in [2, samples = {self.samples}] (the best of '
+                                 f'the prior\'s designs), got {self.elite}')
+            if not self.sigma_scale > 0 or not 0 < self.min_sigma <= 1:
+                raise ValueError('sigma_scale must be > 0 and min_sigma in (0, 1]')
+            self.cma_options(RESTART_SIGMA).validate()
+        else:
+            methods.AdamOptions(batch=self.batch, lr=self.lr).validate()
+            if self.batch > self.samples:
+                raise ValueError(f'batch must be <= samples = {self.samples} (Adam refines the '
+                                 f'best of the prior\'s designs), got {self.batch}')
+
+    def cma_options(self, sigma0: float) -> peers.CMAESOptions:
+        """Return the CMA-ES settings of the local search (``sigma0``: its restarts' step)."""
+        return peers.CMAESOptions(population=self.population, sigma0=sigma0, init='flat',
+                                  restarts=self.restarts,
+                                  max_population=max(256, self.population))
 
     @property
     def largest_batch(self) -> int:
-        """Largest batch a run asks for (either phase)."""
-        local = self.population if self.refiner == 'cmaes' else self.batch
+        """Largest batch a run asks for (either phase, CMA-ES's restarts included)."""
+        local = self.cma_options(RESTART_SIGMA).largest_batch if self.refiner == 'cmaes' \
+            else self.batch
         return max(self.particles, local)
 
 
@@ -141,9 +159,8 @@ def _start_local(state: RefineState) -> Any:
     if o.refiner == 'cmaes':
         x0, sigma0, stds = cma_start(t, state.designs, state.energies, o)
         es = peers.new_strategy(x0, sigma0, o.population, rng, stds)
-        cma_opts = peers.CMAESOptions(population=o.population, sigma0=min(sigma0, 1.0),
-                                      restarts=o.restarts)
-        return peers.CMAESState(t, cma_opts, es, rng, population=o.population)
+        return peers.CMAESState(t, o.cma_options(RESTART_SIGMA), es, rng,
+                                population=o.population)
     import torch  # noqa: PLC0415
 
     best = state.designs[np.argsort(state.energies, kind='stable')[:o.batch]]
