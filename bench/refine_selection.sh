@@ -18,3 +18,11 @@ budgets=(refine_s16=256 refine_s32=256 refine_s64=256 refine_s32_half=256 refine
          refine_adam=256)
 .venv/bin/diffdesign study cost-vs-calls --out $out --variants contain --goals 8 --goal-seed 777 \
   --methods "${methods[@]}" --options "$options" --budget "${budgets[@]}" --quiet "$@"
+# Ramp, where the prior's samples cluster tightly (std 0.003) and CMA-ES's step from their
+# spread is the floor min_sigma: the default against larger floors, 16 runs (seeds 0-15).
+if [ "${1:-}" != --report ]; then
+  .venv/bin/diffdesign study cost-vs-calls --out $out --variants ramp --goals 16 --quiet \
+    --methods diffusion_refine refine_min01=diffusion_refine refine_min03=diffusion_refine \
+    --options '{"refine_min01": {"min_sigma": 0.1}, "refine_min03": {"min_sigma": 0.3}}' \
+    --budget diffusion_refine=256 refine_min01=256 refine_min03=256
+fi

@@ -1,0 +1,126 @@
+"""The prior handed to a local search against the peers, goal by goal: the "fewer calls" claim.
+
+For each task of a cost-vs-calls study it prints, paired by goal (mean +- standard error, and
+on how many goals the prior's method is lower), ``PRIOR`` after 64 and after 256 calls minus
+each search (``cmaes``, ``bo``, ``cem``, ``random``) after its full budget, and minus the best
+of those searches on each goal; and the calls CMA-ES needs to reach ``PRIOR``'s 64-call level
+(median over goals, an unreached goal counting as never; the goals it never reaches). Reads
+``<study>/runs/*.json``; runs nothing.
+
+Usage:
+    python bench/peer_claims.py docs/figures/cost_vs_calls
+    python bench/peer_claims.py docs/figures/contain_32_goals --prior diffusion_refine --json x
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from diffdesign_ros.experiments.efficiency import best_at, reach_summary
+from diffdesign_ros.experiments.records import runs_by_label
+
+SEARCHES = ('cmaes', 'bo', 'cem', 'random')
+
+
+def paired(a: list[float], b: list[float]) -> dict:
+    """Return mean, standard error and the goals where ``a`` is lower, of ``a - b``."""
+    d = np.asarray(a, float) - np.asarray(b, float)
+    se = float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else float('nan')
+    return {'mean': float(d.mean()), 'se': se, 'lower': int((d < 0).sum()), 'n': int(d.size)}
+
+
+def task_claims(by: dict, prior: str, at: tuple[int, ...]) -> dict:
+    """Return one task's figures: differences by (calls, search) and CMA-ES's calls to reach."""
+    searches = [s for s in SEARCHES if s in by]
+    goals = sorted(set(by[prior]).intersection(*(by[s] for s in searches)))
+    if not goals:
+        return {}
+    out = {'goals': len(goals), 'searches': searches, 'budgets': {
+        s: max(r['calls'][-1] for r in by[s].values()) for s in searches}, 'diff': {}}
+    full = {s: [by[s][g]['best'][-1] for g in goals] for s in searches}
+    best_of = np.min([full[s] for s in searches], axis=0)
+    for calls in at:
+        mine = [best_at(by[prior][g], calls) for g in goals]
+        if any(by[prior][g]['calls'][-1] < calls for g in goals):
+            continue
+        row = {s: paired(mine, full[s]) for s in searches}
+        row['best of them'] = paired(mine, best_of)
+        out['diff'][calls] = row
+    if 'cmaes' in by:
+        level = {g: best_at(by[prior][g], 64) for g in goals}
+        reach = []
+        for g in goals:
+            r = by['cmaes'][g]
+            hit = [c for c, b in zip(r['calls'], r['best'], strict=True) if b <= level[g] + 1e-12]
+            reach.append(hit[0] if hit else None)
+        out['cmaes_calls_to_prior64'] = reach
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the figures of every task of the study; exit 2 without records."""
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    p.add_argument('study', type=Path, help='study folder (holding runs/)')
+    p.add_argument('--prior', default='diffusion_refine', help='the prior method\'s label')
+    p.add_argument('--calls', type=int, nargs='+', default=[64, 256])
+    p.add_argument('--json', help='write the figures here too')
+    p.add_argument('--markdown', action='store_true', help='print one table (BENCHMARKS.md)')
+    args = p.parse_args(argv)
+    variants = sorted({json.loads(f.read_text())['settings']['variant']
+                       for f in (args.study / 'runs').glob('*.json')})
+    if not variants:
+        print(f'peer_claims: no run records in {args.study}/runs', file=sys.stderr)
+        return 2
+    blob = {}
+    for v in variants:
+        by = runs_by_label(args.study, v)
+        if args.prior not in by:
+            continue
+        c = task_claims(by, args.prior, tuple(args.calls))
+        if not c:
+            continue
+        blob[v] = c
+        print(f'== {v}: {c["goals"]} goals; searches at their budgets '
+              + ', '.join(f'{s} {n}' for s, n in c['budgets'].items()))
+        for calls, row in c['diff'].items():
+            cells = '; '.join(f'{s} {d["mean"]:+.4f} +- {d["se"]:.4f} ({d["lower"]}/{d["n"]})'
+                              for s, d in row.items())
+            print(f'  {args.prior}@{calls} minus: {cells}')
+        if 'cmaes_calls_to_prior64' in c:
+            reach = c['cmaes_calls_to_prior64']
+            median, never = reach_summary(reach)
+            per_goal = ' '.join('-' if x is None else str(x) for x in reach)
+            print(f'  cmaes calls to reach {args.prior}@64: median {median}, never {never} '
+                  f'({per_goal})')
+    if args.json:
+        Path(args.json).write_text(json.dumps(blob, indent=1))
+    if args.markdown:
+        print(markdown(blob, args.prior))
+    return 0
+
+
+def markdown(blob: dict, prior: str) -> str:
+    """Return the claims of every task as one Markdown table."""
+    def cell(d: dict | None) -> str:
+        return '-' if d is None else f'{d["mean"]:+.3f} +- {d["se"]:.3f} ({d["lower"]}/{d["n"]})'
+
+    lines = [f'| task | goals | {prior}@64 minus the best search | @256 minus the best search | '
+             f'@64 minus CMA-ES@1000 | @256 minus CMA-ES@1000 | CMA-ES calls to @64 (median; '
+             'never) |', '| --- | ---: | ---: | ---: | ---: | ---: | ---: |']
+    for v, c in blob.items():
+        d64, d256 = c['diff'].get(64, {}), c['diff'].get(256, {})
+        reach = c.get('cmaes_calls_to_prior64')
+        r = '-' if reach is None else '{} ({})'.format(*reach_summary(reach))
+        lines.append(f'| {v} | {c["goals"]} | {cell(d64.get("best of them"))} | '
+                     f'{cell(d256.get("best of them"))} | {cell(d64.get("cmaes"))} | '
+                     f'{cell(d256.get("cmaes"))} | {r} |')
+    return '\n'.join(lines)
+
+
+if __name__ == '__main__':
+    sys.exit(main())
