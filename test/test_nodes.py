@@ -192,8 +192,9 @@ def test_concurrent_goals_all_finish(graph):
         assert read_run(r['bag_path']).complete
 
 
-def test_cancel_ends_within_one_iteration_and_is_recorded(graph):
-    out = run_child('optimize', {'task': 'contain', 'method': 'cem', 'budget': 2000,
+@pytest.mark.parametrize('method', ['cem', 'cmaes'])
+def test_cancel_ends_within_one_iteration_and_is_recorded(graph, method):
+    out = run_child('optimize', {'task': 'contain', 'method': method, 'budget': 2000,
                                  'options': {'population': 8}, 'cancel_after': 2}, graph.env)
     res = out['result']
     assert res['status'] == 'canceled' and res['error_code'] == R_CANCELED, res
@@ -224,17 +225,6 @@ def test_peers_over_dds_spend_the_budget_repeat_under_a_seed_and_refuse_bad_opti
     log = read_run(res[0]['bag_path'])
     assert log.complete and log.method == method and log.budget == 20
     assert [len(it.energies) for it in log.iterations] == sizes
-
-
-def test_cmaes_cancel_ends_within_one_iteration_and_is_recorded(graph):
-    out = run_child('optimize', {'task': 'contain', 'method': 'cmaes', 'budget': 2000,
-                                 'options': {'population': 8}, 'cancel_after': 2}, graph.env)
-    res = out['result']
-    assert res['status'] == 'canceled' and res['error_code'] == R_CANCELED, res
-    assert 2 <= res['iterations'] <= 3 and res['calls_used'] == 8 * res['iterations']
-    log = read_run(res['bag_path'])
-    assert log.complete and log.result['error_code'] == R_CANCELED
-    assert len(log.iterations) == res['iterations']
 
 
 def test_simulator_publishes_states_for_rviz(graph):
