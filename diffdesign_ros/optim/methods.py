@@ -206,15 +206,20 @@ class AdamState:
     optimizer: Any  # torch.optim.Adam over x
 
 
-def adam_init(task: Task, options: AdamOptions, seed: int) -> AdamState:
-    """Start ``batch`` designs at the flat tool or uniformly within the bounds."""
+def adam_from(task: Task, options: AdamOptions, x0: np.ndarray) -> AdamState:
+    """Start Adam at the designs ``x0 [batch, D]`` (float64, torch's optimiser over them)."""
     import torch  # noqa: PLC0415
 
-    options.validate()
-    x0 = _initial_designs(task, options.init, options.batch, np.random.default_rng(seed))
-    x = torch.tensor(x0, dtype=torch.float64, requires_grad=True)
+    x = torch.tensor(np.asarray(x0, np.float64), dtype=torch.float64, requires_grad=True)
     opt = torch.optim.Adam([x], lr=options.lr, betas=(options.beta1, options.beta2))
     return AdamState(task, options, x, opt)
+
+
+def adam_init(task: Task, options: AdamOptions, seed: int) -> AdamState:
+    """Start ``batch`` designs at the flat tool or uniformly within the bounds."""
+    options.validate()
+    x0 = _initial_designs(task, options.init, options.batch, np.random.default_rng(seed))
+    return adam_from(task, options, x0)
 
 
 def adam_ask(state: AdamState, n: int) -> np.ndarray:

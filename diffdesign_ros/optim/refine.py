@@ -20,7 +20,7 @@ under any budget, and the best after N calls of a longer run is that of a run of
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -110,10 +110,9 @@ class RefineState:
     Attributes:
         task: the task.
         options: the settings.
-        prior: the particle-sampling state of the prior phase.
+        prior: the particle-sampling state of the prior phase (its archive holds every
+            design the phase evaluated, with its energy: where the local search starts).
         used: calls spent in the prior phase.
-        designs: every design evaluated so far ``[n, D]``.
-        energies: their energies ``[n]``.
         local: the local search's state (``CMAESState`` or ``AdamState``), None before.
         seed: the run's seed (the local search's generator is derived from it).
 
@@ -123,8 +122,6 @@ class RefineState:
     options: RefineOptions
     prior: dm.DiffusionState
     used: int = 0
-    designs: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 0)))
-    energies: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     local: Any = None
     seed: int = 0
 
@@ -132,8 +129,7 @@ class RefineState:
 def refine_init(task: Task, options: RefineOptions, seed: int) -> RefineState:
     """Load and check the prior as ``diffusion_ps`` does (PriorError if it does not fit)."""
     prior = dm.diffusion_ps_init(task, options, seed)
-    return RefineState(task, options, prior, 0, np.zeros((0, task.design_dim)), np.zeros(0),
-                       seed=int(seed))
+    return RefineState(task, options, prior, seed=int(seed))
 
 
 def cma_start(task: Task, designs: np.ndarray, energies: np.ndarray,
@@ -154,20 +150,15 @@ def cma_start(task: Task, designs: np.ndarray, energies: np.ndarray,
 
 
 def _start_local(state: RefineState) -> Any:
-    o, t = state.options, state.task
+    o, t, archive = state.options, state.task, state.prior.archive
     rng = np.random.default_rng([state.seed, 1])
     if o.refiner == 'cmaes':
-        x0, sigma0, stds = cma_start(t, state.designs, state.energies, o)
+        x0, sigma0, stds = cma_start(t, archive.designs, archive.energies, o)
         es = peers.new_strategy(x0, sigma0, o.population, rng, stds)
         return peers.CMAESState(t, o.cma_options(RESTART_SIGMA), es, rng,
                                 population=o.population)
-    import torch  # noqa: PLC0415
-
-    best = state.designs[np.argsort(state.energies, kind='stable')[:o.batch]]
-    adam = methods.AdamOptions(batch=len(best), lr=o.lr)
-    x = torch.tensor(best, dtype=torch.float64, requires_grad=True)
-    return methods.AdamState(t, adam, x, torch.optim.Adam([x], lr=o.lr,
-                                                          betas=(adam.beta1, adam.beta2)))
+    best = archive.designs[np.argsort(archive.energies, kind='stable')[:o.batch]]
+    return methods.adam_from(t, methods.AdamOptions(batch=len(best), lr=o.lr), best)
 
 
 def _local_method(state: RefineState) -> methods.Method:
@@ -191,10 +182,7 @@ def refine_wants_gradient(state: RefineState) -> bool:
 
 def refine_tell(state: RefineState, designs: np.ndarray, energies: np.ndarray,
                 grads: np.ndarray | None = None) -> RefineState:
-    """Archive the batch; tell the phase that asked for it."""
-    designs = np.asarray(designs, np.float64)
-    state.designs = np.concatenate([state.designs, designs[:len(energies)]])
-    state.energies = np.concatenate([state.energies, np.asarray(energies, np.float64)])
+    """Tell the phase that asked for the batch (the prior's archives it)."""
     if state.local is None:
         state.prior = dm.diffusion_tell(state.prior, designs, energies, grads)
         state.used += len(energies)
