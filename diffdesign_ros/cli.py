@@ -51,10 +51,72 @@ def _designs(task, spec: str, seed: int, batch: int) -> np.ndarray:
     return _load_design_file(Path(spec))
 
 
+def task_of_args(args: argparse.Namespace):
+    """``(task, definition)`` of ``--task`` / ``--task-file`` / ``--goal``.
+
+    The definition is the canonical JSON of a task read from ``--task-file`` (what is sent to
+    the nodes), ``''`` for a table task named by ``--task``.
+    """
+    from diffdesign_ros.physics.definitions import (  # noqa: PLC0415
+        read_task_file,
+        task_to_definition,
+    )
+    from diffdesign_ros.physics.tasks import load_task  # noqa: PLC0415
+
+    goal = tuple(args.goal) if args.goal else None
+    if getattr(args, 'task_file', None):
+        tasks = read_task_file(args.task_file, args.task)
+        if len(tasks) > 1:
+            raise ValueError(f'{args.task_file} holds {len(tasks)} tasks; pick one with --task '
+                             f'({", ".join(t.name for t in tasks)})')
+        task = tasks[0].with_goal(goal) if goal else tasks[0]
+        return task, task_to_definition(tasks[0])
+    if not args.task:
+        raise ValueError('give --task NAME (see `diffdesign tasks`) or --task-file FILE')
+    return load_task(args.task, goal=goal), ''
+
+
+def add_task_args(p: argparse.ArgumentParser, *, goal: bool = True) -> None:
+    """Add ``--task``, ``--task-file`` (and ``--goal``) to a command."""
+    p.add_argument('--task', help='task name of the table (see `diffdesign tasks`), or the '
+                   'entry of --task-file')
+    p.add_argument('--task-file', metavar='FILE',
+                   help='a task of your own: a YAML/JSON file with one task definition (the '
+                   'schema of a config/tasks.yaml entry) or a table of them; check it with '
+                   '`diffdesign tasks validate FILE`')
+    if goal:
+        p.add_argument('--goal', type=float, nargs=2, metavar=('X', 'Y'),
+                       help='goal c of tasks that have one (Contain), centre of the reward box')
+
+
 def cmd_tasks(args: argparse.Namespace) -> int:
-    """List the task table."""
+    """List the task table, validate task files, or print a table task's definition."""
     from diffdesign_ros.physics.tasks import available_tasks, load_task  # noqa: PLC0415
 
+    if args.what == 'validate':
+        from diffdesign_ros.physics.definitions import read_task_file  # noqa: PLC0415
+
+        status = 0
+        for path in args.files:
+            try:
+                tasks = read_task_file(path)
+            except ValueError as exc:
+                print(f'INVALID {exc}')
+                status = 1
+                continue
+            for t in tasks:
+                print(f'ok      {path}: {t.name} D={t.design_dim} particles='
+                      f'{len(t.initial_positions())} segments={t.tool.n_segments} '
+                      f'obstacle segments={len(t.obstacle_segments())} frames={t.sim.frames}')
+        return status
+    if args.what == 'show':
+        import yaml  # noqa: PLC0415
+
+        from diffdesign_ros.physics.definitions import definition_dict  # noqa: PLC0415
+
+        print(yaml.safe_dump(definition_dict(load_task(args.name)), sort_keys=False,
+                             default_flow_style=None, width=99), end='')
+        return 0
     for name in available_tasks():
         t = load_task(name)
         goal = f'  goal c={t.goal} range={t.goal_range}' if t.goal is not None else ''
@@ -65,9 +127,7 @@ def cmd_tasks(args: argparse.Namespace) -> int:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     """Roll designs out on the ground-truth simulator, print energies, write pictures."""
-    from diffdesign_ros.physics.tasks import load_task  # noqa: PLC0415
-
-    task = load_task(args.task, goal=tuple(args.goal) if args.goal else None)
+    task, _ = task_of_args(args)
     designs = task.validate_designs(_designs(task, args.design, args.seed, args.batch))
     if not 0 <= args.index < len(designs):
         raise ValueError(f'--index {args.index} out of range for {len(designs)} design(s)')
@@ -161,12 +221,10 @@ def _print_result(result: dict) -> None:
     print(f'bag         {result["bag_path"] or "(not recorded)"}')
 
 
-def _render_best(args: argparse.Namespace, method: str, result: dict, path: str) -> None:
+def _render_best(task, method: str, result: dict, path: str) -> None:
     from diffdesign_ros.physics.render import save_png  # noqa: PLC0415
     from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
-    from diffdesign_ros.physics.tasks import resolve_task  # noqa: PLC0415
 
-    task = resolve_task(args.task, args.goal)
     roll = GroundTruthSimulator().rollout(task, np.asarray([result['best_design']]))
     print('wrote', save_png(path, task, roll.final_positions[0], roll.segments[0],
                             roll.n_tool_segments,
@@ -182,11 +240,12 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     # --up had started already).
     ensure_ros_environment()
 
+    task, definition = task_of_args(args)  # a bad task file is refused before any node starts
     options = _json_object(args.options, '--options')
     vs_options = _json_object(args.vs_options, '--vs-options')
     kwargs = dict(seed=args.seed, goal=tuple(args.goal) if args.goal else None,
                   backend=args.backend, progress=not args.quiet,
-                  server_timeout=args.server_timeout)
+                  server_timeout=args.server_timeout, definition=definition)
     if args.vs_options and not args.vs:
         raise ValueError('--vs-options needs --vs METHOD')
     if args.vs:  # refused before the first run spends its budget
@@ -196,7 +255,7 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     runs = [(args.method, options)] + ([(args.vs, vs_options)] if args.vs else [])
 
     def run_all() -> list[dict]:
-        return [optimize(args.task, m, args.budget, options=o, **kwargs) for m, o in runs]
+        return [optimize(task.name, m, args.budget, options=o, **kwargs) for m, o in runs]
 
     if args.up:
         from diffdesign_ros.nodes.launcher import NodeGraph  # noqa: PLC0415
@@ -222,7 +281,7 @@ def cmd_optimize(args: argparse.Namespace) -> int:
             if result['best_design']:
                 png = Path(args.png)
                 path = png if k == 0 else png.with_name(f'{png.stem}_{method}{png.suffix}')
-                _render_best(args, method, result, str(path))
+                _render_best(task, method, result, str(path))
     return 0 if all(r['error_code'] == 0 for r in results) else 1
 
 
@@ -251,7 +310,8 @@ def cmd_dataset(args: argparse.Namespace) -> int:
         options = json.loads(args.options) if args.options else {'cem': {'population': 16}}
         cfg = CampaignConfig(tasks=tuple(args.tasks), methods=tuple(args.methods),
                              goals_per_task=args.goals, seeds_per_goal=args.seeds,
-                             budget=args.budget, backend=args.backend, options=options,
+                             first_seed=args.first_seed, budget=args.budget,
+                             backend=args.backend, options=options,
                              seed=args.seed)
         summary = run_campaign(cfg, args.out, progress=not args.quiet)
         print(json.dumps({k: v for k, v in summary.items() if k != 'bags'}))
@@ -359,16 +419,25 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split('\n\n', 1)[1])
     sub = parser.add_subparsers(dest='command', required=True)
 
-    p = sub.add_parser('tasks', help='list the tasks of the task table')
-    p.set_defaults(func=cmd_tasks)
+    p = sub.add_parser('tasks', help='list the task table; validate task files',
+                       description='List the task table (no argument); `validate FILE ...` '
+                       'checks task definitions (one definition, or a table with `tasks:`) '
+                       'and names the failing field; `show NAME` prints a table task as a '
+                       'definition to start a scene of your own from.')
+    p.set_defaults(func=cmd_tasks, what='list')
+    tsub = p.add_subparsers(dest='what')
+    v = tsub.add_parser('validate', help='check task definition files')
+    v.add_argument('files', nargs='+', metavar='FILE')
+    v.set_defaults(func=cmd_tasks)
+    v = tsub.add_parser('show', help='print a table task as a definition (YAML)')
+    v.add_argument('name')
+    v.set_defaults(func=cmd_tasks)
 
     p = sub.add_parser('simulate', help='roll designs out on the ground-truth MPM simulator',
                        description='Roll designs out on the ground-truth MLS-MPM water '
                        'simulator (150 frames), print each energy (the paper\'s RBF cost, '
                        'in [-1, 0], lower is better) and optionally write pictures.')
-    p.add_argument('--task', required=True, help='task name (see `diffdesign tasks`)')
-    p.add_argument('--goal', type=float, nargs=2, metavar=('X', 'Y'),
-                   help='goal c of tasks that have one (Contain), centre of the reward box')
+    add_task_args(p)
     p.add_argument('--design', default='flat',
                    help="'flat' (flat tool below the fluid), 'random' (uniform within the "
                    "bounds), or a file: .npy, .json or text with D or B x D numbers")
@@ -608,8 +677,7 @@ def _add_ros_parsers(sub) -> None:
                        description='Send an Optimize action goal to the design server, show '
                        'progress, print the result and the bag that recorded the run. '
                        'Ctrl-C cancels the goal. Exit status 1 if the run did not succeed.')
-    p.add_argument('--task', required=True, help='task name (see `diffdesign tasks`)')
-    p.add_argument('--goal', type=float, nargs=2, metavar=('X', 'Y'), help='goal c')
+    add_task_args(p)
     p.add_argument('--method', default='cem',
                    help='cem | random | adam | cmaes | bo | diffusion | diffusion_ps | '
                    'diffusion_refine (default cem)')
@@ -662,6 +730,8 @@ def _add_ros_parsers(sub) -> None:
     g.add_argument('--methods', nargs='+', default=['cem'])
     g.add_argument('--goals', type=int, default=8, help='goals c per task that has one')
     g.add_argument('--seeds', type=int, default=1, help='runs per task, c and method')
+    g.add_argument('--first-seed', type=int, default=0,
+                   help='run seeds are FIRST_SEED .. FIRST_SEED + SEEDS - 1 (default 0)')
     g.add_argument('--budget', type=int, default=64, help='simulator calls per run')
     g.add_argument('--backend', default='ground_truth', help='ground_truth | learned')
     g.add_argument('--options', help='method options by method as JSON, e.g. '

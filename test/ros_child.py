@@ -81,7 +81,8 @@ def mode_optimize(payload: dict) -> dict:
     result = optimize(payload['task'], payload.get('method', 'cem'), payload['budget'],
                       seed=payload.get('seed', 0), options=payload.get('options'),
                       progress=False, cancel_after=payload.get('cancel_after'),
-                      on_feedback=on_feedback, server_timeout=90)
+                      on_feedback=on_feedback, server_timeout=90,
+                      definition=payload.get('definition', ''))
     time.sleep(1.0)
     infos = spin.node.get_publishers_info_by_topic('/design_server/candidates')
     hashes = sorted({str(i.topic_type_hash) for i in infos})
@@ -110,6 +111,7 @@ def mode_goals(payload: dict) -> dict:
         goal.task.name = g.get('task', 'contain')
         goal.task.goal = [float(x) for x in g.get('goal', [])]
         goal.task.backend = g.get('backend', '')
+        goal.task.definition = g.get('definition', '')
         futures.append(client.send_goal_async(goal))
     wait_for(lambda: all(f.done() for f in futures), 60, 'goal responses')
     handles = [f.result() for f in futures]
@@ -140,6 +142,7 @@ def mode_evaluate(payload: dict) -> dict:
         req.task.name = r['task']
         req.task.goal = [float(x) for x in r.get('goal', [])]
         req.task.backend = r.get('backend', '')
+        req.task.definition = r.get('definition', '')
         req.designs.batch_size = r['batch_size']
         req.designs.dim = r['dim']
         req.designs.data = [float(x) for x in r['data']]

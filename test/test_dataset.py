@@ -50,6 +50,15 @@ def test_plan_is_deterministic_and_in_distribution():
         assert r.spec.options['init' if r.spec.method == 'cem' else 'batch'] in ('flat', 8)
 
 
+def test_first_seed_moves_the_run_seeds_and_ids():
+    cfg = CampaignConfig(tasks=('ramp',), methods=('cmaes',), seeds_per_goal=3, first_seed=100)
+    plan = plan_campaign(cfg)
+    assert [r.spec.seed for r in plan] == [100, 101, 102]
+    assert [r.run_id for r in plan] == [f'ramp-c000-cmaes-s{s}' for s in (100, 101, 102)]
+    with pytest.raises(ValueError, match='first_seed'):
+        plan_campaign(CampaignConfig(tasks=('ramp',), first_seed=-1))
+
+
 @pytest.fixture(scope='module')
 def campaign(tmp_path_factory):
     out = tmp_path_factory.mktemp('campaign')

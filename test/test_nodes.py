@@ -164,6 +164,74 @@ def test_bad_requests_get_error_codes_and_nodes_keep_serving(graph):
     assert res[-1]['calls_used'] == 4 and res[-1]['bag_path']
 
 
+SCENE = {  # a scene no table holds: 20 frames, a wall, an 8-segment tool
+    'name': 'dds_scene', 'fluid_boxes': [[0.2, 0.3, 0.55, 0.65]],
+    'reward_boxes': [[0.7, 0.8, 0.05, 0.15]], 'sigma': 0.1, 'shift': False,
+    'tool': {'kind': 'chain', 'n_tools': 1, 'segments': 8, 'length': 0.6, 'anchor': [0.15, 0.4]},
+    'obstacles': [{'name': 'wall', 'points': [[0.55, 0.0], [0.55, 0.2]]}],
+    'simulation': {'frames': 20}}
+R_INVALID_PRIOR = 8
+
+
+def _malformed_definitions() -> list[str]:
+    """Missing fields, NaN, huge counts, a degenerate polygon, a tool outside, no mapping."""
+    import copy
+
+    def mut(f):
+        d = copy.deepcopy(SCENE)
+        f(d)
+        return json.dumps(d)
+    return [
+        mut(lambda d: d.pop('reward_boxes')),
+        json.dumps(SCENE).replace('"sigma": 0.1', '"sigma": NaN'),
+        mut(lambda d: d['tool'].update(segments=10**9)),
+        mut(lambda d: d['simulation'].update(frames=10**7, particles_per_box_side=10**4)),
+        mut(lambda d: d['obstacles'][0].update(points=[[0.5, 0.1], [0.5, 0.1], [0.5, 0.1]])),
+        mut(lambda d: d['tool'].update(anchor=[0.95, 0.4])),
+        mut(lambda d: d.update(name='contain')),  # a table name with other content
+        '{"name": "dds_scene", "fluid_boxes": [', '[1, 2, 3]', 'x' * 40000,
+    ]
+
+
+def test_a_scene_sent_as_data_runs_over_dds_and_its_bag_rebuilds_it(graph):
+    """A definition the nodes never saw: evaluated, optimised, recorded, rebuilt.
+
+    Malformed ones get UNKNOWN_TASK with a message, leave no bag and the nodes serving.
+    """
+    from diffdesign_ros.physics.definitions import task_from_definition
+    from diffdesign_ros.physics.simulator import GroundTruthSimulator
+
+    text = json.dumps(SCENE)
+    task = task_from_definition(text)
+    designs = task.random_design(2, seed=5)
+    bad = _malformed_definitions()
+    base = {'task': '', 'batch_size': 2, 'dim': 8, 'data': designs.reshape(-1).tolist()}
+    reqs = [{**base, 'definition': text}] + [{**base, 'definition': b} for b in bad]
+    got = run_child('evaluate', {'requests': reqs}, graph.env)['responses']
+    assert [r['error_code'] for r in got] == [E_NONE] + [E_UNKNOWN_TASK] * len(bad), got
+    np.testing.assert_allclose(got[0]['energies'], GroundTruthSimulator().energy(task, designs),
+                               rtol=0, atol=1e-12)
+    assert all(r['error_msg'] for r in got[1:])
+    assert 'tool.segments' in got[3]['error_msg'] and 'zero length' in got[5]['error_msg']
+
+    goals = [{'task': '', 'definition': text, 'method': 'cem', 'budget': 16, 'seed': 2,
+              'options_json': '{"population": 8, "init": "flat"}'}]
+    goals += [{'task': '', 'definition': b, 'method': 'cem', 'budget': 8} for b in bad]
+    goals += [{'task': '', 'definition': text, 'method': 'diffusion_ps', 'budget': 16},
+              {'method': 'random', 'budget': 4, 'options_json': '{"batch": 4}'}]
+    bags_before = set(graph.bags.iterdir()) if graph.bags.is_dir() else set()
+    res = run_child('goals', {'goals': goals}, graph.env)['results']
+    codes = [r['error_code'] for r in res]
+    assert len(set(graph.bags.iterdir()) - bags_before) == 2  # the two runs that ran
+    assert codes == [R_NONE] + [R_UNKNOWN_TASK] * len(bad) + [R_INVALID_PRIOR, R_NONE], res
+    assert all(r['error_msg'] and not r['bag_path'] for r in res[1:-1])
+    assert 'dds_scene' in res[-2]['error_msg'], res[-2]['error_msg']
+    log = read_run(res[0]['bag_path'])
+    assert log.complete and log.task == 'dds_scene' and log.budget == 16
+    assert log.task_object() == task
+    assert min(float(it.energies.min()) for it in log.iterations) == res[0]['best_energy']
+
+
 def test_evaluator_topic_interface(graph):
     """Candidate designs in on /evaluator/designs, their energies out on /evaluator/energies."""
     from diffdesign_ros.physics.simulator import GroundTruthSimulator

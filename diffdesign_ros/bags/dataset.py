@@ -72,6 +72,8 @@ class Dataset:
         task_names: the tasks, sorted.
         runs: per run: bag path, run id, method.
         summary: counts of what was read and what each filter removed.
+        task_definitions: per task of ``task_names``, the definition its runs recorded
+            (canonical JSON; ``''`` = the table entry of that name).
 
     """
 
@@ -85,6 +87,22 @@ class Dataset:
     task_names: list[str]
     runs: list[dict]
     summary: dict = field(default_factory=dict)
+    task_definitions: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        """Default every task's definition to the table's (``''``)."""
+        if not self.task_definitions:
+            self.task_definitions = [''] * len(self.task_names)
+        if len(self.task_definitions) != len(self.task_names):
+            raise ValueError(f'{len(self.task_definitions)} task definitions for '
+                             f'{len(self.task_names)} tasks')
+
+    def tasks(self) -> list:
+        """Rebuild the dataset's tasks from their definitions or the table (``task_names``)."""
+        from diffdesign_ros.physics.tasks import resolve_task  # noqa: PLC0415
+
+        return [resolve_task(n, None, d)
+                for n, d in zip(self.task_names, self.task_definitions, strict=True)]
 
     def save(self, path: str | Path) -> Path:
         """Write an ``.npz`` (no pickles: strings as unicode arrays)."""
@@ -94,6 +112,7 @@ class Dataset:
             path, designs=self.designs, energies=self.energies, percentiles=self.percentiles,
             task_index=self.task_index, goals=self.goals, run_index=self.run_index,
             iteration=self.iteration, task_names=np.asarray(self.task_names, dtype=str),
+            task_definitions=np.asarray(self.task_definitions, dtype=str),
             run_bags=np.asarray([r['bag'] for r in self.runs], dtype=str),
             run_ids=np.asarray([r['run_id'] for r in self.runs], dtype=str),
             run_methods=np.asarray([r['method'] for r in self.runs], dtype=str))
@@ -107,9 +126,10 @@ class Dataset:
                 runs = [{'bag': b, 'run_id': i, 'method': m} for b, i, m in
                         zip(z['run_bags'].tolist(), z['run_ids'].tolist(),
                             z['run_methods'].tolist(), strict=True)]
+                defs = z['task_definitions'].tolist() if 'task_definitions' in z else []
                 return cls(z['designs'], z['energies'], z['percentiles'], z['task_index'],
                            z['goals'], z['run_index'], z['iteration'],
-                           z['task_names'].tolist(), runs)
+                           z['task_names'].tolist(), runs, task_definitions=defs)
         except (OSError, KeyError, ValueError) as exc:
             raise ValueError(f'{path}: not a diffdesign dataset ({exc})') from None
 
@@ -175,6 +195,11 @@ def dataset_from_runs(logs: list[RunLog], flt: DatasetFilter | None = None) -> D
         raise ValueError(f'runs mix design sizes {sorted(dims)}; build one dataset per design '
                          'space (filter the bags by task)')
     task_names = sorted({log.task for log in logs})
+    definitions = {}
+    for log in logs:
+        if definitions.setdefault(log.task, log.definition) != log.definition:
+            raise ValueError(f'runs of task {log.task!r} recorded different definitions '
+                             f'(e.g. {log.path}); one name must mean one scene')
     rows = {k: [] for k in ('designs', 'energies', 'task', 'goal', 'run', 'iteration', 'key')}
     for r, log in enumerate(logs):
         goal = np.full(2, np.nan)
@@ -214,4 +239,4 @@ def dataset_from_runs(logs: list[RunLog], flt: DatasetFilter | None = None) -> D
     return Dataset(cat['designs'][keep], cat['energies'][keep], pct[keep],
                    cat['task'][keep].astype(np.int64), cat['goal'][keep],
                    cat['run'][keep].astype(np.int64), cat['iteration'][keep].astype(np.int64),
-                   task_names, runs, summary)
+                   task_names, runs, summary, [definitions[n] for n in task_names])

@@ -12,9 +12,14 @@ from __future__ import annotations
 import numpy as np
 
 
-def task_fields(spec) -> dict:
-    """TaskSpec message fields of a :class:`~diffdesign_ros.optim.run.RunSpec`."""
-    return {'name': spec.task, 'goal': list(spec.goal or ()), 'backend': spec.backend}
+def task_fields(spec, *, definition: bool = True) -> dict:
+    """TaskSpec message fields of a :class:`~diffdesign_ros.optim.run.RunSpec`.
+
+    ``definition=False`` leaves the definition out: design and energy batches name their
+    task, and the definition travels once a run, in its goal and its latched task message.
+    """
+    return {'name': spec.task, 'goal': list(spec.goal or ()), 'backend': spec.backend,
+            'definition': getattr(spec, 'definition', '') if definition else ''}
 
 
 def _header(stamp_ns: int) -> dict:
@@ -31,14 +36,14 @@ def designs_fields(designs: np.ndarray, *, run_id: str = '', iteration: int = 0)
 
 def candidates_fields(spec, batch) -> dict:
     """DesignBatch fields of a :class:`~diffdesign_ros.optim.run.Candidates` event."""
-    return {'header': _header(batch.stamp_ns), 'task': task_fields(spec),
+    return {'header': _header(batch.stamp_ns), 'task': task_fields(spec, definition=False),
             **designs_fields(batch.designs, run_id=batch.run_id, iteration=batch.iteration)}
 
 
 def energies_fields(spec, batch) -> dict:
     """EnergyBatch fields of a :class:`~diffdesign_ros.optim.run.Energies` event."""
     return {'header': _header(batch.stamp_ns), 'run_id': batch.run_id,
-            'iteration': batch.iteration, 'task': task_fields(spec),
+            'iteration': batch.iteration, 'task': task_fields(spec, definition=False),
             'energies': batch.energies, 'simulator_calls': batch.simulator_calls,
             'compute_seconds': batch.compute_seconds, 'gradient_calls': batch.gradient_calls}
 

@@ -64,6 +64,8 @@ class RunLog:
         budget: simulator-call budget.
         seed: run seed.
         options_json: method options.
+        definition: the task's definition (canonical JSON) when it is not the table entry
+            ``task``; ``''`` otherwise and in bags recorded before definitions existed.
         iterations: every completed iteration, in order.
         result: the ``Optimize_Result`` fields, or None if the run did not end cleanly
             (killed): then ``iterations`` holds every iteration completed before the kill.
@@ -79,6 +81,7 @@ class RunLog:
     budget: int
     seed: int
     options_json: str
+    definition: str = ''
     iterations: list[IterationLog] = field(default_factory=list)
     result: dict | None = None
 
@@ -86,6 +89,12 @@ class RunLog:
     def complete(self) -> bool:
         """Whether the run ended with a recorded result."""
         return self.result is not None
+
+    def task_object(self):
+        """Rebuild the run's task from the bag alone (its definition, else the table)."""
+        from diffdesign_ros.physics.tasks import resolve_task  # noqa: PLC0415
+
+        return resolve_task(self.task, self.goal, self.definition)
 
     def designs(self) -> np.ndarray:
         """All evaluated designs of the run, ``[sum B, D]``."""
@@ -231,7 +240,8 @@ def read_run(path: str | Path) -> RunLog:
             log = RunLog(path=path, run_id='', task=msg.task.name,
                          goal=tuple(float(g) for g in msg.task.goal), backend=msg.task.backend,
                          method=msg.method, budget=int(msg.budget), seed=int(msg.seed),
-                         options_json=msg.options_json)
+                         options_json=msg.options_json,
+                         definition=str(getattr(msg.task, 'definition', '')))
             continue
         if log is None:
             raise BagError(f'{path}: {msgtype} before the run goal')

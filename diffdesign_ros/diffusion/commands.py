@@ -70,17 +70,13 @@ def cmd_train_prior(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parse_goal(goal):
-    return tuple(goal) if goal else None
-
-
 def cmd_sample(args: argparse.Namespace) -> int:
     """Sample designs from the prior (no simulator call unless --png / --simulate)."""
+    from diffdesign_ros.cli import task_of_args  # noqa: PLC0415
     from diffdesign_ros.diffusion.prior import load_prior  # noqa: PLC0415
     from diffdesign_ros.diffusion.sampling import DEFAULT_STEPS  # noqa: PLC0415
-    from diffdesign_ros.physics.tasks import load_task  # noqa: PLC0415
 
-    task = load_task(args.task, goal=_parse_goal(args.goal))
+    task, _ = task_of_args(args)
     prior = load_prior(args.weights or '', task.name)
     designs = prior.sample(task, args.n, percentile=args.percentile, cfg_scale=args.cfg_scale,
                            steps=args.steps or DEFAULT_STEPS[args.sampler], seed=args.seed,
@@ -165,8 +161,9 @@ def add_sample_parser(sub) -> None:
                        description='Sample designs from the diffusion prior with '
                        'classifier-free guidance; no simulator call unless --png or '
                        '--simulate (then the ground truth rolls them out and prints energies).')
-    p.add_argument('--task', required=True)
-    p.add_argument('--goal', type=float, nargs=2, metavar=('X', 'Y'), help="the task's goal c")
+    from diffdesign_ros.cli import add_task_args  # noqa: PLC0415
+
+    add_task_args(p)
     p.add_argument('--n', type=int, default=16, help='designs to sample')
     p.add_argument('--percentile', type=float, default=0.0, help='cost percentile (0 = best)')
     p.add_argument('--cfg-scale', type=float, default=2.0, help='classifier-free guidance scale')

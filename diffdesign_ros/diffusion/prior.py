@@ -98,6 +98,13 @@ class Prior:
         if task.name not in self.task_names:
             raise PriorError(f'the prior was trained on {", ".join(self.task_names)}, not '
                              f'{task.name!r}')
+        known = self.meta.get('scene_keys', {}).get(task.name)
+        if known is not None:
+            from diffdesign_ros.physics.definitions import scene_key  # noqa: PLC0415
+
+            if scene_key(task) != known:
+                raise PriorError(f'the prior learned another scene named {task.name!r} '
+                                 f'(scene key {known}, this one {scene_key(task)})')
         if task.design_dim != self.dim:
             raise PriorError(f'the prior makes designs of {self.dim} parameters; task '
                              f'{task.name!r} has {task.design_dim}')

@@ -537,11 +537,17 @@ def finetune_prior(prior: Prior, ds: Dataset, cfg: FinetuneConfig | None = None)
         draw_batch,
         examples_from,
         percentile_range,
+        scene_keys_of,
         top_weights,
     )
 
     cfg = cfg or FinetuneConfig()
     cfg.validate()
+    keys, known = scene_keys_of(ds), prior.meta.get('scene_keys', {})
+    clash = sorted(n for n in keys if known.get(n, keys[n]) != keys[n])
+    if clash:
+        raise PriorError(f'the data hold other scenes under the names {", ".join(clash)} than '
+                         'the prior learned')
     missing = sorted(set(ds.task_names) - set(prior.task_names))
     if missing:
         raise PriorError(f'the prior was trained on {", ".join(prior.task_names)}; the data '
@@ -586,6 +592,8 @@ def finetune_prior(prior: Prior, ds: Dataset, cfg: FinetuneConfig | None = None)
         lo = new_lo if not np.isfinite(lo).all() else np.minimum(lo, new_lo)
         hi = new_hi if not np.isfinite(hi).all() else np.maximum(hi, new_hi)
     meta = copy.deepcopy(prior.meta)
+    if keys:
+        meta['scene_keys'] = {**known, **keys}
     new_lo, new_hi = percentile_range(ds.percentiles)
     old_lo, old_hi = prior.percentile_range
     meta['percentile_range'] = [min(old_lo, new_lo), max(old_hi, new_hi)]

@@ -28,7 +28,6 @@ from diffdesign_ros.diffusion.denoiser import Cond, MLPConfig, MLPDenoiser
 from diffdesign_ros.diffusion.normalize import DesignScaler, goal_features
 from diffdesign_ros.diffusion.prior import Prior
 from diffdesign_ros.diffusion.sde import VPSDE, dsm_loss
-from diffdesign_ros.physics.tasks import load_task
 
 
 @dataclass(frozen=True)
@@ -168,12 +167,24 @@ class Examples:
                         self.group[idx.numpy()])
 
 
+def scene_keys_of(ds: Dataset) -> dict[str, str]:
+    """Scene keys of the dataset's defined tasks (not the table's), by task name.
+
+    A prior keeps them (``meta['scene_keys']``) so that it serves a name only for the scene
+    it learned (:meth:`~diffdesign_ros.diffusion.prior.Prior.check_task`).
+    """
+    from diffdesign_ros.physics.definitions import scene_key  # noqa: PLC0415
+
+    return {n: scene_key(t) for n, d, t in
+            zip(ds.task_names, ds.task_definitions, ds.tasks(), strict=True) if d}
+
+
 def examples_from(ds: Dataset) -> tuple[Examples, DesignScaler, np.ndarray]:
     """Normalise a dataset; return the examples, the design scaler and goal features ``[M, 2]``.
 
     All tasks of one prior share one design space (same D and bounds): ValueError otherwise.
     """
-    tasks = [load_task(name) for name in ds.task_names]
+    tasks = ds.tasks()
     scaler = DesignScaler.of(tasks[0])
     for t in tasks[1:]:
         if t.design_dim != tasks[0].design_dim or not (
@@ -327,6 +338,8 @@ def train_prior(ds: Dataset, cfg: PriorTrainConfig, run_dir: str | Path, *,
             'val_examples': int(len(val_ex.x)), 'val_groups': val_groups, 'history': history,
             'data': ident['data'], 'runs': len(ds.runs),
             'percentile_range': percentile_range(ds.percentiles)}
+    if scene_keys_of(ds):
+        meta['scene_keys'] = scene_keys_of(ds)
     for p in ema.parameters():
         p.requires_grad_(False)
     return Prior(ema.eval(), sde, list(ds.task_names), scaler.lower, scaler.upper, lo, hi, meta)

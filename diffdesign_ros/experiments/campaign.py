@@ -38,7 +38,10 @@ class CampaignConfig:
         methods: optimisers (each needs a recorder-compatible method of ``METHODS``).
         goals_per_task: task parameters c per task that has one, drawn uniformly from its
             in-distribution ``goal_range`` under ``seed`` (tasks without c get one run set).
-        seeds_per_goal: runs per (task, c, method), seeds 0..n-1.
+        seeds_per_goal: runs per (task, c, method), seeds ``first_seed`` ..
+            ``first_seed + n - 1``.
+        first_seed: the first run seed (a campaign on a task without c whose runs must not
+            repeat an evaluation's seeds 0..n-1 starts elsewhere).
         budget: simulator calls per run.
         backend: simulator backend (``ground_truth`` or ``learned``).
         options: method options by method name (``init``, where a method has it, defaults
@@ -51,6 +54,7 @@ class CampaignConfig:
     methods: tuple[str, ...] = ('cem',)
     goals_per_task: int = 8
     seeds_per_goal: int = 1
+    first_seed: int = 0
     budget: int = 64
     backend: str = 'ground_truth'
     options: dict = field(default_factory=lambda: {'cem': {'population': 16}})
@@ -62,6 +66,8 @@ class CampaignConfig:
             raise ValueError('a campaign needs at least one task and one method')
         if self.goals_per_task < 1 or self.seeds_per_goal < 1:
             raise ValueError('goals_per_task and seeds_per_goal must be >= 1')
+        if self.first_seed < 0:
+            raise ValueError(f'first_seed must be >= 0, got {self.first_seed}')
 
 
 @dataclass(frozen=True)
@@ -89,7 +95,7 @@ def plan_campaign(cfg: CampaignConfig) -> list[PlannedRun]:
                 opts = dict(cfg.options.get(method, {}))
                 if 'init' in {f.name for f in dataclasses.fields(get_method(method).options_type)}:
                     opts.setdefault('init', 'flat')  # the paper's data: runs from flat tools
-                for s in range(cfg.seeds_per_goal):
+                for s in range(cfg.first_seed, cfg.first_seed + cfg.seeds_per_goal):
                     run_id = f'{task_name}-c{gi:03d}-{method}-s{s}'
                     plan.append(PlannedRun(run_id, RunSpec(
                         task=task_name, goal=goal, backend=cfg.backend, method=method,

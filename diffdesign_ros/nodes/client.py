@@ -68,11 +68,14 @@ def optimize(task: str, method: str = 'cem', budget: int = 256, *, seed: int = 0
              goal: tuple[float, ...] | None = None, backend: str = '',
              options: dict | None = None, action: str = 'optimize',
              server_timeout: float = 60.0, progress: bool = True,
-             cancel_after: int | None = None, on_feedback=None) -> dict:
+             cancel_after: int | None = None, on_feedback=None,
+             definition: str = '') -> dict:
     """Run one optimisation through the design server's action; return the result as a dict.
 
     Args:
         task: task name; goal: its goal c; backend: simulator backend ('' = default).
+        definition: the task itself as YAML/JSON text (``task`` may then be ''), for a
+            scene not in the server's task table.
         method: optimiser; budget: simulator calls; seed: run seed; options: method options.
         action: action name of the design server.
         server_timeout: seconds to wait for the action server to appear.
@@ -100,7 +103,8 @@ def optimize(task: str, method: str = 'cem', budget: int = 256, *, seed: int = 0
             _wait_for_server(executor, client.server_is_ready, f'action {action!r}',
                              server_timeout)
             spec = RunSpec(task=task, goal=goal, backend=backend, method=method,
-                           budget=int(budget), seed=int(seed), options=options or {})
+                           budget=int(budget), seed=int(seed), options=options or {},
+                           definition=definition)
             msg = fill(Optimize.Goal(), goal_fields(spec))
             feedback: list[dict] = []
             if progress:
@@ -157,12 +161,13 @@ def optimize(task: str, method: str = 'cem', budget: int = 256, *, seed: int = 0
 def sample_designs(task: str, n: int = 16, *, goal: tuple[float, ...] | None = None,
                    percentile: float = 0.0, cfg_scale: float = 2.0, sampler: str = '',
                    steps: int = 0, seed: int = 0, weights: str = '',
-                   service: str = 'sample_designs',
+                   service: str = 'sample_designs', definition: str = '',
                    server_timeout: float = 60.0, call_timeout: float = 120.0) -> dict:
     """Ask the design server for ``n`` designs from the diffusion prior; return a dict.
 
     Args:
         task: task name; goal: its goal c (None = the task's default).
+        definition: the task itself as YAML/JSON text, for a scene not in the task table.
         n: designs to sample; percentile: cost percentile conditioned on, in [0, 1].
         cfg_scale: classifier-free guidance scale; sampler: 'dpm2m' or 'ddim' ('' = the
             server's, dpm2m); steps: model evaluations (0 = the sampler's default).
@@ -187,7 +192,8 @@ def sample_designs(task: str, n: int = 16, *, goal: tuple[float, ...] | None = N
                                     cfg_scale=float(cfg_scale), sampler=str(sampler),
                                     steps=int(steps),
                                     seed=int(seed), weights=str(weights))
-        fill(req.task, task_fields(RunSpec(task=task, goal=tuple(float(g) for g in goal or ()))))
+        fill(req.task, task_fields(RunSpec(task=task, goal=tuple(float(g) for g in goal or ()),
+                                           definition=definition)))
         start = time.perf_counter()
         future = client.call_async(req)
         _spin_until(executor, future.done, deadline=time.monotonic() + call_timeout)

@@ -167,6 +167,16 @@ def task_goal(task_msg) -> tuple[float, ...] | None:
     return tuple(float(g) for g in task_msg.goal) if len(task_msg.goal) else None
 
 
+def task_of(task_msg):
+    """Resolve a ``TaskSpec``: its definition's task, else the table entry of its name.
+
+    Raises ValueError with the message a client gets under ``UNKNOWN_TASK``.
+    """
+    from diffdesign_ros.optim.run import check_task  # noqa: PLC0415
+
+    return check_task(task_msg.name, task_goal(task_msg) or (), task_msg.definition)
+
+
 def shipped_config(name: str) -> Path | None:
     """Find ``config/<name>`` (source tree, share/diffdesign_ros/config or the ament index)."""
     here = Path(__file__).resolve()

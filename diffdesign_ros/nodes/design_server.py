@@ -303,7 +303,7 @@ class DesignServerNode(Node):
             spec, task = check_goal(
                 g.task.name, tuple(g.task.goal), g.task.backend, g.method, g.budget,
                 options_json, g.seed, max_budget=self.max_budget,
-                max_batch=self.max_batch)
+                max_batch=self.max_batch, definition=g.task.definition)
         except ValueError as exc:
             raise _Refused(_code(GOAL_ERRORS, exc), str(exc)) from None
         backend = spec.backend or self.default_backend
@@ -415,7 +415,7 @@ class DesignServerNode(Node):
     def _sample(self, req):
         """Check the request, load the prior, sample; raises _Refused with a code."""
         try:
-            task = check_task(req.task.name, tuple(req.task.goal))
+            task = check_task(req.task.name, tuple(req.task.goal), req.task.definition)
             sampler = req.sampler or DEFAULT_SAMPLER
             get_sampler(sampler)
             n, steps = int(req.n), int(req.steps) or SAMPLER_STEPS[sampler]

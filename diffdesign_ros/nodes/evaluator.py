@@ -44,10 +44,9 @@ from diffdesign_ros.nodes.common import (
     designs_array,
     fill,
     service_qos,
-    task_goal,
+    task_of,
 )
 from diffdesign_ros.nodes.pool import Pool, ShardFailed, WorkerDown
-from diffdesign_ros.physics.tasks import available_tasks, resolve_task
 
 MODES = ('ros', 'in_process')
 SIMULATE_TYPE = 'diffdesign_msgs/srv/Simulate'
@@ -173,11 +172,8 @@ class EvaluatorNode(Node):
     # ----------------------------------------------------------- the evaluation
     def check(self, task_msg, batch_msg, want_gradient: bool):
         """Validate a request; return ``(_Request, designs [B, D])`` or raise."""
-        if task_msg.name not in available_tasks():
-            raise EvaluationFailed(codes.UNKNOWN_TASK, f'unknown task {task_msg.name!r}; '
-                                   f'known: {", ".join(available_tasks())}')
         try:
-            task = resolve_task(task_msg.name, task_goal(task_msg))
+            task = task_of(task_msg)
         except ValueError as exc:
             raise EvaluationFailed(codes.UNKNOWN_TASK, str(exc)) from None
         backend = task_msg.backend or self.default_backend

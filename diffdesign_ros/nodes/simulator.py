@@ -28,10 +28,9 @@ from diffdesign_ros.nodes.common import (
     declare,
     designs_array,
     service_qos,
-    task_goal,
+    task_of,
 )
 from diffdesign_ros.physics.energy import energy
-from diffdesign_ros.physics.tasks import available_tasks, resolve_task
 
 
 def _error(resp, code: int, message: str):
@@ -83,11 +82,8 @@ class SimulatorNode(Node):
     def on_simulate(self, req, resp):
         """Answer a Simulate request: the rollout (final positions, frames) and energies."""
         e = Simulate.Response
-        if req.task.name not in available_tasks():
-            return _error(resp, e.UNKNOWN_TASK, f'unknown task {req.task.name!r}; known: '
-                          f'{", ".join(available_tasks())}')
         try:
-            task = resolve_task(req.task.name, task_goal(req.task))
+            task = task_of(req.task)
         except ValueError as exc:
             return _error(resp, e.UNKNOWN_TASK, str(exc))
         name = req.task.backend or self.default_backend

@@ -69,6 +69,9 @@ class RunSpec:
         budget: simulator calls the run may spend, >= 1.
         seed: seed of the run's random generator.
         options: method options (see the method's options dataclass).
+        definition: the task as canonical definition JSON
+            (:func:`~diffdesign_ros.physics.definitions.task_to_definition`) when it is not
+            the table entry named ``task``; ``''`` = the table's.
 
     """
 
@@ -79,6 +82,11 @@ class RunSpec:
     budget: int = 256
     seed: int = 0
     options: dict = field(default_factory=dict)
+    definition: str = ''
+
+    def resolve(self) -> Task:
+        """Resolve the task of this spec (its definition's, else the table's) with its goal c."""
+        return resolve_task(self.task, self.goal, self.definition)
 
     def options_json(self) -> str:
         """Return the options as the JSON object string of the ``Optimize`` goal."""
@@ -232,19 +240,33 @@ def _options_of(method, options: dict):
         raise InvalidOptions(str(exc)) from None
 
 
-def check_task(name: str, goal) -> Task:
-    """Return the task ``name`` with goal c ``goal`` (empty = its default); else UnknownTask."""
-    if name not in available_tasks():
-        raise UnknownTask(f'unknown task {name!r}; known: {", ".join(available_tasks())}')
+def check_task(name: str, goal, definition: str = '') -> Task:
+    """Return the task ``name`` with goal c ``goal`` (empty = its default); else UnknownTask.
+
+    With a ``definition`` (text of one task entry) the task is built from it, see
+    :func:`~diffdesign_ros.physics.tasks.resolve_task`.
+    """
+    if not definition and name not in available_tasks():
+        raise UnknownTask(f'unknown task {name!r}; known: {", ".join(available_tasks())} '
+                          '(or send the task itself as a definition)')
     try:
-        return resolve_task(name, goal)
+        return resolve_task(name, goal, definition)
     except ValueError as exc:
         raise UnknownTask(str(exc)) from None
 
 
+def spec_definition(task: Task, definition: str) -> str:
+    """Return what a run records: canonical JSON for a defined task, else ``''``."""
+    if not definition:
+        return ''
+    from diffdesign_ros.physics.definitions import task_to_definition  # noqa: PLC0415
+
+    return task_to_definition(task)
+
+
 def check_goal(task: str, goal, backend: str, method: str, budget: int, options_json: str,
                seed: int, *, max_budget: int = DEFAULT_MAX_BUDGET,
-               max_batch: int | None = None) -> tuple[RunSpec, Task]:
+               max_batch: int | None = None, definition: str = '') -> tuple[RunSpec, Task]:
     """Check the fields of an ``Optimize`` goal before anything runs; ``(spec, task)``.
 
     The checks of the design server's table, in its order, the first failure raising: the
@@ -254,7 +276,7 @@ def check_goal(task: str, goal, backend: str, method: str, budget: int, options_
     diffusion prior that does not load or fit: ``PriorError``; any other ValueError: bad
     options). The run loop inits again; the prior is cached.
     """
-    the_task = check_task(task, goal)
+    the_task = check_task(task, goal, definition)
     if backend and backend not in BACKENDS:
         raise UnknownTask(f'unknown backend {backend!r}; known: {", ".join(BACKENDS)}')
     the_method = _method_of(method)
@@ -267,7 +289,7 @@ def check_goal(task: str, goal, backend: str, method: str, budget: int, options_
     the_method.init(the_task, parsed, int(seed))
     spec = RunSpec(task=the_task.name, goal=the_task.goal if len(goal) else None,
                    backend=backend, method=method, budget=int(budget), seed=int(seed),
-                   options=options)
+                   options=options, definition=spec_definition(the_task, definition))
     return spec, the_task
 
 

@@ -340,73 +340,9 @@ class Task:
 
 
 # --------------------------------------------------------------------- loading
-def _box(value, where: str) -> Box:
-    arr = np.asarray(value, np.float64)
-    if arr.shape != (4,) or not np.isfinite(arr).all():
-        raise ValueError(f'{where}: a box is [left, right, bottom, top], got {value!r}')
-    left, right, bottom, top = (float(v) for v in arr)
-    if not (0 <= left <= right <= 1 and 0 <= bottom <= top <= 1):
-        raise ValueError(f'{where}: box {value!r} is not ordered inside the unit domain')
-    return (left, right, bottom, top)
-
-
-def _pair(value, where: str) -> tuple[float, float]:
-    arr = np.asarray(value, np.float64)
-    if arr.shape != (2,) or not np.isfinite(arr).all():
-        raise ValueError(f'{where}: expected two numbers, got {value!r}')
-    return (float(arr[0]), float(arr[1]))
-
-
-def _task_from_dict(name: str, d: dict, sim: SimConfig, bounds: dict) -> Task:
-    where = f'task {name!r}'
-    try:
-        tool_d = dict(d['tool'])
-        kind = tool_d['kind']
-        if kind not in ('chain', 'multi'):
-            raise ValueError(f'{where}: tool.kind must be chain or multi, got {kind!r}')
-        tool = ToolSpec(kind=kind, n_tools=int(tool_d['n_tools']),
-                        segments=int(tool_d['segments']), length=float(tool_d['length']),
-                        anchor=_pair(tool_d['anchor'], f'{where} tool.anchor'),
-                        spacing=_pair(tool_d.get('spacing', [0, 0]), f'{where} tool.spacing'))
-        if tool.n_tools < 1 or tool.segments < 1 or not tool.length > 0:
-            raise ValueError(f'{where}: tool needs n_tools, segments >= 1 and length > 0')
-        if kind == 'chain' and tool.n_tools != 1:
-            raise ValueError(f'{where}: chain tasks have exactly one tool')
-        if kind == 'multi' and tool.segments != 1:
-            raise ValueError(f'{where}: multi-tool tasks have one segment per tool')
-        obstacles = tuple(
-            Obstacle(name=str(o['name']),
-                     points=tuple(_pair(p, f'{where} obstacle') for p in o['points']))
-            for o in d.get('obstacles') or [])
-        if any(len(o.points) < 2 for o in obstacles):
-            raise ValueError(f'{where}: an obstacle polyline needs at least two points')
-        key = 'multitool_shift' if kind == 'multi' else 'shift'
-        sb = bounds[key]
-        shift_bounds = (_pair(sb[0], f'design_bounds.{key}'), _pair(sb[1], f'design_bounds.{key}'))
-        goal = _pair(d['goal'], f'{where} goal') if d.get('goal') is not None else None
-        gr = d.get('goal_range')
-        goal_range = (_pair(gr[0], f'{where} goal_range'),
-                      _pair(gr[1], f'{where} goal_range')) if gr is not None else None
-        task = Task(
-            name=name, description=str(d.get('description', '')).strip(),
-            fluid_boxes=tuple(_box(b, f'{where} fluid_boxes') for b in d['fluid_boxes']),
-            reward_boxes=tuple(_box(b, f'{where} reward_boxes') for b in d['reward_boxes']),
-            sigma=float(d['sigma']), tool=tool, shift=bool(d.get('shift', False)) or
-            kind == 'multi', obstacles=obstacles,
-            joint_angle_bound=float(bounds['joint_angle']), shift_bounds=shift_bounds,
-            sim=sim, goal=goal, goal_range=goal_range, seed=int(d.get('seed', 0)),
-            notes=str(d.get('notes', '')).strip())
-    except KeyError as exc:
-        raise ValueError(f'{where}: missing key {exc.args[0]!r} in tasks config') from None
-    if not task.sigma > 0:
-        raise ValueError(f'{where}: sigma must be > 0')
-    if goal is not None and len(task.reward_boxes) != 1:
-        raise ValueError(f'{where}: a goal c needs exactly one reward box')
-    return task.with_goal(goal) if goal is not None else task
-
-
 @lru_cache(maxsize=8)
-def _load_all(path: str) -> dict[str, Task]:
+def _sections(path: str) -> tuple[dict, SimConfig, dict]:
+    """Read a task table file: its tasks, simulation and design-bounds sections."""
     p = Path(path)
     if not p.is_file():
         raise ValueError(f'tasks config not found: {p}')
@@ -423,7 +359,28 @@ def _load_all(path: str) -> dict[str, Task]:
     bounds = raw.get('design_bounds')
     if not bounds:
         raise ValueError(f'{p}: missing design_bounds section')
-    return {name: _task_from_dict(name, d, sim, bounds) for name, d in raw['tasks'].items()}
+    if not isinstance(raw['tasks'], dict):
+        raise ValueError(f'{p}: "tasks" must map task names to definitions')
+    return raw['tasks'], sim, bounds
+
+
+@lru_cache(maxsize=8)
+def _load_all(path: str) -> dict[str, Task]:
+    from diffdesign_ros.physics.definitions import task_from_entry  # noqa: PLC0415
+
+    entries, sim, bounds = _sections(path)
+    tasks = {}
+    for name, d in entries.items():
+        if isinstance(d, dict) and 'name' in d and d['name'] != name:
+            raise ValueError(f'{path}: task {name!r} names itself {d["name"]!r}')
+        tasks[name] = task_from_entry(d, name=name, sim=sim, bounds=bounds)
+    return tasks
+
+
+def table_sections(config_path: str | Path | None = None) -> tuple[SimConfig, dict]:
+    """Return the table's ``simulation`` and ``design_bounds`` (definitions' defaults)."""
+    _, sim, bounds = _sections(str(config_path or default_config_path()))
+    return sim, bounds
 
 
 def available_tasks(config_path: str | Path | None = None) -> tuple[str, ...]:
@@ -449,10 +406,39 @@ def load_task(name: str, goal: tuple[float, float] | None = None, *,
     return task
 
 
-def resolve_task(name: str, goal) -> Task:
+def resolve_task(name: str, goal, definition: str = '') -> Task:
     """Load a task with an optional goal c (empty/None = the task's default).
 
-    The form of a goal in a message or on the command line: any sequence of numbers.
+    The form of a goal in a message or on the command line: any sequence of numbers. With a
+    ``definition`` (YAML/JSON text of one task entry, see :mod:`.definitions`) the task is
+    built from it: ``name`` may be empty or must equal the definition's name, and a
+    definition named like a table task must equal that task (the goal c aside), so a name
+    always means one scene. ValueError (DefinitionError) otherwise.
     """
     goal = None if goal is None or len(goal) == 0 else tuple(float(g) for g in goal)
-    return load_task(name, goal=goal)
+    if not definition:
+        return load_task(name, goal=goal)
+    return _defined_task(name, definition).with_goal(goal) if goal else \
+        _defined_task(name, definition)
+
+
+@lru_cache(maxsize=64)
+def _defined_task(name: str, definition: str) -> Task:
+    from diffdesign_ros.physics.definitions import (  # noqa: PLC0415
+        DefinitionError,
+        differing_fields,
+        task_from_definition,
+    )
+
+    task = task_from_definition(definition)
+    if name and name != task.name:
+        raise DefinitionError(f'the task name {name!r} and the definition\'s name '
+                              f'{task.name!r} differ')
+    table = _load_all(str(default_config_path()))
+    if task.name in table:
+        differ = differing_fields(task, table[task.name])
+        if differ:
+            raise DefinitionError(f'the definition named {task.name!r} differs from the table '
+                                  f'task of that name in {", ".join(differ)}; give it a name '
+                                  f'of its own')
+    return task
