@@ -312,7 +312,7 @@ def cmd_dataset(args: argparse.Namespace) -> int:
                              goals_per_task=args.goals, seeds_per_goal=args.seeds,
                              first_seed=args.first_seed, budget=args.budget,
                              backend=args.backend, options=options,
-                             seed=args.seed)
+                             seed=args.seed, scenes=args.scenes)
         summary = run_campaign(cfg, args.out, progress=not args.quiet)
         print(json.dumps({k: v for k, v in summary.items() if k != 'bags'}))
         return 0 if summary['failed'] == 0 else 1
@@ -736,7 +736,11 @@ def _add_ros_parsers(sub) -> None:
     g.add_argument('--backend', default='ground_truth', help='ground_truth | learned')
     g.add_argument('--options', help='method options by method as JSON, e.g. '
                    '\'{"cem": {"population": 16}}\' (init defaults to flat)')
-    g.add_argument('--seed', type=int, default=0, help='seed of the draw of the goals c')
+    g.add_argument('--seed', type=int, default=0,
+                   help='seed of the draw of the goals c (and of --scenes)')
+    g.add_argument('--scenes', type=int, default=0, metavar='N',
+                   help='run on N generated scenes of the chain family instead of --tasks '
+                   '(physics/scenes.py; each recorded with its definition)')
     g.add_argument('--quiet', action='store_true', help='no progress bar')
     g.set_defaults(func=cmd_dataset)
     b = dsub.add_parser('build', help='read bags into a training set (.npz)')

@@ -60,7 +60,8 @@ def cmd_train_prior(args: argparse.Namespace) -> int:
                            lr_final=args.lr_final, ema=args.ema, p_uncond=args.p_uncond,
                            hidden=args.hidden, layers=args.layers, embed=args.embed,
                            val_goals=args.val_goals, val_every=args.val_every, seed=args.seed,
-                           top_percentile=args.top_percentile, top_share=args.top_share)
+                           top_percentile=args.top_percentile, top_share=args.top_share,
+                           family=args.family or '')
     prior = train_prior(ds, cfg, args.run_dir, resume=args.resume, progress=not args.quiet)
     path = prior.save(args.out)
     last = prior.meta['history'][-1] if prior.meta['history'] else {}
@@ -73,11 +74,11 @@ def cmd_train_prior(args: argparse.Namespace) -> int:
 def cmd_sample(args: argparse.Namespace) -> int:
     """Sample designs from the prior (no simulator call unless --png / --simulate)."""
     from diffdesign_ros.cli import task_of_args  # noqa: PLC0415
-    from diffdesign_ros.diffusion.prior import load_prior  # noqa: PLC0415
+    from diffdesign_ros.diffusion.prior import load_prior_for  # noqa: PLC0415
     from diffdesign_ros.diffusion.sampling import DEFAULT_STEPS  # noqa: PLC0415
 
     task, _ = task_of_args(args)
-    prior = load_prior(args.weights or '', task.name)
+    prior = load_prior_for(args.weights or '', task)
     designs = prior.sample(task, args.n, percentile=args.percentile, cfg_scale=args.cfg_scale,
                            steps=args.steps or DEFAULT_STEPS[args.sampler], seed=args.seed,
                            sampler=args.sampler)
@@ -150,6 +151,11 @@ def add_train_parser(tsub) -> None:
                    help='expected share of the top designs in each batch, e.g. 0.35 with '
                    '--top-percentile 0.0025 (sampling asks for percentile 0; in uniform '
                    'batches percentiles <= 0.01 are about 1 %% of the examples)')
+    p.add_argument('--family', metavar='NAME',
+                   help='train a scene prior of this family (chain16): one prior for every '
+                   'scene of it, conditioned on the scene features of each run\'s task '
+                   '(physics/scenes.py); ship it as prior_scene_NAME.pt to serve members that '
+                   'have no prior of their own')
     p.add_argument('--threads', type=int, default=1, help='torch threads (0: torch default)')
     p.add_argument('--quiet', action='store_true')
     p.set_defaults(func=cmd_train_prior)

@@ -25,8 +25,9 @@ class Cond:
 
     Attributes:
         task: int64 ``[B]``, index into the prior's task names.
-        goal: float ``[B, 2]``, goal c normalised to the task's in-distribution range
-            (``[-1, 1]`` inside it; 0 for tasks without a goal).
+        goal: float ``[B, G]``, goal c normalised to the task's in-distribution range
+            (``[-1, 1]`` inside it; 0 for tasks without a goal; G = 2), or a scene prior's
+            scene features (G = 13, :mod:`diffdesign_ros.physics.scenes`).
         has_goal: float ``[B]``, 1 where the task has a goal c.
         percentile: float ``[B]``, cost percentile in ``[0, 1]``, 0 = best.
         null: bool ``[B]``, rows to treat as unconditional.
@@ -59,7 +60,7 @@ class Cond:
                dtype=torch.float32) -> Cond:
         """One condition repeated ``n`` times (sampling: every design for the same c)."""
         return Cond(task=torch.full((n,), int(task), dtype=torch.int64),
-                    goal=torch.as_tensor(goal, dtype=dtype).reshape(1, 2).repeat(n, 1),
+                    goal=torch.as_tensor(goal, dtype=dtype).reshape(1, -1).repeat(n, 1),
                     has_goal=torch.full((n,), float(has_goal), dtype=dtype),
                     percentile=torch.full((n,), float(percentile), dtype=dtype),
                     null=torch.zeros(n, dtype=torch.bool))
@@ -91,6 +92,8 @@ class MLPConfig:
         layers: hidden layers (residual blocks).
         embed: width of the time and condition embeddings.
         n_freq: sinusoidal frequencies of the time features.
+        goal_dim: width G of the goal features (2: a goal c; a scene prior: its scene
+            features).
 
     """
 
@@ -100,10 +103,11 @@ class MLPConfig:
     layers: int = 4
     embed: int = 64
     n_freq: int = 16
+    goal_dim: int = 2
 
     def validate(self) -> None:
         """Raise ValueError for a configuration that cannot be built."""
-        for name in ('dim', 'n_tasks', 'hidden', 'layers', 'embed', 'n_freq'):
+        for name in ('dim', 'n_tasks', 'hidden', 'layers', 'embed', 'n_freq', 'goal_dim'):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f'{name} must be >= 1, got {getattr(self, name)}')
 
@@ -139,7 +143,7 @@ class MLPDenoiser(nn.Module):
         e, h = cfg.embed, cfg.hidden
         self.time = nn.Sequential(nn.Linear(2 * cfg.n_freq, e), nn.SiLU(), nn.Linear(e, e))
         self.task = nn.Embedding(cfg.n_tasks, e)
-        self.goal = nn.Sequential(nn.Linear(3, e), nn.SiLU(), nn.Linear(e, e))
+        self.goal = nn.Sequential(nn.Linear(cfg.goal_dim + 1, e), nn.SiLU(), nn.Linear(e, e))
         self.pct = nn.Sequential(nn.Linear(1, e), nn.SiLU(), nn.Linear(e, e))
         self.null = nn.Parameter(torch.zeros(e))
         self.inp = nn.Linear(cfg.dim, h)

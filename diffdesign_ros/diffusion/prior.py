@@ -88,13 +88,43 @@ class Prior:
         """The normalisation of designs."""
         return DesignScaler(self.lower, self.upper)
 
+    @property
+    def family(self) -> str | None:
+        """The scene family of a scene prior (it serves every member), else None."""
+        return self.meta.get('family')
+
     # ------------------------------------------------------------------ checks
+    def features(self, task: Task) -> tuple[int, np.ndarray, bool]:
+        """``(task index, goal features [G], has goal)`` of ``task``; PriorError if refused.
+
+        A task prior: the task's row and its goal c (:meth:`check_task`). A scene prior: row 0
+        and the task's scene features (PriorError for a task outside its family).
+        """
+        if self.family is None:
+            index = self.check_task(task)
+            feat, has_goal = goal_features(task)
+            return index, feat, has_goal
+        from diffdesign_ros.physics.scenes import family_of, scene_features  # noqa: PLC0415
+
+        try:
+            feat = scene_features(task, family_of(self.family))
+        except ValueError as exc:
+            raise PriorError(str(exc)) from None
+        if task.design_dim != self.dim or not (
+                np.allclose(task.lower, self.lower) and np.allclose(task.upper, self.upper)):
+            raise PriorError(f'the design space of task {task.name!r} differs from the '
+                             "prior's")
+        return 0, feat, True
+
     def check_task(self, task: Task) -> int:
         """Return the task's index; PriorError if the prior cannot serve it.
 
         Refused: a task it was not trained on, another design size or bounds, or a goal c
-        outside the training goals' range by more than :data:`GOAL_MARGIN` (normalised).
+        outside the training goals' range by more than :data:`GOAL_MARGIN` (normalised). A
+        scene prior serves every member of its family (index 0).
         """
+        if self.family is not None:
+            return self.features(task)[0]
         if task.name not in self.task_names:
             raise PriorError(f'the prior was trained on {", ".join(self.task_names)}, not '
                              f'{task.name!r}')
@@ -150,8 +180,7 @@ class Prior:
         if percentile > hi + PERCENTILE_MARGIN:
             raise PriorError(f'percentile {percentile:g} is outside the cost percentiles the '
                              f'prior was trained on ([{lo:.3g}, {hi:.3g}])')
-        index = self.check_task(task)
-        feat, has_goal = goal_features(task)
+        index, feat, has_goal = self.features(task)
         return Cond.repeat(index, feat, has_goal, percentile, n)
 
     @torch.no_grad()
@@ -184,7 +213,10 @@ class Prior:
     # ------------------------------------------------------------------ files
     def state(self) -> dict:
         """Everything :meth:`load` needs, as tensors and plain types (``weights_only`` safe)."""
-        return {'format': FORMAT, 'model_config': asdict(self.model.cfg),
+        cfg = asdict(self.model.cfg)
+        if cfg['goal_dim'] == 2:  # files of task priors stay byte for byte what they were
+            del cfg['goal_dim']
+        return {'format': FORMAT, 'model_config': cfg,
                 'sde': asdict(self.sde), 'task_names': list(self.task_names),
                 'lower': torch.as_tensor(self.lower), 'upper': torch.as_tensor(self.upper),
                 'goal_low': torch.as_tensor(self.goal_low),
@@ -243,6 +275,32 @@ class Prior:
 
 _cache: dict[tuple, Prior] = {}
 _lock = threading.Lock()
+
+
+def load_prior_for(weights: str, task: Task) -> Prior:
+    """Return the prior for ``task``: ``weights``, else its task prior, else a family's.
+
+    Without ``weights``: the shipped prior of the task's name, else the shipped scene prior
+    of the family the task belongs to (:mod:`diffdesign_ros.physics.scenes`). PriorError
+    naming the command that makes one if there is none.
+    """
+    if weights or default_weights(task.name).is_file():
+        return load_prior(weights, task.name)
+    from diffdesign_ros.physics.scenes import FAMILIES, scene_features  # noqa: PLC0415
+
+    for fam in FAMILIES.values():
+        path = default_weights(f'scene_{fam.name}')
+        try:
+            scene_features(task, fam)
+        except ValueError:
+            continue
+        if path.is_file():
+            return load_prior(str(path), task.name)
+    raise PriorError(f'no diffusion prior for task {task.name!r}: no shipped prior of that '
+                     'name and no scene family it belongs to has one; record runs of it (e.g. '
+                     '`diffdesign dataset generate --scenes` or optimize with cmaes) and train '
+                     'one with `diffdesign train prior --bags ... --out FILE`, then pass '
+                     'weights=FILE')
 
 
 def load_prior(weights: str, task_name: str) -> Prior:

@@ -549,16 +549,19 @@ def finetune_prior(prior: Prior, ds: Dataset, cfg: FinetuneConfig | None = None)
         raise PriorError(f'the data hold other scenes under the names {", ".join(clash)} than '
                          'the prior learned')
     missing = sorted(set(ds.task_names) - set(prior.task_names))
-    if missing:
+    if missing and prior.family is None:
         raise PriorError(f'the prior was trained on {", ".join(prior.task_names)}; the data '
                          f'holds {", ".join(missing)}')
     if ds.designs.shape[1] != prior.dim:
         raise PriorError(f'the data has designs of {ds.designs.shape[1]} parameters; the '
                          f'prior makes {prior.dim}')
-    remap = np.asarray([prior.task_names.index(t) for t in ds.task_names], np.int64)
-    ds = Dataset(ds.designs, ds.energies, ds.percentiles, remap[ds.task_index], ds.goals,
-                 ds.run_index, ds.iteration, list(prior.task_names), ds.runs, ds.summary)
-    ex, scaler, feats = examples_from(ds)
+    if prior.family is None:  # the prior's task rows, in its order
+        remap = np.asarray([prior.task_names.index(t) for t in ds.task_names], np.int64)
+        defs = dict(zip(ds.task_names, ds.task_definitions, strict=True))
+        ds = Dataset(ds.designs, ds.energies, ds.percentiles, remap[ds.task_index], ds.goals,
+                     ds.run_index, ds.iteration, list(prior.task_names), ds.runs, ds.summary,
+                     [defs.get(n, '') for n in prior.task_names])
+    ex, scaler, feats = examples_from(ds, prior.family or '')
     if not (np.allclose(scaler.lower, prior.lower) and np.allclose(scaler.upper, prior.upper)):
         raise PriorError("the data's design bounds differ from the prior's")
     model = copy.deepcopy(prior.model)

@@ -52,6 +52,10 @@ class PriorTrainConfig:
             is one of the top designs of its goal (0: every example is drawn alike).
         top_share: expected share of the top designs in each batch (0: their share in the
             data; see :func:`top_weights`).
+        family: a scene family (:mod:`diffdesign_ros.physics.scenes`): train one scene
+            prior for every member, conditioned on each run's scene features in place of the
+            task embedding and goal c; every task of the data must be a member. ``''``: a
+            prior of the data's tasks.
 
     """
 
@@ -70,6 +74,7 @@ class PriorTrainConfig:
     seed: int = 0
     top_percentile: float = 0.0
     top_share: float = 0.0
+    family: str = ''
 
     def validate(self) -> None:
         """Raise ValueError for settings a run cannot use."""
@@ -83,6 +88,10 @@ class PriorTrainConfig:
         if self.val_goals < 0:
             raise ValueError(f'val_goals must be >= 0, got {self.val_goals}')
         check_top(self.top_percentile, self.top_share)
+        if self.family:
+            from diffdesign_ros.physics.scenes import family_of  # noqa: PLC0415
+
+            family_of(self.family)
 
 
 def check_top(top_percentile: float, top_share: float) -> None:
@@ -140,6 +149,8 @@ def config_record(cfg) -> dict:
     if not d.get('top_share'):
         d.pop('top_percentile', None)
         d.pop('top_share', None)
+    if not d.get('family'):
+        d.pop('family', None)
     return d
 
 
@@ -179,12 +190,16 @@ def scene_keys_of(ds: Dataset) -> dict[str, str]:
             zip(ds.task_names, ds.task_definitions, ds.tasks(), strict=True) if d}
 
 
-def examples_from(ds: Dataset) -> tuple[Examples, DesignScaler, np.ndarray]:
-    """Normalise a dataset; return the examples, the design scaler and goal features ``[M, 2]``.
+def examples_from(ds: Dataset, family: str = '') -> tuple[Examples, DesignScaler, np.ndarray]:
+    """Normalise a dataset; return the examples, the design scaler and goal features ``[M, G]``.
 
     All tasks of one prior share one design space (same D and bounds): ValueError otherwise.
+    With a scene ``family`` every example is of task row 0 and its goal features are its
+    scene's features (ValueError for a task outside the family).
     """
     tasks = ds.tasks()
+    if family:
+        return _scene_examples(ds, tasks, family)
     scaler = DesignScaler.of(tasks[0])
     for t in tasks[1:]:
         if t.design_dim != tasks[0].design_dim or not (
@@ -210,6 +225,32 @@ def examples_from(ds: Dataset) -> tuple[Examples, DesignScaler, np.ndarray]:
                 torch.as_tensor(has, dtype=torch.float32),
                 torch.as_tensor(ds.percentiles, dtype=torch.float32),
                 torch.zeros(len(ds.designs), dtype=torch.bool))
+    x = torch.as_tensor(scaler.to_unit(ds.designs), dtype=torch.float32)
+    return Examples(x, cond, group), scaler, feats
+
+
+def _scene_examples(ds: Dataset, tasks: list, family: str):
+    from diffdesign_ros.physics.scenes import FEATURES, family_of, scene_features  # noqa: PLC0415
+
+    fam = family_of(family)
+    scaler = DesignScaler.of(fam.template())
+    for t in tasks:
+        if t.design_dim != scaler.lower.size or not (
+                np.allclose(t.lower, scaler.lower) and np.allclose(t.upper, scaler.upper)):
+            raise ValueError(f'task {t.name!r} has another design space than family {family}')
+    keys = [f'{t}@{g[0]:.9g},{g[1]:.9g}' for t, g in zip(ds.task_index, ds.goals, strict=True)]
+    names, group = np.unique(np.asarray(keys), return_inverse=True)
+    per_group = np.zeros((len(names), len(FEATURES)))
+    for k in range(len(names)):  # one scene (task and c) a group
+        r = int(np.flatnonzero(group == k)[0])
+        t, g = tasks[ds.task_index[r]], ds.goals[r]
+        per_group[k] = scene_features(t.with_goal(tuple(g)) if t.goal is not None else t, fam)
+    feats = per_group[group]
+    n = len(ds.designs)
+    cond = Cond(torch.zeros(n, dtype=torch.int64), torch.as_tensor(feats, dtype=torch.float32),
+                torch.ones(n, dtype=torch.float32),
+                torch.as_tensor(ds.percentiles, dtype=torch.float32),
+                torch.zeros(n, dtype=torch.bool))
     x = torch.as_tensor(scaler.to_unit(ds.designs), dtype=torch.float32)
     return Examples(x, cond, group), scaler, feats
 
@@ -266,13 +307,14 @@ def train_prior(ds: Dataset, cfg: PriorTrainConfig, run_dir: str | Path, *,
     sde.validate()
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    ex, scaler, feats = examples_from(ds)
+    ex, scaler, feats = examples_from(ds, cfg.family)
     is_val = split_groups(ex.group, cfg.val_goals, cfg.seed) if cfg.val_goals else \
         np.zeros(len(ex.x), bool)
     train_ex, val_ex = ex.take(np.flatnonzero(~is_val)), ex.take(np.flatnonzero(is_val))
     torch.manual_seed(cfg.seed)
-    mcfg = MLPConfig(dim=ex.x.shape[1], n_tasks=len(ds.task_names), hidden=cfg.hidden,
-                     layers=cfg.layers, embed=cfg.embed)
+    mcfg = MLPConfig(dim=ex.x.shape[1], n_tasks=1 if cfg.family else len(ds.task_names),
+                     hidden=cfg.hidden, layers=cfg.layers, embed=cfg.embed,
+                     goal_dim=feats.shape[1])
     model, ema = MLPDenoiser(mcfg), MLPDenoiser(mcfg)
     ema.load_state_dict(model.state_dict())
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -338,8 +380,11 @@ def train_prior(ds: Dataset, cfg: PriorTrainConfig, run_dir: str | Path, *,
             'val_examples': int(len(val_ex.x)), 'val_groups': val_groups, 'history': history,
             'data': ident['data'], 'runs': len(ds.runs),
             'percentile_range': percentile_range(ds.percentiles)}
-    if scene_keys_of(ds):
+    names = list(ds.task_names)
+    if cfg.family:  # serves every member of the family: no per-scene keys
+        meta['family'], names = cfg.family, [cfg.family]
+    elif scene_keys_of(ds):
         meta['scene_keys'] = scene_keys_of(ds)
     for p in ema.parameters():
         p.requires_grad_(False)
-    return Prior(ema.eval(), sde, list(ds.task_names), scaler.lower, scaler.upper, lo, hi, meta)
+    return Prior(ema.eval(), sde, names, scaler.lower, scaler.upper, lo, hi, meta)

@@ -46,7 +46,10 @@ class CampaignConfig:
         backend: simulator backend (``ground_truth`` or ``learned``).
         options: method options by method name (``init``, where a method has it, defaults
             to ``'flat'``).
-        seed: seed of the draw of c.
+        seed: seed of the draw of c (and of the scenes).
+        scenes: with ``scenes > 0``, the runs are on that many generated scenes of the chain
+            family (:mod:`diffdesign_ros.physics.scenes`) drawn under ``seed``, sent and
+            recorded as definitions, instead of on ``tasks``.
 
     """
 
@@ -59,6 +62,7 @@ class CampaignConfig:
     backend: str = 'ground_truth'
     options: dict = field(default_factory=lambda: {'cem': {'population': 16}})
     seed: int = 0
+    scenes: int = 0
 
     def validate(self) -> None:
         """Raise ValueError for an unusable configuration."""
@@ -66,6 +70,8 @@ class CampaignConfig:
             raise ValueError('a campaign needs at least one task and one method')
         if self.goals_per_task < 1 or self.seeds_per_goal < 1:
             raise ValueError('goals_per_task and seeds_per_goal must be >= 1')
+        if self.scenes < 0:
+            raise ValueError(f'scenes must be >= 0, got {self.scenes}')
         if self.first_seed < 0:
             raise ValueError(f'first_seed must be >= 0, got {self.first_seed}')
 
@@ -81,6 +87,8 @@ class PlannedRun:
 def plan_campaign(cfg: CampaignConfig) -> list[PlannedRun]:
     """Expand the configuration into runs with deterministic ids (same config = same plan)."""
     cfg.validate()
+    if cfg.scenes:
+        return _plan_scenes(cfg)
     rng = np.random.default_rng(cfg.seed)
     plan = []
     for task_name in cfg.tasks:
@@ -103,6 +111,24 @@ def plan_campaign(cfg: CampaignConfig) -> list[PlannedRun]:
     return plan
 
 
+def _plan_scenes(cfg: CampaignConfig) -> list[PlannedRun]:
+    from diffdesign_ros.physics.definitions import task_to_definition  # noqa: PLC0415
+    from diffdesign_ros.physics.scenes import draw_scenes  # noqa: PLC0415
+
+    plan = []
+    for scene in draw_scenes(cfg.scenes, cfg.seed):
+        text = task_to_definition(scene)
+        for method in cfg.methods:
+            opts = dict(cfg.options.get(method, {}))
+            if 'init' in {f.name for f in dataclasses.fields(get_method(method).options_type)}:
+                opts.setdefault('init', 'flat')
+            for s in range(cfg.first_seed, cfg.first_seed + cfg.seeds_per_goal):
+                plan.append(PlannedRun(f'{scene.name}-{method}-s{s}', RunSpec(
+                    task=scene.name, backend=cfg.backend, method=method, budget=cfg.budget,
+                    seed=s, options=opts, definition=text)))
+    return plan
+
+
 def _status(bag: Path, spec: RunSpec) -> str:
     """``'missing'``, ``'complete'`` or ``'partial'`` (exists but no result / unreadable).
 
@@ -119,10 +145,10 @@ def _status(bag: Path, spec: RunSpec) -> str:
         return 'partial'
     recorded = {'goal': [round(g, 6) for g in log.goal], 'backend': log.backend,
                 'method': log.method, 'budget': log.budget, 'seed': log.seed,
-                'options': parse_options_json(log.options_json)}
+                'options': parse_options_json(log.options_json), 'definition': log.definition}
     planned = {'goal': [round(g, 6) for g in spec.goal or ()], 'backend': spec.backend,
                'method': spec.method, 'budget': spec.budget, 'seed': spec.seed,
-               'options': json.loads(json.dumps(spec.options))}
+               'options': json.loads(json.dumps(spec.options)), 'definition': spec.definition}
     differ = [k for k in planned if recorded[k] != planned[k]]
     if differ:
         raise ValueError(f'{bag} is a complete run with another {", ".join(differ)} '
@@ -175,7 +201,7 @@ def _run_planned(item: PlannedRun, bag: Path, sim, summary: dict) -> RunResult |
     if status == 'partial':
         move_aside(bag)
         summary['moved_partial'] += 1
-    task = load_task(item.spec.task, goal=item.spec.goal)
+    task = item.spec.resolve()
     evaluate, evaluate_grad = evaluators(sim, task)
     result: RunResult = run_optimization(
         item.spec, task, evaluate, run_id=item.run_id, evaluate_grad=evaluate_grad,

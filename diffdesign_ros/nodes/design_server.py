@@ -66,7 +66,7 @@ from rclpy.task import Future
 from diffdesign_ros.backends import BACKENDS
 from diffdesign_ros.bags import fields
 from diffdesign_ros.bags import recorder as rec
-from diffdesign_ros.diffusion.prior import PriorError, load_prior
+from diffdesign_ros.diffusion.prior import PriorError, load_prior_for
 from diffdesign_ros.diffusion.retrain import latest_version
 from diffdesign_ros.diffusion.sampling import DEFAULT_STEPS as SAMPLER_STEPS
 from diffdesign_ros.diffusion.sampling import get_sampler
@@ -433,7 +433,7 @@ class DesignServerNode(Node):
             if not weights and self.prior_dir:
                 version = latest_version(self.prior_dir, task.name)
                 weights = str(version.path) if version else ''
-            prior = load_prior(weights, task.name)
+            prior = load_prior_for(weights, task)
             return prior.sample(task, n, percentile=percentile, cfg_scale=cfg_scale,
                                 steps=steps, seed=int(req.seed), sampler=sampler)
         except ValueError as exc:

@@ -25,7 +25,7 @@ import torch
 
 from diffdesign_ros.diffusion.guidance import GUIDANCE_VARIANTS, classifier_free, energy_guided
 from diffdesign_ros.diffusion.particles import Archive, ps_resample
-from diffdesign_ros.diffusion.prior import Prior, load_prior
+from diffdesign_ros.diffusion.prior import Prior, load_prior_for
 from diffdesign_ros.diffusion.sampling import ddim_step, get_sampler, time_grid
 from diffdesign_ros.diffusion.sde import predict_x0
 from diffdesign_ros.physics.tasks import Task
@@ -157,7 +157,7 @@ class DiffusionState:
 
 def _init(task: Task, options: DiffusionOptions, seed: int, ps: bool) -> DiffusionState:
     options.validate()
-    prior = load_prior(options.weights, task.name)
+    prior = load_prior_for(options.weights, task)
     prior.cond(task, options.percentile, 1)  # the task, its goal and the percentile fit
     return DiffusionState(task, options, prior, np.random.default_rng(seed), ps=ps,
                           archive=Archive.empty(task.design_dim) if ps else None)

@@ -1,0 +1,150 @@
+"""The chain16 scene family, its features, scene campaigns and the scene-conditioned prior."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from diffdesign_ros.bags import read_run
+from diffdesign_ros.bags.dataset import Dataset
+from diffdesign_ros.diffusion.normalize import DesignScaler
+from diffdesign_ros.physics.definitions import (
+    definition_dict,
+    task_from_definition,
+    task_to_definition,
+)
+from diffdesign_ros.physics.scenes import (
+    CHAIN16,
+    FEATURES,
+    draw_scenes,
+    scene_features,
+    scene_from_features,
+)
+from diffdesign_ros.physics.tasks import available_tasks, load_task
+
+
+def test_the_generator_only_yields_valid_scenes_with_the_flat_tool_clear():
+    for scene in draw_scenes(300, seed=11):
+        assert task_from_definition(task_to_definition(scene)) == scene  # validates
+        (fl, fr, fb, ft), = scene.fluid_boxes
+        ax, ay = scene.tool.anchor
+        assert ay <= fb - CHAIN16.drop[0] + 1e-12  # the flat tool starts below the fluid
+        assert ax + scene.tool.length <= CHAIN16.reach + 1e-12
+        assert len(scene.obstacles) <= 2
+        for wall in scene.obstacles:  # walls stand on the floor, below the flat tool
+            (x0, y0), (x1, y1) = wall.points
+            assert x0 == x1 and y0 == 0 and 0 < y1 <= ay - CHAIN16.wall_gap + 1e-12
+        assert scene.design_dim == 16 and not scene.shift
+    counts = np.bincount([len(s.obstacles) for s in draw_scenes(300, seed=11)], minlength=3)
+    assert (counts > 30).all(), counts  # zero, one and two walls all occur
+
+
+def test_the_same_seed_draws_the_same_scenes_and_another_seed_others():
+    a, b = draw_scenes(8, 0), draw_scenes(8, 0)
+    assert a == b
+    assert not {task_to_definition(s) for s in a} & {task_to_definition(s)
+                                                       for s in draw_scenes(8, 4242)}
+
+
+def _same_scene(a, b) -> bool:
+    """Equal definitions up to float rounding (1e-12) of their numbers."""
+    def flat(x):
+        if isinstance(x, dict):
+            return [v for k in sorted(x) for v in flat(x[k])]
+        if isinstance(x, (list, tuple)):
+            return [v for e in x for v in flat(e)]
+        return [x]
+    fa, fb = flat(definition_dict(a)), flat(definition_dict(b))
+    if len(fa) != len(fb):
+        return False
+    pairs = list(zip(fa, fb, strict=True))
+    num = [(x, y) for x, y in pairs if isinstance(x, float)]
+    return (all(x == y for x, y in pairs if not isinstance(x, float))
+            and np.allclose(*zip(*num, strict=True), rtol=0, atol=1e-12))
+
+
+def test_the_features_fully_determine_the_scene():
+    for scene in draw_scenes(100, seed=3):
+        f = scene_features(scene)
+        assert f.shape == (len(FEATURES),) and (np.abs(f) <= 1 + 1e-9).all()
+        assert _same_scene(scene_from_features(f, scene.name), scene)
+    one, two = draw_scenes(2, seed=5)
+    assert not np.allclose(scene_features(one), scene_features(two))
+
+
+def test_contain_and_ramp_are_members_and_the_other_tasks_are_refused_by_name():
+    for c in [(0.35, 0.15), (0.65, 0.25), (0.5, 0.2)]:
+        f = scene_features(load_task('contain', goal=c))
+        assert (np.abs(f) <= 1).all()
+    assert scene_features(load_task('ramp'))[5] == pytest.approx(1.0)  # reward x at the edge
+    words = {'contain_shift': 'no tool shift', 'obstacle': 'no tool shift',
+             'bimodal': 'one fluid box', 'multitool': 'chain tool of 16 segments'}
+    for name in set(available_tasks()) - {'contain', 'ramp'}:
+        with pytest.raises(ValueError, match=words[name]):
+            scene_features(load_task(name))
+
+
+def test_a_scene_campaign_records_each_run_with_its_definition(tmp_path):
+    from diffdesign_ros.experiments.campaign import CampaignConfig, plan_campaign, run_campaign
+
+    class Stub:
+        def energy(self, task, designs):
+            return -np.cos(designs).mean(1) * task.tool.length
+
+    cfg = CampaignConfig(methods=('random',), scenes=3, seed=9, budget=8,
+                         options={'random': {'batch': 4}})
+    plan = plan_campaign(cfg)
+    assert [r.spec.task for r in plan] == [s.name for s in draw_scenes(3, 9)]
+    summary = run_campaign(cfg, tmp_path, progress=False, simulator=Stub())
+    assert summary['ran'] == 3 and summary['failed'] == 0
+    for r, scene in zip(plan, draw_scenes(3, 9), strict=True):
+        assert read_run(tmp_path / r.run_id).task_object() == scene
+    again = run_campaign(cfg, tmp_path, progress=False, simulator=Stub())
+    assert again['skipped_complete'] == 3
+
+
+def _two_scene_dataset(n: int = 800) -> tuple[Dataset, list]:
+    """Scene A's good designs sit at +0.6 (unit), scene B's at -0.6: the condition decides."""
+    a, b = draw_scenes(2, seed=21)
+    rng = np.random.default_rng(0)
+    sc = DesignScaler.of(a)
+    which = (np.arange(n) % 2).astype(np.int64)
+    u = np.where(which[:, None] == 0, 0.6, -0.6) + 0.05 * rng.standard_normal((n, 16))
+    ds = Dataset(designs=sc.from_unit(u), energies=-np.ones(n), percentiles=rng.random(n),
+                 task_index=which, goals=np.full((n, 2), np.nan),
+                 run_index=which, iteration=np.zeros(n, np.int64),
+                 task_names=[a.name, b.name],
+                 runs=[{'bag': 'a', 'run_id': 'a', 'method': 'cmaes'},
+                       {'bag': 'b', 'run_id': 'b', 'method': 'cmaes'}],
+                 task_definitions=[task_to_definition(a), task_to_definition(b)])
+    return ds, [a, b]
+
+
+def test_a_scene_prior_follows_the_scene_it_is_given(tmp_path, monkeypatch):
+    """Trained on two scenes with opposite designs: each scene's samples land on its own."""
+    import torch
+
+    from diffdesign_ros.diffusion import prior as prior_mod
+    from diffdesign_ros.diffusion.train import PriorTrainConfig, train_prior
+
+    ds, (a, b) = _two_scene_dataset()
+    cfg = PriorTrainConfig(steps=800, batch=128, lr=3e-3, hidden=48, layers=2, embed=16,
+                           ema=0.98, val_goals=0, val_every=400, family='chain16')
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    prior = train_prior(ds, cfg, tmp_path / 'run', progress=False)
+    torch.set_num_threads(threads)
+    assert prior.family == 'chain16' and prior.task_names == ['chain16']
+    sc = DesignScaler.of(a)
+    ua = sc.to_unit(prior.sample(a, 64, seed=1)).mean()
+    ub = sc.to_unit(prior.sample(b, 64, seed=1)).mean()
+    assert ua > 0.3 and ub < -0.3, (ua, ub)
+    with pytest.raises(prior_mod.PriorError, match='one fluid box'):
+        prior.sample(load_task('bimodal'), 2)
+    # the saved file keeps its family; a member without a prior of its own is served by it
+    monkeypatch.setattr(prior_mod, 'WEIGHTS_DIR', tmp_path)
+    prior.save(tmp_path / 'prior_scene_chain16.pt')
+    new = draw_scenes(1, seed=99)[0]
+    assert prior_mod.load_prior_for('', new).family == 'chain16'
+    with pytest.raises(prior_mod.PriorError, match='train prior'):
+        prior_mod.load_prior_for('', load_task('bimodal'))
