@@ -305,7 +305,7 @@ def test_a_prior_knows_the_percentiles_of_its_data_and_refuses_others(two_mode_p
 
     from conftest import two_mode_dataset
 
-    from diffdesign_ros.diffusion.retrain import FinetuneConfig, finetune_prior
+    from diffdesign_ros.diffusion.finetune import FinetuneConfig, finetune_prior
     from diffdesign_ros.diffusion.train import PriorTrainConfig, train_prior
 
     task, prior = two_mode_prior

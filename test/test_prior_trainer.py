@@ -22,17 +22,11 @@ import pytest
 from diffdesign_ros.bags import BagError, BagWriter, RunRecorder, read_run
 from diffdesign_ros.bags.dataset import build_dataset
 from diffdesign_ros.bags.typestore import default_typestore
-from diffdesign_ros.diffusion import retrain
+from diffdesign_ros.diffusion import collect, finetune, versions
+from diffdesign_ros.diffusion.collect import ExampleCollector, RunRejected, TaskKey
+from diffdesign_ros.diffusion.finetune import PriorTrainer
 from diffdesign_ros.diffusion.prior import Prior, load_prior
-from diffdesign_ros.diffusion.retrain import (
-    ExampleCollector,
-    PriorTrainer,
-    RunRejected,
-    TaskKey,
-    latest_version,
-    pointer_path,
-    write_version,
-)
+from diffdesign_ros.diffusion.versions import latest_version, pointer_path, write_version
 from diffdesign_ros.experiments.campaign import CampaignConfig, run_campaign
 from diffdesign_ros.optim.run import RunSpec, new_run_id, run_optimization
 from diffdesign_ros.physics.tasks import load_task
@@ -103,7 +97,7 @@ def prior_file(bags, tmp_path_factory):
 
 
 def _collector(**kw) -> ExampleCollector:
-    return ExampleCollector(retrain.CollectorConfig(task_names=('contain',), dim=16, **kw))
+    return ExampleCollector(collect.CollectorConfig(task_names=('contain',), dim=16, **kw))
 
 
 def _messages(log):
@@ -231,7 +225,7 @@ def test_only_ground_truth_energies_are_kept_unless_told_otherwise(bags):
 
 # -------------------------------------------------------------------------------- retrain
 def test_a_retrain_writes_a_new_version_whose_file_loads(bags, prior_file, tmp_path):
-    fine = retrain.FinetuneConfig(steps=60, batch=32, lr=3e-3, ema=0.9)
+    fine = finetune.FinetuneConfig(steps=60, batch=32, lr=3e-3, ema=0.9)
     trainer = PriorTrainer(tmp_path / 'w', 'contain', initial_weights=str(prior_file),
                            retrain_every=30, finetune=fine)
     assert trainer.version is None and not trainer.due()
@@ -270,17 +264,17 @@ def test_the_same_fine_tuning_on_the_same_data_writes_the_same_file(bags, prior_
 
     import torch
 
-    fine = retrain.FinetuneConfig(steps=20, batch=32, seed=3)
+    fine = finetune.FinetuneConfig(steps=20, batch=32, seed=3)
     ds = build_dataset(bags['gt'])
     base = Prior.load(prior_file)
     torch.set_num_threads(1)
-    first = retrain.finetune_prior(base, ds, fine).save(tmp_path / 'a.pt')
+    first = finetune.finetune_prior(base, ds, fine).save(tmp_path / 'a.pt')
     clock.sleep(1.1)  # a clock in the file would differ now
-    second = retrain.finetune_prior(base, ds, fine).save(tmp_path / 'b.pt')
+    second = finetune.finetune_prior(base, ds, fine).save(tmp_path / 'b.pt')
     digest = [hashlib.sha256(p.read_bytes()).hexdigest() for p in (first, second)]
     assert digest[0] == digest[1]
     # the round names its data; other data name another
-    other = retrain.finetune_prior(base, build_dataset(bags['gt'][:2]), fine)
+    other = finetune.finetune_prior(base, build_dataset(bags['gt'][:2]), fine)
     assert other.meta['finetune'][-1]['data'] != Prior.load(first).meta['finetune'][-1]['data']
 
 
@@ -288,14 +282,14 @@ def test_a_fine_tuning_round_records_its_top_design_share_only_when_it_uses_one(
                                                                                prior_file):
     ds = build_dataset(bags['gt'])
     base = Prior.load(prior_file)
-    plain = retrain.finetune_prior(base, ds, retrain.FinetuneConfig(steps=5, batch=16))
+    plain = finetune.finetune_prior(base, ds, finetune.FinetuneConfig(steps=5, batch=16))
     assert 'top_share' not in plain.meta['finetune'][-1]  # rounds without keep their records
-    top = retrain.finetune_prior(base, ds, retrain.FinetuneConfig(
+    top = finetune.finetune_prior(base, ds, finetune.FinetuneConfig(
         steps=5, batch=16, top_percentile=0.1, top_share=0.5))
     assert top.meta['finetune'][-1]['top_share'] == 0.5
     assert top.meta['finetune'][-1]['top_percentile'] == 0.1
     with pytest.raises(ValueError, match='set both or neither'):
-        retrain.finetune_prior(base, ds, retrain.FinetuneConfig(steps=5, top_share=0.5))
+        finetune.finetune_prior(base, ds, finetune.FinetuneConfig(steps=5, top_share=0.5))
 
 
 # -------------------------------------------------------------------------------- SIGKILL
@@ -341,7 +335,7 @@ def _write_until_killed(weights_dir: Path, prior: Prior, kill_at: int) -> int:
                     step()
                     return real_replace(src, dst)
 
-            retrain.os = _Os()
+            versions.os = _Os()
             write_version(weights_dir, 'contain', prior)
             os.write(write_end, str(steps['n']).encode())
         finally:
@@ -395,7 +389,7 @@ def test_a_reader_polling_during_writes_never_loads_a_half_written_file(prior_fi
                     time.sleep(0.02)
                     return real_fsync(fd)
 
-            retrain.os = _SlowDisk()
+            versions.os = _SlowDisk()
             for _ in range(20):
                 write_version(w, 'contain', prior)
         finally:

@@ -20,7 +20,7 @@ def cmd_train_prior(args: argparse.Namespace) -> int:
 
     from diffdesign_ros.bags.dataset import Dataset, DatasetFilter, build_dataset  # noqa: PLC0415
     from diffdesign_ros.bags.recorder import BagError  # noqa: PLC0415
-    from diffdesign_ros.diffusion.retrain import bag_dirs  # noqa: PLC0415
+    from diffdesign_ros.diffusion.collect import bag_dirs  # noqa: PLC0415
     from diffdesign_ros.diffusion.train import (  # noqa: PLC0415
         PriorTrainConfig,
         check_top,
@@ -42,8 +42,11 @@ def cmd_train_prior(args: argparse.Namespace) -> int:
         except BagError as exc:  # one line, whatever the reader's message holds
             raise ValueError(' '.join(str(exc).split())) from None
     if args.init_from:
+        from diffdesign_ros.diffusion.finetune import (  # noqa: PLC0415
+            FinetuneConfig,
+            finetune_prior,
+        )
         from diffdesign_ros.diffusion.prior import Prior  # noqa: PLC0415
-        from diffdesign_ros.diffusion.retrain import FinetuneConfig, finetune_prior  # noqa: PLC0415
 
         cfg = FinetuneConfig(steps=args.steps, batch=args.batch, lr=args.lr,
                              lr_final=min(args.lr_final, args.lr), ema=args.ema,

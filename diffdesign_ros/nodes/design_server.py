@@ -40,7 +40,7 @@ diffusion prior (:meth:`diffdesign_ros.diffusion.prior.Prior.sample`), no simula
 
 With ``prior_dir`` set (the prior_trainer's ``weights_dir``), a diffusion goal or a sample
 request that names no ``weights`` uses the newest committed version of its task's prior there
-(:func:`diffdesign_ros.diffusion.retrain.latest_version`, read at each goal: a new version is
+(:func:`diffdesign_ros.diffusion.versions.latest_version`, read at each goal: a new version is
 taken without a restart), and the run's bag records it (``custom_data``:
 ``diffdesign.prior_version``, ``diffdesign.prior_path``, ``diffdesign.prior_sha256``). Until
 the folder holds a version, the shipped prior is used.
@@ -67,9 +67,9 @@ from diffdesign_ros.backends import BACKENDS
 from diffdesign_ros.bags import fields
 from diffdesign_ros.bags import recorder as rec
 from diffdesign_ros.diffusion.prior import PriorError, load_prior_for
-from diffdesign_ros.diffusion.retrain import latest_version
 from diffdesign_ros.diffusion.sampling import DEFAULT_STEPS as SAMPLER_STEPS
 from diffdesign_ros.diffusion.sampling import get_sampler
+from diffdesign_ros.diffusion.versions import latest_version
 from diffdesign_ros.nodes.common import (
     ServiceCallCanceled,
     ServiceCallError,

@@ -4,12 +4,12 @@ Started by :mod:`.prior_trainer_node`.
 Subscribes to the design server's run topics (``<design_server>/goal``, ``task``,
 ``candidates``, ``energies``, ``result``, with the QoS of
 :data:`diffdesign_ros.bags.recorder.ROLE_QOS`, so that latched goals and results reach it
-too), feeds every message to an :class:`~diffdesign_ros.diffusion.retrain.ExampleCollector`
+too), feeds every message to an :class:`~diffdesign_ros.diffusion.collect.ExampleCollector`
 (ground-truth energies only unless ``backends`` says otherwise; duplicates counted once;
 foreign, truncated or mismatched runs logged and not learned from) and fine-tunes the prior
 every ``retrain_every`` new examples, or when service ``~/retrain``
 (diffdesign_msgs/srv/RetrainPrior) is called. Each round is written to ``weights_dir`` as the
-next version (:func:`~diffdesign_ros.diffusion.retrain.write_version`, atomic) and published
+next version (:func:`~diffdesign_ros.diffusion.versions.write_version`, atomic) and published
 on ``~/version`` (std_msgs/String, latched: JSON with ``name``, ``version``, ``path``,
 ``size``, ``sha256``). Training runs in a worker thread of its own, never in an executor
 callback; the service's callback awaits the round.
@@ -43,7 +43,7 @@ class PriorTrainerNode(Node):
 
         from diffdesign_ros.bags.dataset import DatasetFilter  # noqa: PLC0415
         from diffdesign_ros.bags.recorder import ROLE_QOS  # noqa: PLC0415
-        from diffdesign_ros.diffusion.retrain import FinetuneConfig, PriorTrainer  # noqa: PLC0415
+        from diffdesign_ros.diffusion.finetune import FinetuneConfig, PriorTrainer  # noqa: PLC0415
 
         p = {
             'weights_dir': declare(self, 'weights_dir', 'priors',
@@ -129,13 +129,13 @@ class PriorTrainerNode(Node):
 
     # ----------------------------------------------------------------- messages
     def _task(self, msg):
-        from diffdesign_ros.diffusion.retrain import TaskKey  # noqa: PLC0415
+        from diffdesign_ros.diffusion.collect import TaskKey  # noqa: PLC0415
 
         return TaskKey.of(msg.name, msg.goal, msg.backend)
 
     def _feed(self, what: str, run_id: str, call) -> None:
         """Run ``call`` (a collector method); log what it rejected or completed."""
-        from diffdesign_ros.diffusion.retrain import RunRejected  # noqa: PLC0415
+        from diffdesign_ros.diffusion.collect import RunRejected  # noqa: PLC0415
 
         try:
             added = call()
@@ -201,7 +201,7 @@ class PriorTrainerNode(Node):
     def _read_start_bags(self) -> None:
         """Collect the runs of the ``bags`` parameter (each bad bag: one warning)."""
         from diffdesign_ros.bags.recorder import BagError  # noqa: PLC0415
-        from diffdesign_ros.diffusion.retrain import RunRejected, bag_dirs  # noqa: PLC0415
+        from diffdesign_ros.diffusion.collect import RunRejected, bag_dirs  # noqa: PLC0415
 
         if not self._start_bags:
             return
