@@ -63,7 +63,7 @@ def task_of_args(args: argparse.Namespace):
     )
     from diffdesign_ros.physics.tasks import load_task  # noqa: PLC0415
 
-    goal = tuple(args.goal) if args.goal else None
+    goal = tuple(args.goal) if getattr(args, 'goal', None) else None
     if getattr(args, 'task_file', None):
         tasks = read_task_file(args.task_file, args.task)
         if len(tasks) > 1:
@@ -283,6 +283,42 @@ def cmd_optimize(args: argparse.Namespace) -> int:
                 path = png if k == 0 else png.with_name(f'{png.stem}_{method}{png.suffix}')
                 _render_best(task, method, result, str(path))
     return 0 if all(r['error_code'] == 0 for r in results) else 1
+
+
+def cmd_bootstrap(args: argparse.Namespace) -> int:
+    """Cold start: runs of a task over the node graph, a prior trained on them, served."""
+    from diffdesign_ros.nodes.bootstrap import BootstrapConfig, bootstrap  # noqa: PLC0415
+    from diffdesign_ros.nodes.rosenv import ensure_ros_environment  # noqa: PLC0415
+
+    ensure_ros_environment()  # may re-execute the process: before any node starts
+    task, definition = task_of_args(args)
+    cfg = BootstrapConfig(runs=args.runs, method=args.method, budget=args.budget,
+                          options=_json_object(args.options, '--options'), steps=args.steps)
+    cfg.validate()
+    prior_dir = Path(args.prior_dir).resolve()
+
+    def go() -> dict:
+        return bootstrap(task, definition, prior_dir, cfg, progress=not args.quiet)
+
+    if args.up:
+        from diffdesign_ros.nodes.launcher import NodeGraph  # noqa: PLC0415
+
+        extra = {'design_server': ['-p', f'prior_dir:={prior_dir}']}
+        with NodeGraph(args.params_file, extra_ros_args=extra, log_dir=args.log_dir,
+                       echo=args.verbose, simulators=args.simulators):
+            out = go()
+    else:
+        out = go()
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f'task        {out["task"]}: {out["runs"]} {args.method} runs, {out["calls"]} '
+              f'simulator calls in {out["run_seconds"]:.0f} s')
+        print(f'prior       {out["examples"]} designs, trained in {out["train_seconds"]:.0f} s')
+        print(f'version     {out["version"]}: {out["weights"]}')
+        print(f'served      to diffusion goals of {out["task"]} by a design server whose '
+              f'prior_dir is {prior_dir} (read at each goal, no restart)')
+    return 0
 
 
 def cmd_bag(args: argparse.Namespace) -> int:
@@ -703,6 +739,33 @@ def _add_ros_parsers(sub) -> None:
     p.add_argument('--json', action='store_true', help='print the result as JSON')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     p.set_defaults(func=cmd_optimize)
+
+    p = sub.add_parser('bootstrap', help='cold start: runs, a prior, served (a task without one)',
+                       description='Cold start for a task that has no prior (a scene of '
+                       'your own): send --runs optimisation goals of it to the design server '
+                       '(CMA-ES from the flat tool by default; goals c drawn from its goal '
+                       'range where it has one, else run seeds 0..N-1), train a prior on their '
+                       'bags, and write it as the next version in --prior-dir: a design server '
+                       'whose prior_dir is that folder serves it to the next diffusion goal, '
+                       'no restart. Run it on the design server\'s host (it reads the bags).')
+    add_task_args(p, goal=False)
+    p.add_argument('--runs', type=int, default=8, help='optimisation goals (default 8)')
+    p.add_argument('--method', default='cmaes', help='their optimiser (default cmaes)')
+    p.add_argument('--budget', type=int, default=256, help='simulator calls a goal (256)')
+    p.add_argument('--options', help='method options as JSON')
+    p.add_argument('--steps', type=int, default=4000, help='training steps (default 4000)')
+    p.add_argument('--prior-dir', default='priors',
+                   help="the design server's prior_dir (default priors, the prior_trainer's "
+                   'weights_dir)')
+    p.add_argument('--up', action='store_true',
+                   help='bring the nodes up (design server with prior_dir = --prior-dir) for it')
+    p.add_argument('--params-file', help='node parameters with --up')
+    p.add_argument('--log-dir', help='node logs with --up')
+    p.add_argument('--verbose', action='store_true', help='show node output with --up')
+    _add_simulators_arg(p)
+    p.add_argument('--json', action='store_true', help='print the result as JSON')
+    p.add_argument('--quiet', action='store_true', help='no progress bars')
+    p.set_defaults(func=cmd_bootstrap)
 
     p = sub.add_parser('replay', help='republish a recorded run on its topics',
                        description='Publish every message of a run bag on its recorded topic '

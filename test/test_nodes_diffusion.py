@@ -9,6 +9,7 @@ rollouts are kept few (about 5 per second here).
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -175,3 +176,52 @@ def test_sample_designs_equals_the_prior_in_process(graph, two_mode_prior_file, 
     # another clock, or the two swapped, breaks it)
     assert 0 < via_out['seconds'] <= via_out['round_trip_seconds'], via_out
     np.testing.assert_allclose(via_out['designs'], prior.sample(task, 3, **args), **tol)
+
+
+def test_bootstrap_gives_a_new_scene_a_prior_that_is_served_without_a_restart(
+        install_prefix, tmp_path):
+    """An unknown scene: INVALID_PRIOR, `diffdesign bootstrap`, then served by the same server.
+
+    Bootstrap runs goals over the graph, trains a prior and writes a version to prior_dir.
+    """
+    import subprocess
+    import sys
+
+    from rosutil import ROOT
+
+    from diffdesign_ros.diffusion.versions import latest_version
+
+    scene = {'name': 'boot_scene', 'fluid_boxes': [[0.2, 0.3, 0.55, 0.65]],
+             'reward_boxes': [[0.6, 0.8, 0.0, 0.2]], 'sigma': 0.1,
+             'tool': {'kind': 'chain', 'n_tools': 1, 'segments': 6, 'length': 0.6,
+                      'anchor': [0.15, 0.4]},
+             'obstacles': [{'name': 'wall', 'points': [[0.5, 0.0], [0.5, 0.1]]}],
+             'simulation': {'frames': 20}}
+    path = tmp_path / 'scene.json'
+    path.write_text(json.dumps(scene))
+    priors = tmp_path / 'priors'
+    g = Graph(tmp_path / 'g', run_domain(3), design_server=['-p', f'prior_dir:={priors}'],
+              simulator=['-p', 'publish_states:=false'])
+    g.graph.start()
+    try:
+        goal = {'task': '', 'definition': json.dumps(scene), 'method': 'diffusion_ps',
+                'budget': 16, 'options_json': '{"particles": 8, "steps": 4}'}
+        before = run_child('goals', {'goals': [goal]}, g.env)['results'][0]
+        assert before['error_code'] == R_INVALID_PRIOR, before
+        assert 'train prior' in before['error_msg'] and not before['bag_path']
+        proc = subprocess.run(
+            [sys.executable, '-m', 'diffdesign_ros.cli', 'bootstrap', '--task-file', str(path),
+             '--runs', '2', '--budget', '16', '--options', '{"population": 8}', '--steps',
+             '200', '--prior-dir', str(priors), '--json', '--quiet'],
+            env=g.env, cwd=ROOT, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:] + g.logs()
+        out = json.loads(proc.stdout.strip().splitlines()[-1])
+        assert out['runs'] == 2 and out['calls'] == 32 and out['version'] == 1
+        assert all(read_run(b).method == 'cmaes' for b in out['bags'])
+        assert latest_version(priors, 'boot_scene').path == Path(out['weights'])
+        after = run_child('goals', {'goals': [goal]}, g.env)['results'][0]
+        assert after['error_code'] == R_NONE and after['calls_used'] == 16, (after, g.logs())
+        assert json.loads(read_run(after['bag_path']).options_json)['weights'] == out['weights']
+    finally:
+        codes = g.graph.stop()
+    assert all(c == 0 for c in codes.values()), f'unclean exit {codes}\n{g.logs()}'

@@ -298,8 +298,9 @@ class DesignServerNode(Node):
         if self._stopping.is_set():
             raise _Refused(R.INTERNAL, 'design_server is shutting down')
         try:
-            options_json, version = self._with_latest_prior(g.method, g.task.name,
-                                                            g.options_json)
+            name = g.task.name or (  # a definition may leave the name to itself
+                check_task('', (), g.task.definition).name if g.task.definition else '')
+            options_json, version = self._with_latest_prior(g.method, name, g.options_json)
             spec, task = check_goal(
                 g.task.name, tuple(g.task.goal), g.task.backend, g.method, g.budget,
                 options_json, g.seed, max_budget=self.max_budget,
