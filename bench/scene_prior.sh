@@ -9,7 +9,7 @@
 #    best designs as the shipped Contain prior's last round (percentile <= 0.0025, 35 %).
 # 3. Held-out scenes: 16 scenes drawn with seed 4242 (a separate draw; no training scene
 #    repeats), CMA-ES to 256 calls and the scene prior's diffusion_ps to 64 on each;
-#    `python bench/scene_prior.py` pairs them by scene.
+#    bench/paired_bags.py pairs them by scene.
 # 4. Shipped tasks: the scene prior's diffusion_ps on the cost-vs-calls study's Contain goals and
 #    Ramp seeds beside the task priors' records (the other four tasks are outside the family).
 # Resumable: campaigns skip complete bags, the trained prior is kept, scored runs are records.
@@ -36,7 +36,9 @@ $dd dataset generate --out $data/heldout --scenes 16 --seed 4242 --methods cmaes
   --options "$cmaes" --quiet
 $dd dataset generate --out $data/heldout --scenes 16 --seed 4242 --methods diffusion_ps \
   --budget 64 --options "{\"diffusion_ps\": {\"weights\": \"$prior\"}}" --quiet
-.venv/bin/python bench/scene_prior.py $data/heldout $out | tee $out/scene_prior.md
+.venv/bin/python bench/paired_bags.py $data/heldout $out/heldout.json \
+  --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 \
+  --pair diffusion_ps@16:cmaes@16 | tee $out/heldout.md
 mkdir -p $out/tasks/runs
 for f in docs/figures/cost_vs_calls/runs/{contain,ramp}-{diffusion_ps,cmaes}-c0*.json; do
   cp -n "$f" $out/tasks/runs/

@@ -344,11 +344,22 @@ def cmd_dataset(args: argparse.Namespace) -> int:
         from diffdesign_ros.experiments.campaign import CampaignConfig, run_campaign  # noqa: PLC0415
 
         options = json.loads(args.options) if args.options else {'cem': {'population': 16}}
-        cfg = CampaignConfig(tasks=tuple(args.tasks), methods=tuple(args.methods),
+        definitions = ()
+        if args.task_file:
+            from diffdesign_ros.physics.definitions import (  # noqa: PLC0415
+                read_task_file,
+                task_to_definition,
+            )
+
+            definitions = tuple(task_to_definition(t) for f in args.task_file
+                                for t in read_task_file(f))
+        tasks = args.tasks if args.tasks is not None else (
+            [] if definitions or args.scenes else ['contain', 'contain_shift'])
+        cfg = CampaignConfig(tasks=tuple(tasks), methods=tuple(args.methods),
                              goals_per_task=args.goals, seeds_per_goal=args.seeds,
                              first_seed=args.first_seed, budget=args.budget,
                              backend=args.backend, options=options,
-                             seed=args.seed, scenes=args.scenes)
+                             seed=args.seed, scenes=args.scenes, definitions=definitions)
         summary = run_campaign(cfg, args.out, progress=not args.quiet)
         print(json.dumps({k: v for k, v in summary.items() if k != 'bags'}))
         return 0 if summary['failed'] == 0 else 1
@@ -789,7 +800,11 @@ def _add_ros_parsers(sub) -> None:
     dsub = p.add_subparsers(dest='what', required=True)
     g = dsub.add_parser('generate', help='run a campaign of recorded optimisations')
     g.add_argument('--out', required=True, help='bag directory of the campaign')
-    g.add_argument('--tasks', nargs='+', default=['contain', 'contain_shift'])
+    g.add_argument('--tasks', nargs='+',
+                   help='table tasks (default contain contain_shift, none with --task-file '
+                   'or --scenes)')
+    g.add_argument('--task-file', nargs='+', metavar='FILE',
+                   help='tasks of your own (definition files), recorded with their definitions')
     g.add_argument('--methods', nargs='+', default=['cem'])
     g.add_argument('--goals', type=int, default=8, help='goals c per task that has one')
     g.add_argument('--seeds', type=int, default=1, help='runs per task, c and method')

@@ -101,6 +101,15 @@ def test_a_scene_campaign_records_each_run_with_its_definition(tmp_path):
         assert read_run(tmp_path / r.run_id).task_object() == scene
     again = run_campaign(cfg, tmp_path, progress=False, simulator=Stub())
     assert again['skipped_complete'] == 3
+    # a task of one's own (a definition) runs the same way, seeds moved off 0..n-1
+    own = draw_scenes(1, seed=77)[0]
+    cfg = CampaignConfig(tasks=(), definitions=(task_to_definition(own),), methods=('random',),
+                         seeds_per_goal=2, first_seed=100, budget=4,
+                         options={'random': {'batch': 4}})
+    plan = plan_campaign(cfg)
+    assert [r.spec.seed for r in plan] == [100, 101]
+    run_campaign(cfg, tmp_path / 'own', progress=False, simulator=Stub())
+    assert read_run(tmp_path / 'own' / plan[1].run_id).task_object() == own
 
 
 def _two_scene_dataset(n: int = 800) -> tuple[Dataset, list]:

@@ -50,6 +50,9 @@ class CampaignConfig:
         scenes: with ``scenes > 0``, the runs are on that many generated scenes of the chain
             family (:mod:`diffdesign_ros.physics.scenes`) drawn under ``seed``, sent and
             recorded as definitions, instead of on ``tasks``.
+        definitions: definition texts of tasks of one's own (``--task-file``), run as the
+            generated scenes are, beside ``tasks`` (drawn goals c where a definition has a
+            goal range).
 
     """
 
@@ -63,10 +66,11 @@ class CampaignConfig:
     options: dict = field(default_factory=lambda: {'cem': {'population': 16}})
     seed: int = 0
     scenes: int = 0
+    definitions: tuple[str, ...] = ()
 
     def validate(self) -> None:
         """Raise ValueError for an unusable configuration."""
-        if not self.tasks or not self.methods:
+        if not (self.tasks or self.definitions or self.scenes) or not self.methods:
             raise ValueError('a campaign needs at least one task and one method')
         if self.goals_per_task < 1 or self.seeds_per_goal < 1:
             raise ValueError('goals_per_task and seeds_per_goal must be >= 1')
@@ -89,10 +93,14 @@ def plan_campaign(cfg: CampaignConfig) -> list[PlannedRun]:
     cfg.validate()
     if cfg.scenes:
         return _plan_scenes(cfg)
+    from diffdesign_ros.physics.definitions import task_from_definition  # noqa: PLC0415
+
     rng = np.random.default_rng(cfg.seed)
     plan = []
-    for task_name in cfg.tasks:
-        task = load_task(task_name)
+    defined = {task_from_definition(d).name: d for d in cfg.definitions}
+    for task_name in (*cfg.tasks, *defined):
+        definition = defined.get(task_name, '')
+        task = task_from_definition(definition) if definition else load_task(task_name)
         if task.goal_range is not None:
             goals = [(round(x, 6), round(y, 6)) for x, y in
                      task.draw_goals(cfg.goals_per_task, rng)]
@@ -107,7 +115,7 @@ def plan_campaign(cfg: CampaignConfig) -> list[PlannedRun]:
                     run_id = f'{task_name}-c{gi:03d}-{method}-s{s}'
                     plan.append(PlannedRun(run_id, RunSpec(
                         task=task_name, goal=goal, backend=cfg.backend, method=method,
-                        budget=cfg.budget, seed=s, options=opts)))
+                        budget=cfg.budget, seed=s, options=opts, definition=definition)))
     return plan
 
 
