@@ -369,3 +369,57 @@ def test_top_design_weights_give_their_share_of_each_batch():
     # float32 percentiles (as training stores them): a design at exactly P is a top design
     p32 = np.array([0.1, 0.5, 0.9], np.float32)
     assert top_weights(p32, 0.1, 0.5)[0] == 2.0
+
+
+def test_weights_outside_the_allowed_folders_get_one_refusal_and_open_nothing(tmp_path):
+    """200 fuzzed paths: every one outside the roots gets the same message; nothing opened."""
+    import os
+    import sys
+
+    from diffdesign_ros.diffusion.prior import OUTSIDE_ALLOWED, PriorError, allowed_weights
+
+    root, other = tmp_path / 'allowed', tmp_path / 'secret'
+    root.mkdir()
+    other.mkdir()
+    (root / 'p.pt').write_bytes(b'x')
+    (other / 'key.pt').write_bytes(b'x')
+    (root / 'out.pt').symlink_to(other / 'key.pt')         # a symlink out
+    (root / 'in.pt').symlink_to(root / 'p.pt')             # a symlink that stays in
+    (root / 'dir_out').symlink_to(other, target_is_directory=True)
+    rng = np.random.default_rng(0)
+    outside = [str(other / 'key.pt'), str(other / 'missing.pt'), '/etc/passwd', '/',
+               str(root / '..' / 'secret' / 'key.pt'), str(root / 'out.pt'),
+               str(root / 'dir_out' / 'key.pt'), str(root), '', 'x' * 5000,
+               'a\x00b', str(root / 'p\x00.pt'), 'p\udcff.pt', '../../etc/shadow',
+               str(tmp_path / 'allowed_sibling' / 'p.pt')]
+    explicit = len(outside)
+    for _ in range(185):  # random names in and around the folders
+        base = [str(other), '/', '/etc', str(tmp_path), str(root / '..'), '..'][rng.integers(6)]
+        name = ''.join(rng.choice(list('ab./\x00\udcff'), size=rng.integers(1, 12)))
+        outside.append(os.path.join(base, name))
+    inside = [str(root / 'p.pt'), str(root / 'in.pt'), str(root / 'missing.pt'),
+              str(root / 'sub' / '..' / 'p.pt')]
+    opened = []
+    watching = [True]
+
+    def audit(event, args):
+        if watching[0] and event == 'open':
+            opened.append(str(args[0]))
+    sys.addaudithook(audit)
+    try:
+        answers = []
+        for i, path in enumerate(outside):
+            try:
+                real = allowed_weights(path, [root])
+            except PriorError as exc:
+                answers.append(str(exc))
+                continue
+            assert i >= explicit, f'{path!r} is outside and was let through'
+            assert os.path.commonpath([real, str(root.resolve())]) == str(root.resolve()), path
+        kept = [allowed_weights(p, [root]) for p in inside]
+    finally:
+        watching[0] = False
+    refused = len(answers)
+    assert set(answers) == {OUTSIDE_ALLOWED} and refused >= 150, refused
+    assert kept[0] == kept[1] == str((root / 'p.pt').resolve())
+    assert opened == [], opened  # resolving a path opens no file

@@ -29,7 +29,8 @@ S_NONE, S_UNKNOWN_TASK, S_INVALID_REQUEST, S_INVALID_PRIOR = 0, 1, 2, 3
 def graph(install_prefix, tmp_path_factory):
     """Bring the three nodes up for the module (ground truth; evaluator calls simulator)."""
     g = Graph(tmp_path_factory.mktemp('graph_diffusion'), run_domain(2),
-              simulator=['-p', 'publish_states:=false'])
+              simulator=['-p', 'publish_states:=false'],  # the session's priors are allowed
+              design_server=['-p', f'weights_dirs:={tmp_path_factory.getbasetemp()}'])
     g.graph.start()
     yield g
     codes = g.graph.stop()
@@ -92,19 +93,24 @@ def test_bad_priors_are_refused_without_a_bag(graph, two_mode_prior_file, tmp_pa
         _goal('diffusion', 8, missing),                                   # no file
         {**_goal('diffusion_ps', 8, two_mode_prior_file), 'task': 'contain_shift'},
         {**_goal('diffusion', 8, two_mode_prior_file), 'goal': [0.36, 0.16]},  # c out of range
+        _goal('diffusion', 8, '/etc/passwd'),                             # not allowed ...
+        _goal('diffusion', 8, '/no/such/folder/prior.pt'),                # ... exists or not
+        _goal('diffusion', 8, str(two_mode_prior_file.parent / '..' / '..' / '..' / 'x.pt')),
         _goal('diffusion', 4, two_mode_prior_file, batch=4, steps=4),     # still serving
     ]
     before = _bags(graph)
     res = run_child('goals', {'goals': goals}, graph.env)['results']
-    assert [r['error_code'] for r in res] == [R_INVALID_PRIOR] * 3 + [R_NONE], (res, graph.logs())
-    assert all(r['aborted'] and r['bag_path'] == '' for r in res[:3])
+    assert [r['error_code'] for r in res] == [R_INVALID_PRIOR] * 6 + [R_NONE], (res, graph.logs())
+    assert all(r['aborted'] and r['bag_path'] == '' for r in res[:6])
+    assert len({r['error_msg'] for r in res[3:6]}) == 1  # exists or not: one answer
+    assert 'allowed folders' in res[3]['error_msg']
     assert 'no diffusion prior' in res[0]['error_msg'] and str(missing) in res[0]['error_msg']
     assert "'contain_shift'" in res[1]['error_msg']
     assert 'outside the range' in res[2]['error_msg']
     assert all(0 < len(r['error_msg']) <= 500 for r in res[:3])
-    assert res[3]['calls_used'] == 4
+    assert res[6]['calls_used'] == 4
     # only the served goal left a bag
-    assert _bags(graph) - before == {res[3]['bag_path'].rsplit('/', 1)[-1]}
+    assert _bags(graph) - before == {res[6]['bag_path'].rsplit('/', 1)[-1]}
 
 
 def test_sample_designs_equals_the_prior_in_process(graph, two_mode_prior_file, top5_prior_file,
@@ -134,17 +140,19 @@ def test_sample_designs_equals_the_prior_in_process(graph, two_mode_prior_file, 
         {**good, 'task': 'contain_shift'},                      # prior of another task
         {**good, 'goal': [0.36, 0.16]},                         # outside the prior's range
         {**good, 'weights': str(top5_prior_file)},              # a percentile it never saw
+        {**good, 'weights': '/etc/hostname'},                   # outside the allowed folders
         good,                                                   # still serving
     ]
     via = {'task': 'contain', 'n': 3, 'weights': str(two_mode_prior_file), **args}
     out = run_child('sample', {'requests': reqs, 'via_client': via}, graph.env)
     got = out['responses']
     assert [r['error_code'] for r in got] == [S_NONE] * 5 + [S_INVALID_REQUEST] * 7 + [
-        S_UNKNOWN_TASK] * 2 + [S_INVALID_PRIOR] * 4 + [S_NONE], (got, graph.logs())
+        S_UNKNOWN_TASK] * 2 + [S_INVALID_PRIOR] * 5 + [S_NONE], (got, graph.logs())
+    assert 'allowed folders' in got[-2]['error_msg']
     assert all(0 < len(r['error_msg']) <= 500 for r in got[5:-1])
     assert all(r['error_msg'] == '' for r in got[:5] + got[-1:])
     assert "unknown sampler 'euler'" in got[11]['error_msg']
-    assert 'percentile 0.1 is outside the cost percentiles' in got[-2]['error_msg']
+    assert 'percentile 0.1 is outside the cost percentiles' in got[-3]['error_msg']
 
     def designs(r) -> np.ndarray:
         d = r['designs']

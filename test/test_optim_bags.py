@@ -703,3 +703,12 @@ def test_baselines_skip_a_run_another_process_has_claimed(tmp_path):
                           model_tag='w1', progress=False)
     assert whole['busy_runs'] == [] and len(whole['runs']) == 2
     assert not (runs / '.claims').exists()
+
+
+def test_options_json_longer_than_the_limit_is_refused_before_parsing():
+    from diffdesign_ros.optim.run import MAX_OPTIONS_CHARS, InvalidOptions, parse_options_json
+
+    assert parse_options_json('{"population": 8}' + ' ' * (MAX_OPTIONS_CHARS - 17)) == {
+        'population': 8}
+    with pytest.raises(InvalidOptions, match='longer than 65536'):
+        parse_options_json('{"a": "' + 'x' * MAX_OPTIONS_CHARS + '"}')

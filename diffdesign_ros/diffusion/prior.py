@@ -43,6 +43,33 @@ def default_weights(task_name: str) -> Path:
     return WEIGHTS_DIR / f'prior_{task_name}.pt'
 
 
+#: The one answer to a ``weights`` path outside the allowed folders, whether or not it exists.
+OUTSIDE_ALLOWED = ("weights must name a prior file inside the design server's allowed folders "
+                   '(the shipped weights, prior_dir, weights_dirs)')
+
+
+def allowed_weights(weights: str, roots) -> str:
+    """Return ``weights`` resolved (symlinks followed) if it lies inside one of ``roots``.
+
+    Nothing is opened: the path is resolved with ``os.path.realpath`` (lstat and readlink
+    only). Anything else (another folder, ``..`` out, a symlink out, NUL, text that is no file
+    name) raises PriorError with :data:`OUTSIDE_ALLOWED`, the same message whether or not the
+    file exists, so a client learns nothing of the host's files.
+    """
+    try:
+        if not isinstance(weights, str) or not weights or len(weights) > 4096:
+            raise ValueError(weights)
+        os.fsencode(weights)  # a name the file system can hold (no lone surrogates)
+        real = os.path.realpath(weights)
+        for root in roots:
+            base = os.path.realpath(root)
+            if os.path.commonpath([real, base]) == base and real != base:
+                return real
+    except (ValueError, TypeError, OSError):
+        pass
+    raise PriorError(OUTSIDE_ALLOWED)
+
+
 def resolve_weights(weights: str, task_name: str) -> str:
     """``weights`` if given, else the shipped prior of the task; PriorError if it is missing."""
     path = Path(weights) if weights else default_weights(task_name)

@@ -51,6 +51,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import threading
 import time
 from pathlib import Path
@@ -66,7 +67,12 @@ from rclpy.task import Future
 from diffdesign_ros.backends import BACKENDS
 from diffdesign_ros.bags import fields
 from diffdesign_ros.bags import recorder as rec
-from diffdesign_ros.diffusion.prior import PriorError, load_prior_for
+from diffdesign_ros.diffusion.prior import (
+    WEIGHTS_DIR,
+    PriorError,
+    allowed_weights,
+    load_prior_for,
+)
 from diffdesign_ros.diffusion.sampling import DEFAULT_STEPS as SAMPLER_STEPS
 from diffdesign_ros.diffusion.sampling import get_sampler
 from diffdesign_ros.diffusion.versions import latest_version
@@ -183,6 +189,11 @@ class DesignServerNode(Node):
         self.prior_dir = declare(self, 'prior_dir', '',
                                  "folder of prior versions (the prior_trainer's weights_dir): "
                                  "goals without a 'weights' option use its newest ('' = off)")
+        dirs = declare(self, 'weights_dirs', '',
+                       "more folders a request's 'weights' may name, separated by "
+                       f"'{os.pathsep}' (besides the shipped weights and prior_dir)")
+        self.weights_roots = [str(WEIGHTS_DIR), *([self.prior_dir] if self.prior_dir else []),
+                              *filter(None, dirs.split(os.pathsep))]
         if self.default_backend and self.default_backend not in BACKENDS:
             raise ValueError(f'default_backend must be empty or one of {BACKENDS}')
         group = ReentrantCallbackGroup()
@@ -300,6 +311,7 @@ class DesignServerNode(Node):
         try:
             name = g.task.name or (  # a definition may leave the name to itself
                 check_task('', (), g.task.definition).name if g.task.definition else '')
+            self._check_weights(g.options_json)
             options_json, version = self._with_latest_prior(g.method, name, g.options_json)
             spec, task = check_goal(
                 g.task.name, tuple(g.task.goal), g.task.backend, g.method, g.budget,
@@ -309,6 +321,16 @@ class DesignServerNode(Node):
             raise _Refused(_code(GOAL_ERRORS, exc), str(exc)) from None
         backend = spec.backend or self.default_backend
         return dataclasses.replace(spec, backend=backend), task, version
+
+    def _check_weights(self, options_json: str) -> None:
+        """PriorError (one message) for a ``weights`` option outside the allowed folders."""
+        try:
+            options = json.loads(options_json or '{}')
+        except (ValueError, RecursionError):
+            return  # check_goal answers it
+        if isinstance(options, dict) and isinstance(options.get('weights'), str) and \
+                options['weights']:
+            allowed_weights(options['weights'], self.weights_roots)
 
     def _with_latest_prior(self, method: str, task: str, options_json: str):
         """``(options_json, version)``: ``weights`` set to ``prior_dir``'s newest version.
@@ -431,6 +453,8 @@ class DesignServerNode(Node):
                 raise ValueError(f'steps must be in [0, {MAX_STEPS}] (0 = the sampler\'s '
                                  f'default), got {steps}')
             weights = req.weights
+            if weights:
+                allowed_weights(weights, self.weights_roots)
             if not weights and self.prior_dir:
                 version = latest_version(self.prior_dir, task.name)
                 weights = str(version.path) if version else ''

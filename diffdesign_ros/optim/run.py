@@ -93,8 +93,14 @@ class RunSpec:
         return json.dumps(self.options, sort_keys=True) if self.options else ''
 
 
+#: Longest ``options_json`` a goal may send (characters).
+MAX_OPTIONS_CHARS = 65536
+
+
 def parse_options_json(text: str) -> dict:
     """Parse an ``options_json`` goal field; InvalidOptions unless empty or a JSON object."""
+    if len(text) > MAX_OPTIONS_CHARS:
+        raise InvalidOptions(f'options_json is longer than {MAX_OPTIONS_CHARS} characters')
     if not text.strip():
         return {}
     try:
