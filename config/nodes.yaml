@@ -39,6 +39,7 @@ design_server:
     max_batch: 256                # largest batch a method may ask (the evaluator's max_batch)
     unavailable_timeout: 5.0      # s to wait for an evaluator that disappeared mid-call
     prior_dir: ''                 # prior_trainer weights_dir: newest version for goals without weights
+    weights_dirs: ''              # more folders a request's weights may name (':'-separated)
 
 prior_trainer:
   ros__parameters:
