@@ -26,6 +26,7 @@ evaluator:
     unavailable_timeout: 5.0      # s a batch waits with no simulator up before it fails
     max_batch: 256                # largest batch per evaluate request
     shard_size: 64                # most designs per simulate call
+    scheduling: goals             # goals: oldest goal first (FCFS across goals); batches: FIFO
 
 design_server:
   ros__parameters:

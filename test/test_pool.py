@@ -238,3 +238,54 @@ def test_close_fails_what_is_queued_and_bad_input_is_refused():
         Pool(failed_code=FAILED).submit(None, np.zeros((0, 3)), done)
     with pytest.raises(ValueError):
         Pool(failed_code=FAILED, shard_size=0)
+
+
+def _goals_in_turn(n_goals: int, iterations: int, priority) -> list[int]:
+    """Run goals that submit their next batch when the last one is done, on one worker.
+
+    As a design server's goals do. Returns, per goal, how many batches had finished (all
+    goals' together) when its last one did.
+    """
+    pool = Pool(failed_code=FAILED)
+    count, finished, lock, all_done = [0], {}, threading.Lock(), threading.Event()
+
+    def start(goal: int, left: int) -> None:
+        def done(_batch) -> None:
+            with lock:
+                count[0] += 1
+                if left == 1:
+                    finished[goal] = count[0]
+                    if len(finished) == n_goals:
+                        all_done.set()
+            if left > 1:
+                start(goal, left - 1)
+        pool.submit(None, designs(2), done, priority=priority(goal))
+
+    gate = threading.Event()  # every goal's first batch is queued before any runs
+    pool.add_worker('w', lambda _p, x: (gate.wait(30), {'energies': energy_of(x)})[1])
+    for g in range(n_goals):
+        start(g, iterations)
+    gate.set()
+    assert all_done.wait(30), finished
+    pool.close()
+    return [finished[g] for g in range(n_goals)]
+
+
+def test_goals_are_served_first_come_first_served_with_arrival_priorities():
+    """One worker, 4 goals of 5 batches: served by arrival number or in lockstep (FIFO).
+
+    By arrival number goal k is done after 5 (k + 1) batches, the first after 5 of 20.
+    """
+    assert _goals_in_turn(4, 5, priority=lambda g: g) == [5, 10, 15, 20]
+    assert _goals_in_turn(4, 5, priority=lambda g: 0) == [17, 18, 19, 20]
+
+
+def test_arrival_order_numbers_runs_once_and_keeps_bounded_memory():
+    from diffdesign_ros.nodes.pool import ArrivalOrder
+
+    order = ArrivalOrder(keep=3)
+    assert [order('a'), order('b'), order('a'), order(''), order(''), order('b')] == \
+        [0, 1, 0, 2, 3, 1]
+    for i in range(10):
+        order(f'run{i}')
+    assert len(order._seen) == 3 and order('run9') == 13

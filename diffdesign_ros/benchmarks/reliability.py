@@ -97,9 +97,20 @@ class _Client:
         self._wait(lambda: all(s.done() for s in sends), 120, 'goal responses')
         return [s.result() for s in sends]
 
-    def results(self, handles: list, timeout: float = 1800) -> list:
+    def results(self, handles: list, timeout: float = 1800, finished: list | None = None) -> list:
+        """Wait for every result; ``finished`` gets each one's monotonic finish time."""
         futures = [h.get_result_async() for h in handles]
-        self._wait(lambda: all(f.done() for f in futures), timeout, 'results')
+        times = [None] * len(futures)
+
+        def pending() -> bool:
+            now = time.monotonic()
+            for i, f in enumerate(futures):
+                if times[i] is None and f.done():
+                    times[i] = now
+            return all(t is not None for t in times)
+        self._wait(pending, timeout, 'results')
+        if finished is not None:
+            finished.extend(times)
         return [f.result().result for f in futures]
 
 
@@ -138,8 +149,10 @@ def _child(args) -> dict:
     if 'goals' in args.what:
         start = time.monotonic()
         handles = c.send([c.goal(args.budget, seed=s) for s in range(args.goals)])
-        res = c.results([h for h in handles if h.accepted])
+        finished: list[float] = []
+        res = c.results([h for h in handles if h.accepted], finished=finished)
         codes = [int(r.error_code) for r in res]
+        latency = sorted(t - start for t in finished)
         out['goals'] = {'goals': args.goals, 'budget': args.budget,
                         'accepted': sum(h.accepted for h in handles),
                         'succeeded': codes.count(0),
@@ -147,7 +160,12 @@ def _child(args) -> dict:
                         'other_errors': sorted({r.error_msg for r in res if r.error_code
                                                 not in (0, c.Optimize.Result.BUSY)}),
                         'calls': sum(int(r.calls_used) for r in res),
-                        'wall_seconds': time.monotonic() - start}
+                        'wall_seconds': time.monotonic() - start,
+                        # first come, first served across goals: early goals finish early
+                        'first_latency_s': latency[0] if latency else None,
+                        'median_latency_s': statistics.median(latency) if latency else None,
+                        'last_latency_s': latency[-1] if latency else None,
+                        'first_over_last': latency[0] / latency[-1] if latency else None}
     if 'soak' in args.what:
         rss: list[dict] = []
         for k in range(args.soak):
@@ -211,7 +229,8 @@ def run(args) -> dict:
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_LOG_DIR=str(tmp / 'log'))
     graph = NodeGraph(echo=False, env=env, cwd=tmp, log_dir=tmp / 'logs', simulators=2,
                       extra_ros_args={'simulator': ['-p', 'publish_states:=false'],
-                                      'design_server': ['-p', f'bag_dir:={tmp / "bags"}']})
+                                      'design_server': ['-p', f'bag_dir:={tmp / "bags"}'],
+                                      'evaluator': ['-p', f'scheduling:={args.scheduling}']})
     one = [sys.executable, '-m', 'diffdesign_ros.nodes.evaluator_node', '--ros-args',
            '-r', '__node:=evaluator_one', '-r', 'evaluate:=evaluate_one',
            '-p', "simulators:=['/simulate']"]
@@ -254,6 +273,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--goals', type=int, default=32, help='goals sent at once')
     parser.add_argument('--budget', type=int, default=64, help='budget of each of those goals')
     parser.add_argument('--soak', type=int, default=100, help='goals of the soak')
+    parser.add_argument('--scheduling', default='goals', choices=['goals', 'batches'],
+                        help="the evaluator's scheduling (goals: first come, first served "
+                        'across goals; batches: FIFO)')
     parser.add_argument('--pids', default='{}', help=argparse.SUPPRESS)
     parser.add_argument('--child', action='store_true', help=argparse.SUPPRESS)
     parser.add_argument('--cancel-child', action='store_true', help=argparse.SUPPRESS)

@@ -232,7 +232,7 @@ class DesignServerNode(Node):
             return bool(self._active)
 
     # ----------------------------------------------------------- evaluation
-    def _evaluate(self, spec, should_stop):
+    def _evaluate(self, spec, should_stop, run_id: str = ''):
         task_msg = fill(TaskSpec(), fields.task_fields(spec))
 
         def ask(req, retry: bool = True):
@@ -253,7 +253,8 @@ class DesignServerNode(Node):
 
         def call(designs, iteration, want_gradient: bool):
             req = Evaluate.Request(task=task_msg, want_gradient=want_gradient)
-            fill(req.designs, fields.designs_fields(designs, iteration=iteration))
+            # the run id lets the evaluator serve goals first come, first served
+            fill(req.designs, fields.designs_fields(designs, run_id=run_id, iteration=iteration))
             req.designs.task = task_msg
             resp = ask(req)
             if resp.error_code != Evaluate.Response.NONE:
@@ -397,7 +398,7 @@ class DesignServerNode(Node):
         def should_stop() -> bool:
             return goal_handle.is_cancel_requested or self._stopping.is_set()
 
-        evaluate, evaluate_grad = self._evaluate(spec, should_stop)
+        evaluate, evaluate_grad = self._evaluate(spec, should_stop, run_id)
         result = run_optimization(
             spec, task, evaluate, evaluate_grad=evaluate_grad, observers=tuple(observers),
             run_id=run_id, should_stop=should_stop, max_budget=self.max_budget)

@@ -46,9 +46,10 @@ from diffdesign_ros.nodes.common import (
     service_qos,
     task_of,
 )
-from diffdesign_ros.nodes.pool import Pool, ShardFailed, WorkerDown
+from diffdesign_ros.nodes.pool import ArrivalOrder, Pool, ShardFailed, WorkerDown
 
 MODES = ('ros', 'in_process')
+SCHEDULING = ('goals', 'batches')
 SIMULATE_TYPE = 'diffdesign_msgs/srv/Simulate'
 
 
@@ -68,6 +69,7 @@ class _Request(NamedTuple):
     task: object  # diffdesign_ros.physics.tasks.Task
     backend: str
     want_gradient: bool
+    priority: int = 0  # the pool's order: the arrival number of the request's run
 
 
 def matches(name: str, patterns: list[str]) -> bool:
@@ -108,6 +110,13 @@ class EvaluatorNode(Node):
         self.shard_size = declare(self, 'shard_size', 64,
                                   'most designs per simulate call (<= the simulators\' '
                                   'max_batch)', int_range=(1, 4096))
+        self.scheduling = declare(self, 'scheduling', 'goals',
+                                  "'goals': the oldest goal's batches first (first come, first "
+                                  "served across goals); 'batches': batches in arrival order")
+        if self.scheduling not in SCHEDULING:
+            raise ValueError(f'parameter scheduling must be one of {SCHEDULING}, got '
+                             f'{self.scheduling!r}')
+        self.arrival = ArrivalOrder()
         self.group = ReentrantCallbackGroup()
         log = self.get_logger()
         self.pool = Pool(failed_code=codes.SIMULATION_FAILED, shard_size=self.shard_size,
@@ -191,12 +200,14 @@ class EvaluatorNode(Node):
         if want_gradient and not has_gradients(backend):
             raise EvaluationFailed(codes.INVALID_REQUEST, f'backend {backend!r} has no '
                                    'gradients (energy_and_grad)')
-        return _Request(task_msg, task, backend, want_gradient), designs
+        priority = self.arrival(batch_msg.run_id) if self.scheduling == 'goals' else 0
+        return _Request(task_msg, task, backend, want_gradient, priority), designs
 
     def submit(self, payload, designs, done) -> None:
         """Queue a checked batch on the pool that computes it; ``done(batch)`` later."""
         here = self.mode == 'in_process' or payload.want_gradient
-        (self.local if here else self.pool).submit(payload, designs, done)
+        (self.local if here else self.pool).submit(payload, designs, done,
+                                                   priority=payload.priority)
 
     # ----------------------------------------------------------- endpoints
     async def on_evaluate(self, req, resp):

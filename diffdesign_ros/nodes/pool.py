@@ -17,6 +17,8 @@ from the worker thread that finished the batch.
 from __future__ import annotations
 
 import collections
+import heapq
+import itertools
 import math
 import threading
 import time
@@ -76,6 +78,7 @@ class _Shard:
     start: int
     stop: int
     attempts: int = 0
+    key: tuple = ()  # (priority, submission number): the queue's order
 
 
 class _Worker:
@@ -90,8 +93,41 @@ class _Worker:
         return not self.removed and now >= self.down_until and self.ready()
 
 
+class ArrivalOrder:
+    """First come, first served across runs: each run id's arrival number, bounded memory.
+
+    A run id gets the next number the first time it is seen and keeps it; a request without
+    a run id gets a number of its own. The newest ``keep`` run ids are remembered (far more
+    than can run at once), so the table stays small over thousands of goals.
+    """
+
+    def __init__(self, keep: int = 4096) -> None:
+        """Start at 0."""
+        self.keep, self._next = int(keep), 0
+        self._seen: collections.OrderedDict[str, int] = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def __call__(self, run_id: str) -> int:
+        """Return the arrival number of ``run_id`` (a new one for ``''``)."""
+        with self._lock:
+            if run_id and run_id in self._seen:
+                return self._seen[run_id]
+            n, self._next = self._next, self._next + 1
+            if run_id:
+                self._seen[run_id] = n
+                if len(self._seen) > self.keep:
+                    self._seen.popitem(last=False)
+            return n
+
+
 class Pool:
-    """Workers by name, a FIFO queue of shards, results kept in design order.
+    """Workers by name, a priority queue of shards, results kept in design order.
+
+    Shards are taken lowest ``priority`` first (:meth:`submit`), in submission order within
+    one priority: with every batch at priority 0 the queue is FIFO; the evaluator gives each
+    goal's batches the goal's arrival number, so the oldest goal is served first (a goal's
+    next batch goes ahead of younger goals') and early goals finish early. A shard put back
+    after its worker went down keeps its place.
 
     Args:
         failed_code: error code of a batch that failed for lack of a worker.
@@ -118,7 +154,8 @@ class Pool:
             failed_code, shard_size, max_attempts
         self.unavailable_timeout, self.retry_pause, self.log = \
             unavailable_timeout, retry_pause, log
-        self._queue: collections.deque[_Shard] = collections.deque()
+        self._queue: list[tuple[tuple, _Shard]] = []  # a heap by _Shard.key
+        self._seq = itertools.count()
         self._workers: dict[str, _Worker] = {}
         self._cond = threading.Condition()
         self._closed = False
@@ -167,8 +204,12 @@ class Pool:
             return len(self._queue)
 
     # ------------------------------------------------------------------ batches
-    def submit(self, payload, designs: np.ndarray, done: Callable[[Batch], None]) -> Batch:
-        """Queue ``designs [B, D]`` in shards over the workers up now; return at once."""
+    def submit(self, payload, designs: np.ndarray, done: Callable[[Batch], None],
+               priority: float = 0.0) -> Batch:
+        """Queue ``designs [B, D]`` in shards over the workers up now; return at once.
+
+        Lower ``priority`` is served first; equal priorities in submission order.
+        """
         designs = np.asarray(designs, np.float64)
         if designs.ndim != 2 or len(designs) == 0:
             raise ValueError(f'designs must be a non-empty [B, D] array, got {designs.shape}')
@@ -180,7 +221,10 @@ class Pool:
         with self._cond:
             if self._closed:
                 raise RuntimeError('the pool is closed')
-            self._queue.extend(_Shard(batch, s, min(s + size, len(designs))) for s in starts)
+            for s in starts:
+                shard = _Shard(batch, s, min(s + size, len(designs)),
+                               key=(float(priority), next(self._seq)))
+                heapq.heappush(self._queue, (shard.key, shard))
             self._cond.notify_all()
         return batch
 
@@ -188,7 +232,7 @@ class Pool:
         """Fail every queued batch and stop the workers (shards running now finish)."""
         with self._cond:
             self._closed = True
-            pending = list(self._queue)
+            pending = [shard for _, shard in self._queue]
             self._queue.clear()
             self._cond.notify_all()
         for shard in pending:
@@ -203,7 +247,7 @@ class Pool:
                     return None
                 if self._queue and worker.up(self._clock()):
                     worker.busy = True
-                    return self._queue.popleft()
+                    return heapq.heappop(self._queue)[1]
                 # Readiness is a DDS graph query: ask again every 0.2 s.
                 self._cond.wait(0.2)
 
@@ -232,7 +276,7 @@ class Pool:
                      'go to another worker')
             with self._cond:
                 batch.retries += 1
-                self._queue.appendleft(shard)
+                heapq.heappush(self._queue, (shard.key, shard))  # its old place
                 self._cond.notify_all()
             return
         except ShardFailed as exc:
@@ -276,7 +320,8 @@ class Pool:
             batch._finished = True
             batch.error = (code, message)
             # Drop the batch's other queued shards: nobody waits for them any more.
-            self._queue = collections.deque(s for s in self._queue if s.batch is not batch)
+            self._queue = [(k, s) for k, s in self._queue if s.batch is not batch]
+            heapq.heapify(self._queue)
         self.log(f'batch failed: {message}')
         batch.done(batch)
 
@@ -295,7 +340,7 @@ class Pool:
                 self._starved_since = now
             elif now - self._starved_since > self.unavailable_timeout:
                 with self._cond:
-                    pending = list(self._queue)
+                    pending = [shard for _, shard in self._queue]
                     self._queue.clear()
                 for batch in dict.fromkeys(s.batch for s in pending):
                     self._fail(batch, self.failed_code, f'no simulator reachable for '
