@@ -322,9 +322,21 @@ def cmd_bootstrap(args: argparse.Namespace) -> int:
 
 
 def cmd_bag(args: argparse.Namespace) -> int:
-    """Summarise a recorded run."""
+    """Summarise a recorded run, or plot several."""
     from diffdesign_ros.bags import read_run  # noqa: PLC0415
+    from diffdesign_ros.bags.reader import recorded_topics  # noqa: PLC0415
 
+    if args.what == 'plot':
+        from diffdesign_ros.bags.plot import plot_runs  # noqa: PLC0415
+
+        if not args.png:
+            raise ValueError('bag plot needs --png FILE')
+        labels = plot_runs([read_run(b) for b in args.bags], args.png)
+        print(f'wrote {args.png}: {len(labels)} run(s)')
+        return 0
+    if len(args.bags) != 1:
+        raise ValueError('bag info reads one bag')
+    args.bag = args.bags[0]
     log = read_run(args.bag)
     best = min((float(it.energies.min()) for it in log.iterations), default=float('nan'))
     print(f'run       {log.run_id}  ({"complete" if log.complete else "no result: killed?"})')
@@ -335,6 +347,8 @@ def cmd_bag(args: argparse.Namespace) -> int:
           f'energy {best:.6f}')
     if log.result:
         print(f'result    error code {log.result["error_code"]} {log.result["error_msg"]}')
+    for topic, msgtype, count in recorded_topics(args.bag):
+        print(f'topic     {topic}  {msgtype}  {count} message(s)')
     return 0
 
 
@@ -871,9 +885,14 @@ def _add_ros_parsers(sub) -> None:
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     p.set_defaults(func=cmd_baselines)
 
-    p = sub.add_parser('bag', help='inspect a recorded run bag')
-    p.add_argument('what', choices=['info'], help='info: summary of the run')
-    p.add_argument('bag', help='bag directory')
+    p = sub.add_parser('bag', help='inspect recorded run bags, plot them',
+                       description='info BAG: the run (goal, iterations, result) and its '
+                       'recorded topics. plot BAG... --png FILE: best energy against '
+                       'simulator calls, one line a run, labelled by method and budget; from '
+                       'the bags alone, no simulator.')
+    p.add_argument('what', choices=['info', 'plot'])
+    p.add_argument('bags', nargs='+', metavar='BAG', help='bag directories')
+    p.add_argument('--png', help='plot: the PNG to write')
     p.set_defaults(func=cmd_bag)
 
 

@@ -712,3 +712,26 @@ def test_options_json_longer_than_the_limit_is_refused_before_parsing():
         'population': 8}
     with pytest.raises(InvalidOptions, match='longer than 65536'):
         parse_options_json('{"a": "' + 'x' * MAX_OPTIONS_CHARS + '"}')
+
+
+def test_bag_plot_draws_one_labelled_line_a_run_and_bag_info_lists_topics(tmp_path, capsys):
+    from diffdesign_ros.bags.plot import best_curve
+    from diffdesign_ros.cli import main
+
+    bags = []
+    for method, budget, opts in (('cem', 24, {'population': 8}), ('random', 16, {'batch': 4}),
+                                 ('cmaes', 32, {'population': 8})):
+        spec = RunSpec(task='contain', method=method, budget=budget, seed=2, options=opts)
+        _record(tmp_path / method, spec)
+        bags.append(str(tmp_path / method))
+    calls, best = best_curve(read_run(bags[1]))
+    assert calls.tolist() == [4, 8, 12, 16] and (np.diff(best) <= 0).all()
+    assert main(['bag', 'plot', *bags, '--png', str(tmp_path / 'p.png')]) == 0
+    assert 'wrote' in capsys.readouterr().out and (tmp_path / 'p.png').stat().st_size > 1000
+    from diffdesign_ros.bags.plot import plot_runs
+    labels = plot_runs([read_run(b) for b in bags], tmp_path / 'q.png')
+    assert [x.split(',')[0] for x in labels] == ['cem', 'random', 'cmaes']
+    assert 'budget 24' in labels[0] and len(set(labels)) == 3
+    assert main(['bag', 'info', bags[0]]) == 0
+    out = capsys.readouterr().out
+    assert '/design_server/candidates  diffdesign_msgs/msg/DesignBatch  3 message(s)' in out

@@ -109,6 +109,16 @@ def _stamp(header) -> int:
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
+def recorded_topics(path: str | Path) -> list[tuple[str, str, int]]:
+    """``(topic, type, message count)`` of every topic the bag's metadata.yaml lists."""
+    import yaml  # noqa: PLC0415
+
+    meta = yaml.safe_load((Path(path) / 'metadata.yaml').read_text())
+    info = meta.get('rosbag2_bagfile_information', meta)
+    return [(e['topic_metadata']['name'], e['topic_metadata']['type'], int(e['message_count']))
+            for e in info.get('topics_with_message_count', [])]
+
+
 def recorded_durability(path: str | Path) -> dict[str, str]:
     """Topic -> the durability its recorded publisher offered (metadata.yaml, version 9).
 
