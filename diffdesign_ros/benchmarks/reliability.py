@@ -114,6 +114,13 @@ class _Client:
         return [f.result().result for f in futures]
 
 
+def _theil_sen(x: list, y: list) -> float:
+    """Median of the pairwise slopes: a growth rate one jump of RSS cannot fake."""
+    slopes = [(y[j] - y[i]) / (x[j] - x[i]) for i in range(len(x)) for j in range(i + 1, len(x))
+              if x[j] != x[i]]
+    return float(statistics.median(slopes)) if slopes else 0.0
+
+
 def _child(args) -> dict:
     from diffdesign_ros.nodes.rosenv import ensure_ros_environment  # noqa: PLC0415
 
@@ -168,15 +175,23 @@ def _child(args) -> dict:
                         'first_over_last': latency[0] / latency[-1] if latency else None}
     if 'soak' in args.what:
         rss: list[dict] = []
+        every = max(1, args.soak // 20)
+        at: list[int] = []
         for k in range(args.soak):
-            (h,) = c.send([c.goal(8, seed=k, population=4)])
+            (h,) = c.send([c.goal(args.soak_budget, seed=k, population=args.soak_population)])
             (r,) = c.results([h])
             if r.error_code != 0:
                 raise RuntimeError(f'soak goal {k}: {r.error_msg}')
-            if k + 1 in (max(1, args.soak // 5), args.soak):
+            if (k + 1) % every == 0:
+                at.append(k + 1)
                 rss.append({name: _rss_kib(pid) for name, pid in pids.items()})
-        out['soak'] = {'goals': args.soak, 'rss_kib': rss, 'growth': {
-            name: rss[-1][name] / rss[0][name] - 1 for name in pids}}
+        first = max(0, len(at) // 10)  # growth from goal ~10 % of the soak to the last
+        out['soak'] = {
+            'goals': args.soak, 'budget': args.soak_budget, 'population': args.soak_population,
+            'sampled_at': at, 'rss_kib': rss,
+            'growth': {n: rss[-1][n] / rss[first][n] - 1 for n in pids},
+            'slope_kib_per_goal': {n: _theil_sen(at[first:], [s[n] for s in rss[first:]])
+                                   for n in pids}}
     if 'faults' in args.what:
         seen = []
         (h,) = c.send([c.goal(4000, population=16)], feedback=lambda fb: seen.append(fb))
@@ -228,7 +243,8 @@ def run(args) -> dict:
     env.update(ROS_DOMAIN_ID=env.get('BENCH_ROS_DOMAIN_ID', '96'),
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_LOG_DIR=str(tmp / 'log'))
     graph = NodeGraph(echo=False, env=env, cwd=tmp, log_dir=tmp / 'logs', simulators=2,
-                      extra_ros_args={'simulator': ['-p', 'publish_states:=false'],
+                      extra_ros_args={'simulator': ['-p', f'publish_states:='
+                                                    f'{str(args.publish_states).lower()}'],
                                       'design_server': ['-p', f'bag_dir:={tmp / "bags"}'],
                                       'evaluator': ['-p', f'scheduling:={args.scheduling}']})
     one = [sys.executable, '-m', 'diffdesign_ros.nodes.evaluator_node', '--ros-args',
@@ -242,7 +258,8 @@ def run(args) -> dict:
             argv = ['--what', ','.join(args.what), '--pids', json.dumps(pids),
                     '--batch', str(args.batch), '--repeats', str(args.repeats),
                     '--goals', str(args.goals), '--budget', str(args.budget),
-                    '--soak', str(args.soak)]
+                    '--soak', str(args.soak), '--soak-budget', str(args.soak_budget),
+                    '--soak-population', str(args.soak_population)]
             out = _run_child('--child', argv, env)
             if 'faults' in args.what:
                 for name in ('simulator', 'simulator_2'):
@@ -273,6 +290,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--goals', type=int, default=32, help='goals sent at once')
     parser.add_argument('--budget', type=int, default=64, help='budget of each of those goals')
     parser.add_argument('--soak', type=int, default=100, help='goals of the soak')
+    parser.add_argument('--soak-budget', type=int, default=32,
+                        help='budget of each soak goal (CEM; default 32)')
+    parser.add_argument('--soak-population', type=int, default=16,
+                        help='CEM population (the batch size) of the soak goals (default 16)')
+    parser.add_argument('--publish-states', action='store_true',
+                        help="the simulators' publish_states (the node default; off here)")
     parser.add_argument('--scheduling', default='goals', choices=['goals', 'batches'],
                         help="the evaluator's scheduling (goals: first come, first served "
                         'across goals; batches: FIFO)')
