@@ -11,7 +11,7 @@ variants that compute the same numbers:
   without autograd that keeps the fluid positions of every step, then a backward sweep from
   the last step to the first that rebuilds one step at a time;
 * ``sweep+retained``: the same with freed memory kept for reuse
-  (``learned/malloc.py``), as ``LearnedSimulator(retain_memory=True)`` runs (opt-in).
+  (``diffdesign_ros/malloc.py``), as ``LearnedSimulator(retain_memory=True)`` runs (opt-in).
 
 Each measurement runs in a fresh process (allocator settings and resident-memory peaks do
 not leak from one to the next), the variants alternate, ``--repeats`` times each, on the

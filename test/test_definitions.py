@@ -107,7 +107,9 @@ BAD = [  # (field path, value, the words the message must hold)
     ('fluid_boxes', [[0.2, 0.3, 0.55, 0.65], [0.5, 0.7, 0.55, 0.65]], 'same size'),
     ('fluid_boxes.0', [0.3, 0.2, 0.55, 0.65], 'fluid_boxes[0]'),
     ('fluid_boxes.0', [0.0, 0.1, 0.55, 0.65], 'fluid_boxes[0]'),  # outside particle bounds
-    ('simulation', {'particles_per_box_side': 32, 'frames': 20}, None),  # 1024: allowed
+    ('simulation', {'frames': 300}, None),  # frames are a definition's own
+    ('simulation', {'particles_per_box_side': 32}, 'simulation.particles_per_box_side'),
+    ('simulation', {'substeps_per_frame': 2}, 'only frames may differ'),  # dt 12.5x: a crash
     ('simulation', {'frames': 10**9}, 'simulation.frames'),
     ('simulation', {'n_grid': 4096}, 'simulation.n_grid'),
     ('simulation', {'warp_speed': 9}, 'unknown key'),
@@ -128,7 +130,7 @@ BAD = [  # (field path, value, the words the message must hold)
 def test_a_bad_definition_is_refused_with_a_message_naming_its_field(path, value, words):
     d = _set(SCENE, path, value)
     if words is None:
-        assert task_from_definition(_text(d)).sim.particles_per_box_side == 32
+        assert task_from_definition(_text(d)).sim.frames == 300
         return
     with pytest.raises(DefinitionError) as err:
         task_from_definition(_text(d))

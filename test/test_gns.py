@@ -11,7 +11,6 @@ import pytest
 import torch
 
 from diffdesign_ros.learned.graph import brute_force_graph, radius_graph
-from diffdesign_ros.learned.malloc import OPERATOR_ENV, OPT_OUT_ENV, retain_freed_memory
 from diffdesign_ros.learned.model import (
     GNS,
     TOOL,
@@ -30,6 +29,7 @@ from diffdesign_ros.learned.simulator import (
     scene_geometry,
     walls,
 )
+from diffdesign_ros.malloc import OPERATOR_ENV, OPT_OUT_ENV, retain_freed_memory
 from diffdesign_ros.physics.energy import energy
 from diffdesign_ros.physics.kinematics import tool_segments, tool_vertices
 from diffdesign_ros.physics.tasks import load_task
@@ -420,7 +420,7 @@ def test_grow_refuses_other_architectures():
 _FAULTS = '''
 import resource, sys
 import torch
-from diffdesign_ros.learned.malloc import retain_freed_memory
+from diffdesign_ros.malloc import retain_freed_memory
 applied = retain_freed_memory() if sys.argv[1] == 'on' else None
 
 

@@ -90,3 +90,57 @@ def test_rollouts_do_not_grow_memory():
     assert proc.returncode == 0, proc.stderr[-4000:]
     got = json.loads(proc.stdout.strip().splitlines()[-1])
     assert got['kb_per_rollout'] < MAX_KB_PER_ROLLOUT, got
+
+
+FRAMES_CHILD = r'''
+import json
+import os
+import sys
+import numpy as np
+
+from diffdesign_ros.malloc import map_large_blocks
+from diffdesign_ros.physics.energy import energy
+from diffdesign_ros.physics.mpm_taichi import stdout_to_stderr
+from diffdesign_ros.physics.simulator import GroundTruthSimulator
+from diffdesign_ros.physics.tasks import load_task
+
+if sys.argv[2] == 'mapped':
+    assert map_large_blocks()
+page = os.sysconf('SC_PAGE_SIZE')
+base = load_task('contain')  # 150 frames, as the node's rollouts
+(xl, xh), (yl, yh) = base.goal_range
+rng = np.random.default_rng(0)
+with stdout_to_stderr():
+    sim = GroundTruthSimulator('taichi')
+samples = []
+for i in range(int(sys.argv[1])):
+    task = base.with_goal((rng.uniform(xl, xh), rng.uniform(yl, yh)))
+    designs = rng.uniform(task.lower, task.upper, size=(16, task.design_dim))
+    with stdout_to_stderr():
+        roll = sim.rollout(task, designs, return_frames=True)  # frames: 4.9 MB
+    energy(task, roll.final_positions)  # as the node answers
+    with open('/proc/self/statm') as f:
+        samples.append(int(f.read().split()[1]) * page / 1e3)
+# the heap's growth comes in steps of a few MB; from the 5th rollout (compiled, pools
+# filled) to the last is what a long-running node keeps
+print(json.dumps({'kb_per_rollout': (samples[-1] - samples[4]) / (len(samples) - 5),
+                  'first_mb': samples[4] / 1e3, 'last_mb': samples[-1] / 1e3}))
+'''
+
+
+@pytest.mark.skipif(not Path('/proc/self/statm').is_file(), reason='needs /proc (Linux)')
+def test_rollouts_with_frames_do_not_grow_memory_with_large_blocks_mapped():
+    """The simulator node's setting: frames of MBs, allocated and freed, leave RSS flat.
+
+    Without it (glibc's dynamic mmap threshold) this loop measured +120 to +450 kB a rollout
+    (16 designs x 150 frames, malloc's bytes in use flat: freed heap kept, in steps of MBs);
+    with it +0.1 kB. bench/memory_soak.py --return-frames reproduces both.
+    """
+    pytest.importorskip('taichi')
+    env = {k: v for k, v in os.environ.items() if not k.startswith('MALLOC_')}
+    env.update(OMP_NUM_THREADS='1')
+    proc = subprocess.run([sys.executable, '-c', FRAMES_CHILD, '40', 'mapped'], cwd=ROOT,
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got['kb_per_rollout'] < MAX_KB_PER_ROLLOUT, got

@@ -18,8 +18,8 @@ import numpy as np
 import torch
 from torch.utils.checkpoint import checkpoint as torch_checkpoint
 
-from diffdesign_ros.learned.malloc import retain_freed_memory
 from diffdesign_ros.learned.model import GNS, OBSTACLE, TOOL, GNSConfig
+from diffdesign_ros.malloc import retain_freed_memory
 from diffdesign_ros.physics.energy import energy as task_energy
 from diffdesign_ros.physics.kinematics import tool_segments
 from diffdesign_ros.physics.simulator import Rollout
@@ -262,7 +262,7 @@ class LearnedSimulator:
         measure what the density projection does to a trained model. The model is frozen
         (no parameter gradients): the simulator differentiates with respect to designs only.
         ``retain_memory`` (opt-in) keeps freed memory in the process for reuse
-        (:func:`diffdesign_ros.learned.malloc.retain_freed_memory`, process-wide glibc
+        (:func:`diffdesign_ros.malloc.retain_freed_memory`, process-wide glibc
         settings): measured 1.24x faster forward rollouts with one weights file and 0.9x
         with another (docs/decisions/gns-reverse-sweep.md), so it is off by default.
         """

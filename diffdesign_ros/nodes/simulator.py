@@ -21,6 +21,7 @@ from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import MarkerArray
 
 from diffdesign_ros.backends import BACKENDS, make_simulator
+from diffdesign_ros.malloc import map_large_blocks
 from diffdesign_ros.nodes import viz
 from diffdesign_ros.nodes.common import (
     as_array,
@@ -63,6 +64,10 @@ class SimulatorNode(Node):
         self.frame_id = declare(self, 'frame_id', 'world', 'frame of published states')
         if self.default_backend not in BACKENDS:
             raise ValueError(f'default_backend must be one of {BACKENDS}')
+        # Rollouts with every frame allocate and free arrays of MBs: mapped, they go back to
+        # the kernel, instead of fragmenting the heap (RSS would grow per goal; malloc.py).
+        if not map_large_blocks():
+            self.get_logger().info('glibc mmap threshold left as it is (operator settings)')
         self.particles = self.create_publisher(PointCloud2, '~/particles', 32)
         self.markers = self.create_publisher(MarkerArray, '~/markers', 2)
         # One rollout at a time: the MPM engines keep one set of device buffers.

@@ -51,6 +51,8 @@ LIMITS = {
 KEYS = ('name', 'description', 'fluid_boxes', 'reward_boxes', 'sigma', 'tool', 'shift',
         'obstacles', 'goal', 'goal_range', 'seed', 'notes', 'design_bounds', 'simulation')
 TOOL_KEYS = ('kind', 'n_tools', 'segments', 'length', 'anchor', 'spacing')
+#: The simulation settings a definition may set for itself (the rest are the table's).
+SIM_OWN = ('frames',)
 NAME_RE = re.compile(r'^[A-Za-z][A-Za-z0-9_]{0,63}$')
 
 
@@ -119,7 +121,14 @@ def _text(value, where: str) -> str:
     return value.strip()
 
 
-def _sim(base: SimConfig, value) -> SimConfig:
+def _sim(base: SimConfig, value, *, table: bool = False) -> SimConfig:
+    """Return the simulation settings of a definition: the table's, ``frames`` its own.
+
+    A definition may set only ``frames``; every other setting must equal the table's (as the
+    canonical JSON writes it). The MPM's time step, grid, stiffness and particle lattice are
+    stable as the table sets them; a definition sent by a client must not change them (a time
+    step 25x the table's crashes the engine). ``table=True``: the table's own section.
+    """
     if value is None:
         return base
     d = _mapping(value, 'simulation', tuple(f.name for f in fields(SimConfig)))
@@ -133,6 +142,10 @@ def _sim(base: SimConfig, value) -> SimConfig:
             out[key] = _integer(v, f'simulation.{key}', *ints[key])
         else:
             out[key] = _number(v, f'simulation.{key}', 0.0, 1e6)
+        if not table and key not in SIM_OWN and out[key] != getattr(base, key):
+            raise _fail(f'simulation.{key}', f'only {", ".join(SIM_OWN)} may differ from the '
+                        f'task table\'s simulation section ({key} = {getattr(base, key)!r} '
+                        'there; the MPM is stable as the table sets it)')
     sim = replace(base, **out)
     try:
         sim.validate()
@@ -392,7 +405,7 @@ def read_task_file(path, name: str | None = None) -> list[Task]:
         else:
             entries = _mapping(raw['tasks'], 'tasks', tuple(map(str, raw['tasks'] or {})))
             if 'simulation' in raw:
-                sim = _sim(SimConfig(), raw['simulation'])
+                sim = _sim(SimConfig(), raw['simulation'], table=True)
             bounds = dict(raw.get('design_bounds') or bounds)
             tasks = [task_from_entry(d, name=str(n), sim=sim, bounds=bounds)
                      for n, d in entries.items()]

@@ -1,4 +1,16 @@
-"""Keep freed memory in the process: glibc's allocator settings for the learned simulator.
+"""glibc's allocator settings: large arrays mapped (the simulator node), or kept (learned).
+
+**Large blocks mapped** (:func:`map_large_blocks`, the simulator node). A rollout that returns
+every frame allocates arrays of several MB (16 Contain designs, 150 frames: 4.9 MB) and frees
+them. glibc raises its mmap threshold each time such a mapped block is freed (up to 32 MB),
+so from the second rollout on they come from the heap, and the freed heap fragments: the
+process keeps it. Measured in one process (`bench/memory_soak.py --return-frames`, 80
+rollouts of 16 designs): RSS +262 kB a rollout with malloc's bytes in use flat, and +0.13 kB
+a rollout (and 50 MB less RSS) with the threshold fixed at 1 MiB, which is what a goal of the
+simulator node publishing its states grew by per batch. A fixed threshold stops the
+adjustment: every block of 1 MiB or more is mapped and given back when freed.
+
+**Freed memory kept** (the learned simulator, opt-in).
 
 A learned step allocates and frees tens of tensors of 1-10 MB (edge latents, ``E x 32``),
 and their sizes change from step to step with the number of edges. With glibc's defaults a
@@ -32,6 +44,38 @@ OPERATOR_ENV = ('MALLOC_TRIM_THRESHOLD_', 'MALLOC_MMAP_THRESHOLD_', 'MALLOC_TOP_
                 'GLIBC_TUNABLES')
 OPT_OUT_ENV = 'DIFFDESIGN_RETAIN_MEMORY'
 _applied: tuple[int, int] | None = None
+_mapped: int | None = None
+
+
+def _mallopt():
+    try:
+        fn = ctypes.CDLL(ctypes.util.find_library('c')).mallopt
+    except (OSError, AttributeError, TypeError):
+        return None
+    fn.argtypes = (ctypes.c_int, ctypes.c_int)
+    return fn
+
+
+def map_large_blocks(mmap_mb: int = 1) -> bool:
+    """Fix glibc's mmap threshold at ``mmap_mb`` MiB; return whether it is in effect.
+
+    Idempotent and process-wide. Blocks of that size or more are mapped and returned to the
+    kernel when freed, so repeated large temporary arrays do not fragment the heap. Changes
+    nothing where the operator set glibc's allocator environment, with
+    ``DIFFDESIGN_RETAIN_MEMORY=0``, or without ``mallopt``.
+    """
+    global _mapped  # noqa: PLW0603 - one setting per process, as mallopt's
+    if not 1 <= mmap_mb < 2048:
+        raise ValueError(f'mmap threshold must be in [1, 2048) MiB, got {mmap_mb}')
+    if os.environ.get(OPT_OUT_ENV, '1') == '0' or any(k in os.environ for k in OPERATOR_ENV):
+        return False
+    if _mapped == mmap_mb:
+        return True
+    mallopt = _mallopt()
+    if mallopt is None or mallopt(M_MMAP_THRESHOLD, mmap_mb << 20) != 1:
+        return False
+    _mapped = mmap_mb
+    return True
 
 
 def retain_freed_memory(trim_mb: int = 512, mmap_mb: int = 64) -> bool:
@@ -49,11 +93,9 @@ def retain_freed_memory(trim_mb: int = 512, mmap_mb: int = 64) -> bool:
         return False
     if _applied == (trim_mb, mmap_mb):
         return True
-    try:
-        mallopt = ctypes.CDLL(ctypes.util.find_library('c')).mallopt
-    except (OSError, AttributeError, TypeError):
+    mallopt = _mallopt()
+    if mallopt is None:
         return False
-    mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
     ok_mmap = mallopt(M_MMAP_THRESHOLD, mmap_mb << 20) == 1
     ok_trim = mallopt(M_TRIM_THRESHOLD, trim_mb << 20) == 1
     if ok_mmap and ok_trim:
