@@ -16,6 +16,7 @@ tool: {kind: chain, n_tools: 1, segments: 12, length: 0.6, anchor: [0.15, 0.4]}
 shift: false                                 # true: the design also moves the whole tool
 obstacles:
   - {name: wall, points: [[0.55, 0.0], [0.55, 0.2]]}
-# optional: design_bounds {joint_angle, shift} and simulation {frames, ...} override the
-# shipped table's sections; goal [x, y] and goal_range make the reward box a goal c.
+# optional: design_bounds {joint_angle, shift} override the table's; simulation {frames} is the
+# one simulation setting a scene sets for itself (the MPM's time step and grid are the table's);
+# goal [x, y] and goal_range make the reward box a goal c.
 simulation: {frames: 150}

@@ -3,8 +3,8 @@
 A *definition* is a mapping with the keys of a task-table entry (``name``, ``fluid_boxes``,
 ``reward_boxes``, ``sigma``, ``tool``, ``shift``, ``obstacles``, ``goal``, ``goal_range``,
 ``seed``, ``description``, ``notes``) and, optionally, ``design_bounds`` (``joint_angle``,
-``shift``) and ``simulation`` (any :class:`~diffdesign_ros.physics.tasks.SimConfig` field)
-that override the table's sections. It travels as YAML or JSON text (``TaskSpec.definition``,
+``shift``) that override the table's, and ``simulation`` whose ``frames`` may differ from the
+table's (every other :class:`~diffdesign_ros.physics.tasks.SimConfig` field must equal it). It travels as YAML or JSON text (``TaskSpec.definition``,
 ``--task-file``). :func:`task_from_entry` is the one validator: the table's entries and every
 definition pass through it, and each failure names its field (``tool.segments``,
 ``obstacles[1].points``, ...). Everything that costs compute or memory has a bound
