@@ -37,19 +37,26 @@ def paired(a: list[float], b: list[float]) -> dict:
 def task_claims(by: dict, prior: str, at: tuple[int, ...]) -> dict:
     """Return one task's figures: differences by (calls, search) and CMA-ES's calls to reach."""
     searches = [s for s in SEARCHES if s in by]
-    goals = sorted(set(by[prior]).intersection(*(by[s] for s in searches)))
+    # the goals of the prior that every search measured on all of them covers; a search
+    # measured on fewer goals (BO) is paired on those and joins the best where it ran
+    core = [s for s in searches if set(by[prior]) <= set(by[s])] or searches
+    goals = sorted(set(by[prior]).intersection(*(by[s] for s in core)))
     if not goals:
         return {}
     out = {'goals': len(goals), 'searches': searches, 'budgets': {
-        s: max(r['calls'][-1] for r in by[s].values()) for s in searches}, 'diff': {}}
-    full = {s: [by[s][g]['best'][-1] for g in goals] for s in searches}
-    best_of = np.min([full[s] for s in searches], axis=0)
+        s: max(r['calls'][-1] for r in by[s].values()) for s in searches}, 'diff': {},
+        'goals_of': {s: len(set(goals) & set(by[s])) for s in searches}}
+    best_of = [min(by[s][g]['best'][-1] for s in searches if g in by[s]) for g in goals]
     for calls in at:
-        mine = [best_at(by[prior][g], calls) for g in goals]
         if any(by[prior][g]['calls'][-1] < calls for g in goals):
             continue
-        row = {s: paired(mine, full[s]) for s in searches}
-        row['best of them'] = paired(mine, best_of)
+        mine = {g: best_at(by[prior][g], calls) for g in goals}
+        row = {}
+        for s in searches:
+            on = [g for g in goals if g in by[s]]
+            if on:
+                row[s] = paired([mine[g] for g in on], [by[s][g]['best'][-1] for g in on])
+        row['best of them'] = paired(list(mine.values()), best_of)
         out['diff'][calls] = row
     if 'cmaes' in by:
         level = {g: best_at(by[prior][g], 64) for g in goals}
