@@ -20,7 +20,7 @@ cd "$(dirname "$0")/.."
 dd=.venv/bin/diffdesign
 data=data/scenes
 out=docs/figures/scene_prior
-prior=$out/prior_scene_chain16.pt
+prior=diffdesign_ros/diffusion/weights/prior_scene_chain16.pt  # the shipped scene prior
 cmaes='{"cmaes": {"population": 16, "sigma0": 0.3}}'
 mkdir -p "$out"
 $dd dataset generate --out $data/train --scenes 64 --seed 0 --methods cmaes --budget 256 \

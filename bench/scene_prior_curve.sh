@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# The scene prior's learning curve in scenes (docs/figures/scene_prior/curve/): the same
+# recipe as bench/scene_prior.sh trained on the first 16 and 32 of its 64 training scenes,
+# each scored on the same 16 held-out scenes (diffusion_ps to 64 calls, paired with CMA-ES to
+# 256 there). Needs bench/scene_prior.sh's data (data/scenes). Resumable.
+#
+# Usage: bash bench/scene_prior_curve.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+dd=.venv/bin/diffdesign
+data=data/scenes
+out=docs/figures/scene_prior/curve
+mkdir -p $out
+for n in 16 32; do
+  prior=$data/curve/prior_scene_chain16_$n.pt
+  if [ ! -f "$prior" ]; then
+    bags=()
+    for ((i = 0; i < n; i++)); do bags+=("$data/train/chain16_s0_$(printf %03d $i)-cmaes-s0"); done
+    $dd train prior --bags "${bags[@]}" --family chain16 --steps 10000 --val-goals 0 \
+      --top-percentile 0.0025 --top-share 0.35 --run-dir $data/curve/run_$n --out "$prior" \
+      --quiet
+  fi
+  eval=$data/curve/heldout_$n
+  mkdir -p $eval
+  for b in $data/heldout/*-cmaes-s0; do cp -rn "$b" $eval/; done
+  $dd dataset generate --out $eval --scenes 16 --seed 4242 --methods diffusion_ps --budget 64 \
+    --options "{\"diffusion_ps\": {\"weights\": \"$prior\"}}" --quiet
+  .venv/bin/python bench/paired_bags.py $eval $out/heldout_$n.json \
+    --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 > $out/heldout_$n.md
+done
+cat $out/heldout_*.md
