@@ -17,7 +17,8 @@
 # <= 0.0025, 35 % of a batch): on 16 goals of their own (seed 777,
 # bench/contain_prior_selection.sh) and on the 32 evaluation goals these lower the best after
 # 64 calls and leave the typical sample no worse (docs/decisions/contain-prior-data.md).
-# Bi-modal's gets the top-weighted round alone (docs/decisions/diffusion-prior.md). Adam
+# Bi-modal's and Ramp's get the top-weighted round alone (docs/decisions/diffusion-prior.md,
+# docs/decisions/cmaes-training-data.md: on Ramp it lowers diffusion_ps@64 by 0.068). Adam
 # is not in the data: a ground-truth gradient costs 9-10x a forward rollout (`diffdesign bench
 # grad`), and Adam's best on Contain is worse than random search's at the same calls
 # (BENCHMARKS.md).
@@ -36,7 +37,7 @@ for task in "${tasks[@]}"; do
   case $task in
     contain) runs=(--goals 24); val=(--val-goals 4); random_calls=1024; finetunes=3 ;;
     contain_shift) runs=(--goals 16); val=(--val-goals 4); random_calls=64; finetunes=0 ;;
-    bimodal) runs=(--seeds 16); val=(--val-goals 0); random_calls=64; finetunes=1 ;;
+    bimodal|ramp) runs=(--seeds 16); val=(--val-goals 0); random_calls=64; finetunes=1 ;;
     *) runs=(--seeds 16); val=(--val-goals 0); random_calls=64; finetunes=0 ;;
   esac
   prior=$weights/prior_$task.pt
