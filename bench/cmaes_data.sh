@@ -11,7 +11,8 @@
 # scores the shipped one (diffusion_ps to 64 calls, diffusion_refine to 256, the same 8 run
 # seeds) beside the shipped prior; the shipped prior's and the peers' records (CMA-ES to 1000
 # calls, CEM and random search to 500) are copied from docs/figures/cost_vs_calls/runs so the
-# report (docs/figures/cmaes_data/TASK/) pairs them by seed.
+# report (docs/figures/cmaes_data/TASK/) pairs them by seed (the copies are not committed:
+# the script makes them again).
 # Resumable: campaigns skip complete bags, trained priors are kept, scored runs are records.
 #
 # Usage: bash bench/cmaes_data.sh [TASK ...]   (default: ramp bimodal)
