@@ -473,6 +473,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_up_args(p: argparse.ArgumentParser, up_help: str) -> None:
+    """Add ``--up`` and what it takes (params file, logs, output, simulators)."""
+    p.add_argument('--up', action='store_true', help=up_help)
+    p.add_argument('--params-file', help='node parameters with --up')
+    p.add_argument('--log-dir', help='node logs with --up')
+    p.add_argument('--verbose', action='store_true', help='show node output with --up')
+    _add_simulators_arg(p)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser of ``diffdesign``."""
     parser = argparse.ArgumentParser(
@@ -746,12 +755,7 @@ def _add_ros_parsers(sub) -> None:
     p.add_argument('--seed', type=int, default=0, help='run seed (default 0)')
     p.add_argument('--backend', default='', help="ground_truth | learned ('' = default)")
     p.add_argument('--options', help='method options as JSON, e.g. \'{"population": 32}\'')
-    p.add_argument('--up', action='store_true',
-                   help='bring the nodes up for this run and stop them afterwards')
-    p.add_argument('--params-file', help='node parameters with --up')
-    p.add_argument('--log-dir', help='node logs with --up')
-    p.add_argument('--verbose', action='store_true', help='show node output with --up')
-    _add_simulators_arg(p)
+    _add_up_args(p, 'bring the nodes up for this run and stop them afterwards')
     p.add_argument('--server-timeout', type=float, default=90.0,
                    help='seconds to wait for the design server (default 90)')
     p.add_argument('--vs', metavar='METHOD',
@@ -782,12 +786,7 @@ def _add_ros_parsers(sub) -> None:
     p.add_argument('--prior-dir', default='priors',
                    help="the design server's prior_dir (default priors, the prior_trainer's "
                    'weights_dir)')
-    p.add_argument('--up', action='store_true',
-                   help='bring the nodes up (design server with prior_dir = --prior-dir) for it')
-    p.add_argument('--params-file', help='node parameters with --up')
-    p.add_argument('--log-dir', help='node logs with --up')
-    p.add_argument('--verbose', action='store_true', help='show node output with --up')
-    _add_simulators_arg(p)
+    _add_up_args(p, 'bring the nodes up (design server with prior_dir = --prior-dir) for it')
     p.add_argument('--json', action='store_true', help='print the result as JSON')
     p.add_argument('--quiet', action='store_true', help='no progress bars')
     p.set_defaults(func=cmd_bootstrap)

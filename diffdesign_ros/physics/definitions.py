@@ -4,16 +4,18 @@ A *definition* is a mapping with the keys of a task-table entry (``name``, ``flu
 ``reward_boxes``, ``sigma``, ``tool``, ``shift``, ``obstacles``, ``goal``, ``goal_range``,
 ``seed``, ``description``, ``notes``) and, optionally, ``design_bounds`` (``joint_angle``,
 ``shift``) that override the table's, and ``simulation`` whose ``frames`` may differ from the
-table's (every other :class:`~diffdesign_ros.physics.tasks.SimConfig` field must equal it). It travels as YAML or JSON text (``TaskSpec.definition``,
-``--task-file``). :func:`task_from_entry` is the one validator: the table's entries and every
-definition pass through it, and each failure names its field (``tool.segments``,
-``obstacles[1].points``, ...). Everything that costs compute or memory has a bound
-(:data:`LIMITS`): particles, segments, obstacles, frames, grid, text length.
+table's (every other :class:`~diffdesign_ros.physics.tasks.SimConfig` field must equal it).
+It travels as YAML or JSON text (``TaskSpec.definition``, ``--task-file``).
+:func:`task_from_entry` is the one validator: the table's entries and every definition pass
+through it, and each failure names its field (``tool.segments``, ``obstacles[1].points``,
+...). Everything that costs compute or memory has a bound (:data:`LIMITS`): particles,
+segments, obstacles, frames, grid, text length.
 
 :func:`task_to_definition` writes a task back as canonical JSON with every section explicit,
 so a definition rebuilds the same :class:`~diffdesign_ros.physics.tasks.Task` on any machine
-whatever its task table says; :func:`scene_key` hashes it without the goal c (the run
-parameter), which is how datasets and priors tell scenes apart.
+with the same simulation section, whatever else its task table holds; :func:`scene_key`
+hashes it without the goal c (the run parameter), which is how datasets and priors tell
+scenes apart.
 """
 
 from __future__ import annotations
