@@ -14,7 +14,8 @@
 #    Ramp seeds beside the task priors' records (the other four tasks are outside the family).
 # Resumable: campaigns skip complete bags, the trained prior is kept, scored runs are records.
 #
-# Usage: bash bench/scene_prior.sh
+# Usage: [SCENES=64] bash bench/scene_prior.sh   (more training scenes: the learning curve in
+#        docs/decisions/scene-prior.md; remove the shipped prior first to train it again)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 dd=.venv/bin/diffdesign
@@ -23,8 +24,8 @@ out=docs/figures/scene_prior
 prior=diffdesign_ros/diffusion/weights/prior_scene_chain16.pt  # the shipped scene prior
 cmaes='{"cmaes": {"population": 16, "sigma0": 0.3}}'
 mkdir -p "$out"
-$dd dataset generate --out $data/train --scenes 64 --seed 0 --methods cmaes --budget 256 \
-  --options "$cmaes" --quiet
+$dd dataset generate --out $data/train --scenes "${SCENES:-64}" --seed 0 --methods cmaes \
+  --budget 256 --options "$cmaes" --quiet
 if [ ! -f "$prior" ]; then
   resume=()
   [ -f $data/train_run/checkpoint.pt ] && resume=(--resume)
