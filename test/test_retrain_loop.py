@@ -13,7 +13,7 @@ import pytest
 
 from diffdesign_ros.bags import read_run
 from diffdesign_ros.diffusion.prior import Prior
-from diffdesign_ros.diffusion.retrain import latest_version, version_path
+from diffdesign_ros.diffusion.versions import latest_version, version_path
 from diffdesign_ros.experiments.retrain_loop import (
     LoopConfig,
     report,

@@ -5,9 +5,9 @@ few training goals c, seed 0), declared for the task's whole in-distribution ran
 the campaign did not reach, it extrapolates). Each round runs the diffusion method with the
 newest prior on the held-out goals c of the efficiency study (seed 4242), records every run to
 a bag as the design server does, then fine-tunes the prior on every bag so far (the
-campaign's and all rounds'; :func:`~diffdesign_ros.diffusion.retrain.finetune_prior`, as the
+campaign's and all rounds'; :func:`~diffdesign_ros.diffusion.finetune.finetune_prior`, as the
 prior_trainer node does) and commits the result as the next version
-(:func:`~diffdesign_ros.diffusion.retrain.write_version`). Per round it reports the best
+(:func:`~diffdesign_ros.diffusion.versions.write_version`). Per round it reports the best
 ground-truth energy after 16, 32 and 64 calls and the calls each goal needed to reach a fixed
 level: the best energy random search (batch 16, seed 0) reaches on that goal within the same
 budget, measured once.
@@ -31,10 +31,9 @@ import numpy as np
 from diffdesign_ros.bags.dataset import build_dataset
 from diffdesign_ros.bags.recorder import RunRecorder
 from diffdesign_ros.diffusion.prior import Prior
-from diffdesign_ros.diffusion.retrain import (
-    FinetuneConfig,
+from diffdesign_ros.diffusion.finetune import FinetuneConfig, finetune_prior
+from diffdesign_ros.diffusion.versions import (
     PriorVersion,
-    finetune_prior,
     latest_version,
     version_path,
     write_version,
