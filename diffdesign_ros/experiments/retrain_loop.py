@@ -30,15 +30,15 @@ import numpy as np
 
 from diffdesign_ros.bags.dataset import build_dataset
 from diffdesign_ros.bags.recorder import RunRecorder
-from diffdesign_ros.diffusion.prior import Prior
 from diffdesign_ros.diffusion.finetune import FinetuneConfig, finetune_prior
+from diffdesign_ros.diffusion.prior import Prior
+from diffdesign_ros.diffusion.train import PriorTrainConfig, train_prior
 from diffdesign_ros.diffusion.versions import (
     PriorVersion,
     latest_version,
     version_path,
     write_version,
 )
-from diffdesign_ros.diffusion.train import PriorTrainConfig, train_prior
 from diffdesign_ros.experiments.campaign import CampaignConfig, run_campaign
 from diffdesign_ros.experiments.efficiency import Curve, best_at, heldout_goals
 from diffdesign_ros.experiments.in_process import evaluators
