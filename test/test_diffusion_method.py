@@ -144,6 +144,6 @@ def test_bad_options_and_priors_are_refused_before_the_run(two_mode_prior_file, 
 def test_options_json_nested_too_deeply_is_a_clear_error():
     from diffdesign_ros.optim.run import parse_options_json
 
-    with pytest.raises(ValueError, match='nested too deeply'):
-        parse_options_json('[' * 100000 + ']' * 100000)
+    with pytest.raises(ValueError, match='nested too deeply'):  # within the length limit
+        parse_options_json('{"a": ' + '[' * 30000 + ']' * 30000 + '}')
     assert parse_options_json('{"batch": 4}') == {'batch': 4}
