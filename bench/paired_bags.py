@@ -19,17 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from diffdesign_ros.bags import read_run
+from diffdesign_ros.bags.plot import best_curve
 
 
 def best_after(log, calls: int) -> float:
     """Best energy of a run after at most ``calls`` simulator calls (NaN before any)."""
-    used, best = 0, np.inf
-    for it in log.iterations:
-        used += it.simulator_calls
-        if used > calls:
-            break
-        best = min(best, float(it.energies.min()))
-    return float(best) if np.isfinite(best) else float('nan')
+    used, best = best_curve(log)
+    k = int(np.searchsorted(used, calls, side='right')) - 1
+    return float(best[k]) if k >= 0 else float('nan')
 
 
 def _side(text: str) -> tuple[str, int]:

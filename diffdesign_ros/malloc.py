@@ -47,6 +47,11 @@ _applied: tuple[int, int] | None = None
 _mapped: int | None = None
 
 
+def _left_to_the_operator() -> bool:
+    """Whether glibc's allocator environment or the opt-out says to change nothing."""
+    return os.environ.get(OPT_OUT_ENV, '1') == '0' or any(k in os.environ for k in OPERATOR_ENV)
+
+
 def _mallopt():
     try:
         fn = ctypes.CDLL(ctypes.util.find_library('c')).mallopt
@@ -67,7 +72,7 @@ def map_large_blocks(mmap_mb: int = 1) -> bool:
     global _mapped  # noqa: PLW0603 - one setting per process, as mallopt's
     if not 1 <= mmap_mb < 2048:
         raise ValueError(f'mmap threshold must be in [1, 2048) MiB, got {mmap_mb}')
-    if os.environ.get(OPT_OUT_ENV, '1') == '0' or any(k in os.environ for k in OPERATOR_ENV):
+    if _left_to_the_operator():
         return False
     if _mapped == mmap_mb:
         return True
@@ -89,7 +94,7 @@ def retain_freed_memory(trim_mb: int = 512, mmap_mb: int = 64) -> bool:
     if not (1 <= trim_mb < 2048 and 1 <= mmap_mb < 2048):
         raise ValueError(f'thresholds must be in [1, 2048) MiB, got trim {trim_mb}, '
                          f'mmap {mmap_mb}')
-    if os.environ.get(OPT_OUT_ENV, '1') == '0' or any(k in os.environ for k in OPERATOR_ENV):
+    if _left_to_the_operator():
         return False
     if _applied == (trim_mb, mmap_mb):
         return True

@@ -76,9 +76,9 @@ def cmd_train_prior(args: argparse.Namespace) -> int:
 
 def cmd_sample(args: argparse.Namespace) -> int:
     """Sample designs from the prior (no simulator call unless --png / --simulate)."""
-    from diffdesign_ros.cli import task_of_args  # noqa: PLC0415
     from diffdesign_ros.diffusion.prior import load_prior_for  # noqa: PLC0415
     from diffdesign_ros.diffusion.sampling import DEFAULT_STEPS  # noqa: PLC0415
+    from diffdesign_ros.task_args import task_of_args  # noqa: PLC0415
 
     task, _ = task_of_args(args)
     prior = load_prior_for(args.weights or '', task)
@@ -170,7 +170,7 @@ def add_sample_parser(sub) -> None:
                        description='Sample designs from the diffusion prior with '
                        'classifier-free guidance; no simulator call unless --png or '
                        '--simulate (then the ground truth rolls them out and prints energies).')
-    from diffdesign_ros.cli import add_task_args  # noqa: PLC0415
+    from diffdesign_ros.task_args import add_task_args  # noqa: PLC0415
 
     add_task_args(p)
     p.add_argument('--n', type=int, default=16, help='designs to sample')

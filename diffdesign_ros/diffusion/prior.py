@@ -137,11 +137,17 @@ class Prior:
             feat = scene_features(task, family_of(self.family))
         except ValueError as exc:
             raise PriorError(str(exc)) from None
-        if task.design_dim != self.dim or not (
-                np.allclose(task.lower, self.lower) and np.allclose(task.upper, self.upper)):
-            raise PriorError(f'the design space of task {task.name!r} differs from the '
-                             "prior's")
+        self._check_space(task)
         return 0, feat, True
+
+    def _check_space(self, task: Task) -> None:
+        """Raise PriorError unless ``task`` has the prior's design size and bounds."""
+        if task.design_dim != self.dim:
+            raise PriorError(f'the prior makes designs of {self.dim} parameters; task '
+                             f'{task.name!r} has {task.design_dim}')
+        if not (np.allclose(task.lower, self.lower) and np.allclose(task.upper, self.upper)):
+            raise PriorError(f'the design bounds of task {task.name!r} differ from the '
+                             "prior's")
 
     def check_task(self, task: Task) -> int:
         """Return the task's index; PriorError if the prior cannot serve it.
@@ -162,12 +168,7 @@ class Prior:
             if scene_key(task) != known:
                 raise PriorError(f'the prior learned another scene named {task.name!r} '
                                  f'(scene key {known}, this one {scene_key(task)})')
-        if task.design_dim != self.dim:
-            raise PriorError(f'the prior makes designs of {self.dim} parameters; task '
-                             f'{task.name!r} has {task.design_dim}')
-        if not (np.allclose(task.lower, self.lower) and np.allclose(task.upper, self.upper)):
-            raise PriorError(f'the design bounds of task {task.name!r} differ from the '
-                             "prior's")
+        self._check_space(task)
         feat, has_goal = goal_features(task)
         if has_goal and np.isfinite(self.goal_low).all():
             lo, hi = self.goal_low - GOAL_MARGIN, self.goal_high + GOAL_MARGIN

@@ -198,8 +198,21 @@ def examples_from(ds: Dataset, family: str = '') -> tuple[Examples, DesignScaler
     scene's features (ValueError for a task outside the family).
     """
     tasks = ds.tasks()
-    if family:
-        return _scene_examples(ds, tasks, family)
+    keys = [f'{t}@{g[0]:.9g},{g[1]:.9g}' for t, g in zip(ds.task_index, ds.goals, strict=True)]
+    _, group = np.unique(np.asarray(keys), return_inverse=True)
+    conditions = _scene_conditions if family else _task_conditions
+    scaler, task_index, feats, has = conditions(ds, tasks, group, family)
+    cond = Cond(torch.as_tensor(task_index, dtype=torch.int64),
+                torch.as_tensor(feats, dtype=torch.float32),
+                torch.as_tensor(has, dtype=torch.float32),
+                torch.as_tensor(ds.percentiles, dtype=torch.float32),
+                torch.zeros(len(ds.designs), dtype=torch.bool))
+    x = torch.as_tensor(scaler.to_unit(ds.designs), dtype=torch.float32)
+    return Examples(x, cond, group), scaler, feats
+
+
+def _task_conditions(ds: Dataset, tasks: list, _group, _family):
+    """Return a task prior's conditions: each example's task row and goal c (normalised)."""
     scaler = DesignScaler.of(tasks[0])
     for t in tasks[1:]:
         if t.design_dim != tasks[0].design_dim or not (
@@ -218,18 +231,11 @@ def examples_from(ds: Dataset, family: str = '') -> tuple[Examples, DesignScaler
         for r in rows:  # goal features per example (c differs per run)
             f, h = goal_features(t.with_goal(tuple(ds.goals[r])))
             feats[r], has[r] = f, h
-    keys = [f'{t}@{g[0]:.9g},{g[1]:.9g}' for t, g in zip(ds.task_index, ds.goals, strict=True)]
-    _, group = np.unique(np.asarray(keys), return_inverse=True)
-    cond = Cond(torch.as_tensor(ds.task_index, dtype=torch.int64),
-                torch.as_tensor(feats, dtype=torch.float32),
-                torch.as_tensor(has, dtype=torch.float32),
-                torch.as_tensor(ds.percentiles, dtype=torch.float32),
-                torch.zeros(len(ds.designs), dtype=torch.bool))
-    x = torch.as_tensor(scaler.to_unit(ds.designs), dtype=torch.float32)
-    return Examples(x, cond, group), scaler, feats
+    return scaler, ds.task_index, feats, has
 
 
-def _scene_examples(ds: Dataset, tasks: list, family: str):
+def _scene_conditions(ds: Dataset, tasks: list, group: np.ndarray, family: str):
+    """Return a scene prior's conditions: row 0 and each example's scene features."""
     from diffdesign_ros.physics.scenes import FEATURES, family_of, scene_features  # noqa: PLC0415
 
     fam = family_of(family)
@@ -238,21 +244,13 @@ def _scene_examples(ds: Dataset, tasks: list, family: str):
         if t.design_dim != scaler.lower.size or not (
                 np.allclose(t.lower, scaler.lower) and np.allclose(t.upper, scaler.upper)):
             raise ValueError(f'task {t.name!r} has another design space than family {family}')
-    keys = [f'{t}@{g[0]:.9g},{g[1]:.9g}' for t, g in zip(ds.task_index, ds.goals, strict=True)]
-    names, group = np.unique(np.asarray(keys), return_inverse=True)
-    per_group = np.zeros((len(names), len(FEATURES)))
-    for k in range(len(names)):  # one scene (task and c) a group
+    per_group = np.zeros((int(group.max()) + 1, len(FEATURES)))
+    for k in range(len(per_group)):  # one scene (task and c) a group
         r = int(np.flatnonzero(group == k)[0])
         t, g = tasks[ds.task_index[r]], ds.goals[r]
         per_group[k] = scene_features(t.with_goal(tuple(g)) if t.goal is not None else t, fam)
-    feats = per_group[group]
     n = len(ds.designs)
-    cond = Cond(torch.zeros(n, dtype=torch.int64), torch.as_tensor(feats, dtype=torch.float32),
-                torch.ones(n, dtype=torch.float32),
-                torch.as_tensor(ds.percentiles, dtype=torch.float32),
-                torch.zeros(n, dtype=torch.bool))
-    x = torch.as_tensor(scaler.to_unit(ds.designs), dtype=torch.float32)
-    return Examples(x, cond, group), scaler, feats
+    return scaler, np.zeros(n, np.int64), per_group[group], np.ones(n)
 
 
 def split_groups(group: np.ndarray, n_val: int, seed: int) -> np.ndarray:
@@ -381,10 +379,11 @@ def train_prior(ds: Dataset, cfg: PriorTrainConfig, run_dir: str | Path, *,
             'data': ident['data'], 'runs': len(ds.runs),
             'percentile_range': percentile_range(ds.percentiles)}
     names = list(ds.task_names)
+    keys = {} if cfg.family else scene_keys_of(ds)
     if cfg.family:  # serves every member of the family: no per-scene keys
         meta['family'], names = cfg.family, [cfg.family]
-    elif scene_keys_of(ds):
-        meta['scene_keys'] = scene_keys_of(ds)
+    elif keys:
+        meta['scene_keys'] = keys
     for p in ema.parameters():
         p.requires_grad_(False)
     return Prior(ema.eval(), sde, names, scaler.lower, scaler.upper, lo, hi, meta)

@@ -14,7 +14,6 @@ Processes that share one ``out`` split its runs: each run is claimed while it ru
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +23,7 @@ import numpy as np
 from diffdesign_ros.bags import BagError, RunRecorder, move_aside, read_run
 from diffdesign_ros.experiments.claims import busy_label, claim, claim_path
 from diffdesign_ros.experiments.in_process import evaluators, require_gradients
-from diffdesign_ros.optim.methods import get_method
+from diffdesign_ros.optim.methods import flat_start
 from diffdesign_ros.optim.run import RunResult, RunSpec, parse_options_json, run_optimization
 from diffdesign_ros.physics.tasks import load_task
 
@@ -97,25 +96,17 @@ def plan_campaign(cfg: CampaignConfig) -> list[PlannedRun]:
 
     rng = np.random.default_rng(cfg.seed)
     plan = []
-    defined = {task_from_definition(d).name: d for d in cfg.definitions}
+    defined = {t.name: (t, d) for d in cfg.definitions for t in [task_from_definition(d)]}
     for task_name in (*cfg.tasks, *defined):
-        definition = defined.get(task_name, '')
-        task = task_from_definition(definition) if definition else load_task(task_name)
+        task, definition = defined.get(task_name, (None, ''))
+        task = task or load_task(task_name)
         if task.goal_range is not None:
             goals = [(round(x, 6), round(y, 6)) for x, y in
                      task.draw_goals(cfg.goals_per_task, rng)]
         else:
             goals = [None]
         for gi, goal in enumerate(goals):
-            for method in cfg.methods:
-                opts = dict(cfg.options.get(method, {}))
-                if 'init' in {f.name for f in dataclasses.fields(get_method(method).options_type)}:
-                    opts.setdefault('init', 'flat')  # the paper's data: runs from flat tools
-                for s in range(cfg.first_seed, cfg.first_seed + cfg.seeds_per_goal):
-                    run_id = f'{task_name}-c{gi:03d}-{method}-s{s}'
-                    plan.append(PlannedRun(run_id, RunSpec(
-                        task=task_name, goal=goal, backend=cfg.backend, method=method,
-                        budget=cfg.budget, seed=s, options=opts, definition=definition)))
+            plan += _method_runs(cfg, f'{task_name}-c{gi:03d}', task_name, goal, definition)
     return plan
 
 
@@ -123,18 +114,19 @@ def _plan_scenes(cfg: CampaignConfig) -> list[PlannedRun]:
     from diffdesign_ros.physics.definitions import task_to_definition  # noqa: PLC0415
     from diffdesign_ros.physics.scenes import draw_scenes  # noqa: PLC0415
 
-    plan = []
-    for scene in draw_scenes(cfg.scenes, cfg.seed):
-        text = task_to_definition(scene)
-        for method in cfg.methods:
-            opts = dict(cfg.options.get(method, {}))
-            if 'init' in {f.name for f in dataclasses.fields(get_method(method).options_type)}:
-                opts.setdefault('init', 'flat')
-            for s in range(cfg.first_seed, cfg.first_seed + cfg.seeds_per_goal):
-                plan.append(PlannedRun(f'{scene.name}-{method}-s{s}', RunSpec(
-                    task=scene.name, backend=cfg.backend, method=method, budget=cfg.budget,
-                    seed=s, options=opts, definition=text)))
-    return plan
+    return [run for scene in draw_scenes(cfg.scenes, cfg.seed) for run in
+            _method_runs(cfg, scene.name, scene.name, None, task_to_definition(scene))]
+
+
+def _method_runs(cfg: CampaignConfig, prefix: str, task: str, goal,
+                 definition: str) -> list[PlannedRun]:
+    """Plan one task and goal c: every method, every seed, ids ``<prefix>-<m>-s<s>``."""
+    return [PlannedRun(f'{prefix}-{method}-s{s}', RunSpec(
+                task=task, goal=goal, backend=cfg.backend, method=method, budget=cfg.budget,
+                seed=s, options=flat_start(method, cfg.options.get(method)),
+                definition=definition))
+            for method in cfg.methods
+            for s in range(cfg.first_seed, cfg.first_seed + cfg.seeds_per_goal)]
 
 
 def _status(bag: Path, spec: RunSpec) -> str:

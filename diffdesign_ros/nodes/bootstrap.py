@@ -77,17 +77,13 @@ def bootstrap(task: Task, definition: str, prior_dir: str | Path, cfg: Bootstrap
     cfg.validate()
     if optimize is None:
         from diffdesign_ros.nodes.client import optimize  # noqa: PLC0415
-    from dataclasses import fields  # noqa: PLC0415
+    from diffdesign_ros.optim.methods import flat_start, get_method, parse_options  # noqa: PLC0415
 
-    from diffdesign_ros.optim.methods import get_method, parse_options  # noqa: PLC0415
-
-    options = dict(cfg.options or {})
-    method = get_method(cfg.method)
-    if 'init' in {f.name for f in fields(method.options_type)}:
-        options.setdefault('init', 'flat')  # runs from the flat tool, as the paper's data
-    parse_options(method, options)  # refused before the first goal
+    options = flat_start(cfg.method, cfg.options)
+    parse_options(get_method(cfg.method), options)  # refused before the first goal
+    goals = bootstrap_goals(task, cfg)
     logs, calls, start = [], 0, time.perf_counter()
-    for i, (goal, seed) in enumerate(bootstrap_goals(task, cfg)):
+    for i, (goal, seed) in enumerate(goals):
         res = optimize(task.name, cfg.method, cfg.budget, seed=seed, goal=goal,
                        options=options, definition=definition, progress=progress)
         if res['error_code'] != 0:
@@ -100,7 +96,7 @@ def bootstrap(task: Task, definition: str, prior_dir: str | Path, cfg: Bootstrap
         calls += int(res['calls_used'])
     run_seconds = time.perf_counter() - start
     ds = dataset_from_runs(logs)
-    n_goals = len({g for g, _ in bootstrap_goals(task, cfg)})
+    n_goals = len({g for g, _ in goals})
     tcfg = PriorTrainConfig(steps=cfg.steps, hidden=cfg.hidden, val_goals=0,
                             val_every=max(1, cfg.steps // 4),
                             top_percentile=cfg.top_percentile, top_share=cfg.top_share)

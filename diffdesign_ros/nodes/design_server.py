@@ -90,6 +90,7 @@ from diffdesign_ros.nodes.common import (
 from diffdesign_ros.optim.methods import METHODS
 from diffdesign_ros.optim.run import (
     CANCELED,
+    MAX_OPTIONS_CHARS,
     SIMULATION_FAILED,
     EvaluationCanceled,
     EvaluationError,
@@ -312,7 +313,6 @@ class DesignServerNode(Node):
         try:
             name = g.task.name or (  # a definition may leave the name to itself
                 check_task('', (), g.task.definition).name if g.task.definition else '')
-            self._check_weights(g.options_json)
             options_json, version = self._with_latest_prior(g.method, name, g.options_json)
             spec, task = check_goal(
                 g.task.name, tuple(g.task.goal), g.task.backend, g.method, g.budget,
@@ -323,32 +323,27 @@ class DesignServerNode(Node):
         backend = spec.backend or self.default_backend
         return dataclasses.replace(spec, backend=backend), task, version
 
-    def _check_weights(self, options_json: str) -> None:
-        """PriorError (one message) for a ``weights`` option outside the allowed folders."""
-        try:
-            options = json.loads(options_json or '{}')
-        except (ValueError, RecursionError):
-            return  # check_goal answers it
-        if isinstance(options, dict) and isinstance(options.get('weights'), str) and \
-                options['weights']:
-            allowed_weights(options['weights'], self.weights_roots)
-
     def _with_latest_prior(self, method: str, task: str, options_json: str):
         """``(options_json, version)``: ``weights`` set to ``prior_dir``'s newest version.
 
         Only for a method with a ``weights`` option that the goal leaves empty, once
         ``prior_dir`` holds a version of the task's prior; otherwise the goal's options as
-        they are and None. A pointer that names a damaged file raises PriorError.
+        they are and None. A ``weights`` the goal names outside the allowed folders, or a
+        pointer that names a damaged file, raises PriorError.
         """
-        takes = method in METHODS and any(
-            f.name == 'weights' for f in dataclasses.fields(METHODS[method].options_type))
-        if not (self.prior_dir and takes):
-            return options_json, None
+        if len(options_json) > MAX_OPTIONS_CHARS:
+            return options_json, None  # check_goal refuses it unread
         try:
             options = json.loads(options_json or '{}')
-        except ValueError:
+        except (ValueError, RecursionError):
             return options_json, None  # check_goal answers it
-        if not isinstance(options, dict) or options.get('weights'):
+        if not isinstance(options, dict):
+            return options_json, None
+        if isinstance(options.get('weights'), str) and options['weights']:
+            allowed_weights(options['weights'], self.weights_roots)  # one message if not
+        takes = method in METHODS and any(
+            f.name == 'weights' for f in dataclasses.fields(METHODS[method].options_type))
+        if not (self.prior_dir and takes) or options.get('weights'):
             return options_json, None
         version = latest_version(self.prior_dir, task)
         if version is None:

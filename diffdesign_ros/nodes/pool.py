@@ -72,13 +72,13 @@ class Batch:
     _finished: bool = False
 
 
-@dataclass
+@dataclass(order=True)
 class _Shard:
-    batch: Batch
-    start: int
-    stop: int
-    attempts: int = 0
-    key: tuple = ()  # (priority, submission number): the queue's order
+    key: tuple  # (priority, submission number): the queue's order, all a shard compares by
+    batch: Batch = field(compare=False)
+    start: int = field(compare=False)
+    stop: int = field(compare=False)
+    attempts: int = field(default=0, compare=False)
 
 
 class _Worker:
@@ -154,7 +154,7 @@ class Pool:
             failed_code, shard_size, max_attempts
         self.unavailable_timeout, self.retry_pause, self.log = \
             unavailable_timeout, retry_pause, log
-        self._queue: list[tuple[tuple, _Shard]] = []  # a heap by _Shard.key
+        self._queue: list[_Shard] = []  # a heap by _Shard.key
         self._seq = itertools.count()
         self._workers: dict[str, _Worker] = {}
         self._cond = threading.Condition()
@@ -222,9 +222,8 @@ class Pool:
             if self._closed:
                 raise RuntimeError('the pool is closed')
             for s in starts:
-                shard = _Shard(batch, s, min(s + size, len(designs)),
-                               key=(float(priority), next(self._seq)))
-                heapq.heappush(self._queue, (shard.key, shard))
+                heapq.heappush(self._queue, _Shard((float(priority), next(self._seq)), batch, s,
+                                                   min(s + size, len(designs))))
             self._cond.notify_all()
         return batch
 
@@ -232,7 +231,7 @@ class Pool:
         """Fail every queued batch and stop the workers (shards running now finish)."""
         with self._cond:
             self._closed = True
-            pending = [shard for _, shard in self._queue]
+            pending = list(self._queue)
             self._queue.clear()
             self._cond.notify_all()
         for shard in pending:
@@ -247,7 +246,7 @@ class Pool:
                     return None
                 if self._queue and worker.up(self._clock()):
                     worker.busy = True
-                    return heapq.heappop(self._queue)[1]
+                    return heapq.heappop(self._queue)
                 # Readiness is a DDS graph query: ask again every 0.2 s.
                 self._cond.wait(0.2)
 
@@ -276,7 +275,7 @@ class Pool:
                      'go to another worker')
             with self._cond:
                 batch.retries += 1
-                heapq.heappush(self._queue, (shard.key, shard))  # its old place
+                heapq.heappush(self._queue, shard)  # its old place: the same key
                 self._cond.notify_all()
             return
         except ShardFailed as exc:
@@ -320,7 +319,7 @@ class Pool:
             batch._finished = True
             batch.error = (code, message)
             # Drop the batch's other queued shards: nobody waits for them any more.
-            self._queue = [(k, s) for k, s in self._queue if s.batch is not batch]
+            self._queue = [s for s in self._queue if s.batch is not batch]
             heapq.heapify(self._queue)
         self.log(f'batch failed: {message}')
         batch.done(batch)
@@ -340,7 +339,7 @@ class Pool:
                 self._starved_since = now
             elif now - self._starved_since > self.unavailable_timeout:
                 with self._cond:
-                    pending = [shard for _, shard in self._queue]
+                    pending = list(self._queue)
                     self._queue.clear()
                 for batch in dict.fromkeys(s.batch for s in pending):
                     self._fail(batch, self.failed_code, f'no simulator reachable for '

@@ -342,6 +342,17 @@ def get_method(name: str) -> Method:
     return METHODS[name]
 
 
+def flat_start(name: str, options: dict | None) -> dict:
+    """Return ``options`` with ``init: 'flat'`` where method ``name`` has ``init`` unset.
+
+    Runs from the flat tool, as the paper's training data are (campaigns, cold starts).
+    """
+    out = dict(options or {})
+    if 'init' in {f.name for f in dataclasses.fields(get_method(name).options_type)}:
+        out.setdefault('init', 'flat')
+    return out
+
+
 def parse_options(method: Method, options: dict | None):
     """Build ``method``'s options dataclass from a dict; ValueError for unknown keys/types."""
     options = dict(options or {})

@@ -25,11 +25,12 @@ import json
 import math
 import re
 from dataclasses import fields, replace
+from pathlib import Path
 
 import numpy as np
 import yaml
 
-from diffdesign_ros.physics.tasks import Obstacle, SimConfig, Task, ToolSpec
+from diffdesign_ros.physics.tasks import Obstacle, SimConfig, Task, ToolSpec, table_sections
 
 #: Bounds on what a definition may ask for (compute and memory scale with each).
 LIMITS = {
@@ -178,10 +179,10 @@ def _tool(value) -> ToolSpec:
         raise _fail('tool.segments', 'a multi-tool task has one segment per tool')
     if tool.n_segments > n_seg:
         raise _fail('tool', f'{tool.n_segments} segments in all; at most {n_seg}')
-    ends = tool.base_anchors() + np.array([[tool.length, 0.0]])  # each tool is `length` long
-    tol = 1e-9
-    inside = lambda p: ((p >= -tol) & (p <= 1 + tol)).all()  # noqa: E731
-    if not inside(tool.base_anchors()) or not inside(ends):
+    starts = tool.base_anchors()
+    ends = starts + np.array([[tool.length, 0.0]])  # each tool is `length` long
+    points = np.concatenate([starts, ends])
+    if ((points < -1e-9) | (points > 1 + 1e-9)).any():
         raise _fail('tool', 'the flat tool (every angle and shift 0) must lie inside the '
                     'unit domain')
     return tool
@@ -335,8 +336,6 @@ def task_from_definition(text: str, *, sim: SimConfig | None = None,
     ``sim`` and ``bounds`` default to the shipped table's sections.
     """
     if sim is None or bounds is None:
-        from diffdesign_ros.physics.tasks import table_sections  # noqa: PLC0415
-
         table_sim, table_bounds = table_sections()
         sim, bounds = sim or table_sim, bounds or table_bounds
     return task_from_entry(parse_definition(text), sim=sim, bounds=bounds)
@@ -390,10 +389,6 @@ def read_task_file(path, name: str | None = None) -> list[Task]:
     (the shipped table's where it has none). ``name`` picks one entry of a table. Raises
     DefinitionError naming the file and the failing field.
     """
-    from pathlib import Path  # noqa: PLC0415
-
-    from diffdesign_ros.physics.tasks import table_sections  # noqa: PLC0415
-
     p = Path(path)
     try:
         text = p.read_text(encoding='utf-8')
@@ -405,7 +400,9 @@ def read_task_file(path, name: str | None = None) -> list[Task]:
         if 'tasks' not in raw:
             tasks = [task_from_entry(raw, sim=sim, bounds=bounds)]
         else:
-            entries = _mapping(raw['tasks'], 'tasks', tuple(map(str, raw['tasks'] or {})))
+            entries = raw['tasks']
+            if not isinstance(entries, dict):
+                raise _fail('tasks', 'expected a mapping of task names to definitions')
             if 'simulation' in raw:
                 sim = _sim(SimConfig(), raw['simulation'], table=True)
             bounds = dict(raw.get('design_bounds') or bounds)

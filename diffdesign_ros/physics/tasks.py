@@ -418,8 +418,8 @@ def resolve_task(name: str, goal, definition: str = '') -> Task:
     goal = None if goal is None or len(goal) == 0 else tuple(float(g) for g in goal)
     if not definition:
         return load_task(name, goal=goal)
-    return _defined_task(name, definition).with_goal(goal) if goal else \
-        _defined_task(name, definition)
+    task = _defined_task(name, definition)
+    return task.with_goal(goal) if goal else task
 
 
 @lru_cache(maxsize=64)
