@@ -47,6 +47,7 @@ setup(
             'evaluator = diffdesign_ros.nodes.evaluator_node:main',
             'design_server = diffdesign_ros.nodes.design_server_node:main',
             'prior_trainer = diffdesign_ros.nodes.prior_trainer_node:main',
+            'foxglove_bridge = diffdesign_ros.nodes.foxglove_bridge_node:main',
         ],
     },
 )

@@ -32,6 +32,7 @@ design_server:
   ros__parameters:
     bag_dir: bags                 # one rosbag2 MCAP bag per run, <bag_dir>/<run_id>/
     record: true
+    record_rollout: true          # best design re-simulated once a run: ~/rollout/* and the bag
     evaluate_service: evaluate
     evaluate_timeout: 600.0       # s per evaluate call
     max_budget: 100000            # goals asking for more simulator calls are rejected
@@ -60,3 +61,11 @@ prior_trainer:
     torch_threads: 1
     design_server: /design_server # namespace of the run topics it listens to
     bags: ['']                    # bags / folders read at start, e.g. the design server's bag_dir
+
+foxglove_bridge:                # `diffdesign up --foxglove [PORT]`: the live view in Foxglove
+  ros__parameters:
+    port: 8765                    # WebSocket port (0: any free port, logged); ws://host:port
+    host: 127.0.0.1               # 0.0.0.0 serves every interface (viewers on other machines)
+    topics: ['/design_server/*', '/simulator/particles', '/simulator/markers',
+             '/simulator_*/simulator/particles',
+             '/simulator_*/simulator/markers']  # fnmatch patterns ('*' spans '/') served

@@ -141,6 +141,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from diffdesign_ros.benchmarks.reliability import main as bench_rel  # noqa: PLC0415
 
         return bench_rel(['--json'] if args.json else [])
+    if args.what == 'rollout':
+        from diffdesign_ros.benchmarks.rollout import main as bench_rollout  # noqa: PLC0415
+
+        return bench_rollout(['--json'] if args.json else [])
     if args.what == 'sample':
         from diffdesign_ros.benchmarks.sample import main as bench_sample  # noqa: PLC0415
 
@@ -163,7 +167,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     from diffdesign_ros.nodes.launcher import NodeGraph, run_until_interrupted  # noqa: PLC0415
 
     return run_until_interrupted(NodeGraph(args.params_file, log_dir=args.log_dir,
-                                           simulators=args.simulators, trainer=args.trainer))
+                                           simulators=args.simulators, trainer=args.trainer,
+                                           foxglove=args.foxglove))
+
 
 
 def _json_object(text: str | None, flag: str) -> dict | None:
@@ -180,7 +186,9 @@ def _print_result(result: dict) -> None:
     print(f'status      {result["status"]} (error code {result["error_code"]}'
           f'{": " + result["error_msg"] if result["error_msg"] else ""})')
     print(f'best energy {result["best_energy"]:.6f}')
-    print(f'calls used  {result["calls_used"]} in {result["iterations"]} iteration(s)')
+    print(f'calls used  {result["calls_used"]} in {result["iterations"]} iteration(s)'
+          + (f', and {result["rollout_calls"]} to record the best design\'s rollout'
+             if result.get('rollout_calls') else ''))
     print(f'best design {np.array2string(np.asarray(result["best_design"]), precision=4)}')
     print(f'bag         {result["bag_path"] or "(not recorded)"}')
 
@@ -299,7 +307,9 @@ def cmd_bag(args: argparse.Namespace) -> int:
         print(f'wrote {args.png}: {len(labels)} run(s)')
         return 0
     if len(args.bags) != 1:
-        raise ValueError('bag info reads one bag')
+        raise ValueError(f'bag {args.what} reads one bag')
+    if args.what == 'render':
+        return _render_bag(args)
     args.bag = args.bags[0]
     log = read_run(args.bag)
     best = min((float(it.energies.min()) for it in log.iterations), default=float('nan'))
@@ -313,6 +323,28 @@ def cmd_bag(args: argparse.Namespace) -> int:
         print(f'result    error code {log.result["error_code"]} {log.result["error_msg"]}')
     for topic, msgtype, count in recorded_topics(args.bag):
         print(f'topic     {topic}  {msgtype}  {count} message(s)')
+    return 0
+
+
+def _render_bag(args: argparse.Namespace) -> int:
+    """Draw a bag's recorded rollout (final state to --png, every frame to --gif)."""
+    from diffdesign_ros.bags import read_run  # noqa: PLC0415
+    from diffdesign_ros.bags.reader import read_rollout  # noqa: PLC0415
+    from diffdesign_ros.physics.energy import energy  # noqa: PLC0415
+    from diffdesign_ros.physics.render import save_gif, save_png  # noqa: PLC0415
+
+    if not (args.png or args.gif):
+        raise ValueError('bag render needs --png FILE and/or --gif FILE')
+    task = read_run(args.bags[0]).task_object()
+    roll = read_rollout(args.bags[0])
+    # the energy of the recorded final state: a function of positions, no simulator
+    e = float(energy(task, roll.frames[-1][None])[0])
+    if args.png:  # the picture `simulate --png` draws of the same design
+        print('wrote', save_png(args.png, task, roll.frames[-1], roll.segments,
+                                roll.n_tool_segments, f'{task.name} E={e:.3f}'))
+    if args.gif:
+        print('wrote', save_gif(args.gif, task, roll.frames, roll.segments,
+                                roll.n_tool_segments, stride=args.stride, title=task.name))
     return 0
 
 
@@ -486,7 +518,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser('bench', help='benchmarks (see BENCHMARKS.md)')
-    p.add_argument('what', choices=['sim', 'gns', 'dds', 'sample', 'reliability', 'grad'],
+    p.add_argument('what', choices=['sim', 'gns', 'dds', 'sample', 'reliability', 'grad',
+                                    'rollout'],
                    help='sim: ground-truth simulator vs NumPy; gns: learned simulator vs '
                    'ground truth; dds: evaluate over DDS vs in process; sample: '
                    'SampleDesigns (16 designs) over DDS vs the prior in process; '
@@ -494,7 +527,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "forward rollout and the learned model's energy_and_grad; "
                    'reliability: two simulators vs one, 32 goals at once, SIGKILL and '
                    'cancel latency, memory over 100 goals (python -m '
-                   'diffdesign_ros.benchmarks.reliability --help for its options)')
+                   'diffdesign_ros.benchmarks.reliability --help for its options); '
+                   "rollout: 64-call CEM goals with the design server's recorded rollout "
+                   'against without')
     p.add_argument('--weights', help='gns / sample: weights file (default: the shipped one; '
                    "sample: Contain's prior)")
     p.add_argument('--threads', type=int,
@@ -705,7 +740,15 @@ def _add_ros_parsers(sub) -> None:
                    help='also run the prior_trainer node: it learns from the design server\'s '
                    'runs and writes new prior versions (parameters: prior_trainer in the params '
                    'file)')
+    p.add_argument('--foxglove', nargs='?', const=8765, type=int, metavar='PORT',
+                   help='also run the foxglove_bridge node: a Foxglove WebSocket server on '
+                   'PORT (default 8765; 0: any free port, logged) with the design server\'s run '
+                   'topics and the simulators\' particles and markers, no ROS needed where '
+                   'it is viewed. Foxglove app -> Open connection -> Foxglove WebSocket -> '
+                   'ws://HOST:PORT (host: foxglove_bridge in the params file, default '
+                   '127.0.0.1)')
     p.set_defaults(func=cmd_up)
+
 
     p = sub.add_parser('optimize', help='run an optimisation through the design server',
                        description='Send an Optimize action goal to the design server, show '
@@ -848,14 +891,19 @@ def _add_ros_parsers(sub) -> None:
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     p.set_defaults(func=cmd_baselines)
 
-    p = sub.add_parser('bag', help='inspect recorded run bags, plot them',
+    p = sub.add_parser('bag', help='inspect recorded run bags, plot and render them',
                        description='info BAG: the run (goal, iterations, result) and its '
                        'recorded topics. plot BAG... --png FILE: best energy against '
-                       'simulator calls, one line a run, labelled by method and budget; from '
-                       'the bags alone, no simulator.')
-    p.add_argument('what', choices=['info', 'plot'])
+                       'simulator calls, one line a run, labelled by method and budget. '
+                       'render BAG --png/--gif FILE: the best design\'s recorded rollout '
+                       '(final state: the picture `simulate --png` draws of that design; every '
+                       'frame: a GIF). From the bags alone, no simulator.')
+    p.add_argument('what', choices=['info', 'plot', 'render'])
     p.add_argument('bags', nargs='+', metavar='BAG', help='bag directories')
-    p.add_argument('--png', help='plot: the PNG to write')
+    p.add_argument('--png', help='plot: the PNG to write; render: the final state as PNG')
+    p.add_argument('--gif', help='render: every recorded frame as an animated GIF')
+    p.add_argument('--stride', type=int, default=2,
+                   help='render --gif: draw every n-th frame (default 2)')
     p.set_defaults(func=cmd_bag)
 
 

@@ -25,7 +25,7 @@ import yaml
 from rosutil import PKG, ROOT, dds_env, run_domain
 
 from diffdesign_ros.bags import RunRecorder, read_run
-from diffdesign_ros.bags.recorder import DEFAULT_TOPICS, ROLE_QOS, TOPIC_TYPES
+from diffdesign_ros.bags.recorder import DEFAULT_TOPICS, ROLE_QOS, ROLLOUT_TYPES, TOPIC_TYPES
 from diffdesign_ros.optim import RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
 
@@ -40,6 +40,7 @@ EXPECTED_QOS = {
     'goal': ('transient_local', 10), 'task': ('transient_local', 10),
     'candidates': ('volatile', 100), 'energies': ('volatile', 100),
     'result': ('transient_local', 10),
+    'rollout_particles': ('volatile', 200), 'rollout_markers': ('transient_local', 1),
 }
 #: rosbag2's keys, in the order its YAML encoder writes them (rosbag2_storage/yaml.hpp).
 BAG_KEYS = ['version', 'storage_identifier', 'duration', 'starting_time', 'message_count',
@@ -139,7 +140,7 @@ def check_qos_entry(entry: dict, role: str) -> None:
 
 # --------------------------------------------------------------------------------------------
 def test_role_qos_is_the_design_servers_profiles():
-    assert set(ROLE_QOS) == set(TOPIC_TYPES) == set(EXPECTED_QOS)
+    assert set(ROLE_QOS) == {*TOPIC_TYPES, *ROLLOUT_TYPES} == set(EXPECTED_QOS)
     for role, (durability, depth) in EXPECTED_QOS.items():
         q = ROLE_QOS[role]
         assert (q.durability, q.depth, q.reliability, q.history) == (
@@ -277,10 +278,13 @@ _RCLPY_PUBLISHERS = textwrap.dedent('''
     import rclpy
     from diffdesign_msgs.action import Optimize
     from diffdesign_msgs.msg import DesignBatch, EnergyBatch, TaskSpec
+    from sensor_msgs.msg import PointCloud2
+    from visualization_msgs.msg import MarkerArray
     from diffdesign_ros.bags.recorder import ROLE_QOS
     from diffdesign_ros.nodes.common import qos_profile  # what the design server uses
     classes = {'goal': Optimize.Goal, 'task': TaskSpec, 'candidates': DesignBatch,
-               'energies': EnergyBatch, 'result': Optimize.Result}
+               'energies': EnergyBatch, 'result': Optimize.Result,
+               'rollout_particles': PointCloud2, 'rollout_markers': MarkerArray}
     rclpy.init()
     node = rclpy.create_node('bag_fidelity_probe')
     for role, q in ROLE_QOS.items():
@@ -337,7 +341,7 @@ def test_replay_takes_the_recorded_durability(closed_bag, tmp_path):
     from diffdesign_ros.bags.reader import recorded_durability
 
     got = recorded_durability(closed_bag)
-    want = {DEFAULT_TOPICS[role]: durability for role, (durability, _) in EXPECTED_QOS.items()}
+    want = {DEFAULT_TOPICS[role]: EXPECTED_QOS[role][0] for role in DEFAULT_TOPICS}
     assert got == want
     assert got[DEFAULT_TOPICS['goal']] == 'transient_local'
     assert got[DEFAULT_TOPICS['candidates']] == 'volatile'

@@ -67,6 +67,7 @@ SAMPLES = {
     'msg/EnergyBatch': {
         'header': _HEADER, 'run_id': 'run-7', 'iteration': 3, 'task': _TASK,
         'energies': [0.5, -2.25], 'simulator_calls': 2, 'compute_seconds': 0.0625,
+        'best_energy': -2.25, 'mean_energy': -0.875,
     },
     'srv/Simulate_Request': {'task': _TASK, 'designs': _DESIGNS, 'return_frames': True},
     'srv/Simulate_Response': {
@@ -74,10 +75,12 @@ SAMPLES = {
         'final_positions': [0.5, 0.25, -0.125, 1.0, 2.0, 3.0, 4.0, 5.0], 'n_frames': 1,
         'frames': [1.5, 2.5, 3.5, 4.5, 5.5, 6.5, 7.5, 8.5], 'energies': [1.5, 2.5],
     },
-    'srv/Evaluate_Request': {'task': _TASK, 'designs': _DESIGNS, 'want_gradient': True},
+    'srv/Evaluate_Request': {'task': _TASK, 'designs': _DESIGNS, 'want_gradient': True,
+                             'return_frames': True},
     'srv/Evaluate_Response': {
         'error_code': 2, 'error_msg': 'bad design', 'energies': [0.5, 0.75],
-        'gradients': [1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 'simulator_calls': 2,
+        'gradients': [1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 'simulator_calls': 2, 'n_particles': 1,
+        'n_frames': 2, 'frames': [0.5, 0.25, 1.5, 2.5, -0.5, 0.75, 3.0, 4.0],
     },
     'srv/SampleDesigns_Request': {
         'task': _TASK, 'n': 16, 'percentile': 0.25, 'cfg_scale': 2.5, 'steps': 8, 'seed': 3,
@@ -93,6 +96,7 @@ SAMPLES = {
     'action/Optimize_Result': {
         'error_code': 6, 'error_msg': 'canceled', 'best_design': [0.1, 0.2, 0.3],
         'best_energy': -3.5, 'calls_used': 48, 'iterations': 3, 'bag_path': 'bags/run-7',
+        'rollout_calls': 1,
     },
     'action/Optimize_Feedback': {
         'iteration': 2, 'calls_used': 32, 'best_energy': -3.0, 'mean_energy': -1.25,

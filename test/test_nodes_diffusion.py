@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from rosutil import run_domain
 from test_nodes import Graph, run_child
+from test_rollout import assert_viewable_rollout
 
 from diffdesign_ros.bags import read_run
 from diffdesign_ros.bags.dataset import build_dataset
@@ -64,6 +65,8 @@ def test_diffusion_goals_spend_their_budget_and_are_recorded(graph, two_mode_pri
         assert (x >= task.lower).all() and (x <= task.upper).all()
 
     assert ps['calls_used'] == 32 and ps['iterations'] == 4
+    assert ps['rollout_calls'] == 1  # the best design once more, outside the budget
+    assert_viewable_rollout(Path(ps['bag_path']), task)  # an independent reader
     log = read_run(ps['bag_path'])
     assert log.complete and log.method == 'diffusion_ps' and log.backend == 'ground_truth'
     assert [it.simulator_calls for it in log.iterations] == [8, 8, 8, 8]

@@ -19,7 +19,7 @@ EXEC_DEPENDS = {
 # What colcon needs to build an ament_python package: the manifest, the build script, the ament
 # index marker, the Python package and the installed config.
 PACKAGE_FILES = ['package.xml', 'setup.py', 'setup.cfg', 'resource', PKG, 'config', 'launch']
-NODE_EXECUTABLES = ('simulator', 'evaluator', 'design_server')
+NODE_EXECUTABLES = ('simulator', 'evaluator', 'design_server', 'foxglove_bridge')
 
 
 def test_manifest_parses_as_ament_python():

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from diffdesign_ros.bags.viz import header
+
 
 def task_fields(spec, *, definition: bool = True) -> dict:
     """TaskSpec message fields of a :class:`~diffdesign_ros.optim.run.RunSpec`.
@@ -23,8 +25,7 @@ def task_fields(spec, *, definition: bool = True) -> dict:
 
 
 def _header(stamp_ns: int) -> dict:
-    return {'stamp': {'sec': stamp_ns // 1_000_000_000, 'nanosec': stamp_ns % 1_000_000_000},
-            'frame_id': ''}
+    return header(stamp_ns, '')
 
 
 def designs_fields(designs: np.ndarray, *, run_id: str = '', iteration: int = 0) -> dict:
@@ -45,7 +46,9 @@ def energies_fields(spec, batch) -> dict:
     return {'header': _header(batch.stamp_ns), 'run_id': batch.run_id,
             'iteration': batch.iteration, 'task': task_fields(spec, definition=False),
             'energies': batch.energies, 'simulator_calls': batch.simulator_calls,
-            'compute_seconds': batch.compute_seconds, 'gradient_calls': batch.gradient_calls}
+            'compute_seconds': batch.compute_seconds, 'gradient_calls': batch.gradient_calls,
+            'best_energy': float(batch.best_energy),
+            'mean_energy': float(np.mean(batch.energies)) if len(batch.energies) else 0.0}
 
 
 #: Optimize.Result error codes of the run statuses (msg_defs/action/Optimize.action).
@@ -58,7 +61,7 @@ def result_fields(result, bag_path: str = '') -> dict:
             'best_design': np.asarray(result.best_design, np.float64),
             'best_energy': float(result.best_energy), 'calls_used': result.calls_used,
             'gradient_calls': result.gradient_calls, 'iterations': result.iterations,
-            'bag_path': bag_path}
+            'bag_path': bag_path, 'rollout_calls': int(result.rollout_calls)}
 
 
 def goal_fields(spec) -> dict:

@@ -17,9 +17,11 @@ from pathlib import Path
 import numpy as np
 
 from diffdesign_ros.bags.recorder import (
+    CLOUD_TYPE,
     DESIGNS_TYPE,
     ENERGIES_TYPE,
     GOAL_TYPE,
+    MARKERS_TYPE,
     RESULT_TYPE,
     TASK_TYPE,
     BagError,
@@ -288,7 +290,8 @@ def read_run(path: str | Path) -> RunLog:
                           'calls_used': int(msg.calls_used),
                           'gradient_calls': int(getattr(msg, 'gradient_calls', 0)),
                           'iterations': int(msg.iterations),
-                          'bag_path': msg.bag_path}
+                          'bag_path': msg.bag_path,
+                          'rollout_calls': int(getattr(msg, 'rollout_calls', 0))}
     if log is None:
         raise BagError(f'{path}: no run goal recorded')
     if pending and (log.result is None or log.result['error_code'] == 0):
@@ -298,3 +301,55 @@ def read_run(path: str | Path) -> RunLog:
         raise BagError(f'{path}: result says {log.result["iterations"]} iterations, the bag '
                        f'holds {len(log.iterations)}')
     return log
+
+
+@dataclass
+class RecordedRollout:
+    """The best design's rollout as a run's bag recorded it (``~/rollout/*`` topics).
+
+    Attributes:
+        frames: fluid positions, float32 ``[F, N, 2]``, one per recorded cloud.
+        stamps_ns: the clouds' header stamps [ns], int64 ``[F]``.
+        segments: tool then obstacle segments of the markers, float64 ``[K + K_obs, 2, 2]``.
+        n_tool_segments: K.
+        frame_id: the frame of the clouds and markers.
+
+    """
+
+    frames: np.ndarray
+    stamps_ns: np.ndarray
+    segments: np.ndarray
+    n_tool_segments: int
+    frame_id: str
+
+
+def read_rollout(path: str | Path) -> RecordedRollout:
+    """Read the recorded rollout of bag ``path``; BagError if the bag holds none.
+
+    No simulator is involved: the frames are the recorded clouds, the tool and walls the
+    recorded markers (:mod:`diffdesign_ros.bags.viz` reads both back).
+    """
+    from diffdesign_ros.bags import viz  # noqa: PLC0415
+
+    path = Path(path)
+    frames, stamps, scene, frame_id = [], [], None, ''
+    for _topic, msgtype, _t, raw, store in _read(path, True):
+        if msgtype not in (CLOUD_TYPE, MARKERS_TYPE):
+            continue
+        try:
+            msg = store.deserialize_cdr(raw, msgtype)
+            if msgtype == CLOUD_TYPE:
+                frames.append(viz.cloud_positions(msg)[0])
+                stamps.append(_stamp(msg.header))
+                frame_id = msg.header.frame_id
+            else:
+                scene = viz.marker_segments(msg)
+        except Exception as exc:  # noqa: BLE001 - any decode failure is a corrupt bag
+            raise BagError(f'{path}: cannot decode a {msgtype} message: {exc}') from None
+    if not frames or scene is None:
+        raise BagError(f'{path}: no recorded rollout ({CLOUD_TYPE} frames and a '
+                       f'{MARKERS_TYPE} scene); the design server records one at the end of '
+                       'a run that succeeded, unless its record_rollout is off')
+    order = np.argsort(stamps, kind='stable')
+    return RecordedRollout(np.stack(frames)[order], np.asarray(stamps, np.int64)[order],
+                           scene[0], scene[1], frame_id)

@@ -30,6 +30,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from diffdesign_ros.bags.fields import (
     candidates_fields,
     energies_fields,
@@ -56,6 +58,15 @@ DEFAULT_TOPICS = {
 }
 TOPIC_TYPES = {'goal': GOAL_TYPE, 'task': TASK_TYPE, 'candidates': DESIGNS_TYPE,
                'energies': ENERGIES_TYPE, 'result': RESULT_TYPE}
+#: The best design's rollout (:mod:`diffdesign_ros.bags.viz`), recorded at the end of a run
+#: that has one: what Foxglove and RViz show and ``diffdesign bag render`` draws.
+CLOUD_TYPE = 'sensor_msgs/msg/PointCloud2'
+MARKERS_TYPE = 'visualization_msgs/msg/MarkerArray'
+ROLLOUT_TOPICS = {'rollout_particles': '/design_server/rollout/particles',
+                  'rollout_markers': '/design_server/rollout/markers'}
+ROLLOUT_TYPES = {'rollout_particles': CLOUD_TYPE, 'rollout_markers': MARKERS_TYPE}
+#: Frame of the recorded rollout's clouds and markers.
+ROLLOUT_FRAME = 'world'
 
 #: ROS distribution recorded in the bag metadata: the one of the type store's base types.
 ROS_DISTRO = 'kilted'
@@ -128,6 +139,9 @@ ROLE_QOS = {
     'candidates': QosSpec(depth=100),
     'energies': QosSpec(depth=100),
     'result': QosSpec(depth=10, durability='transient_local'),
+    # a rollout's frames come in one burst; its scene is latched for a viewer that joins late
+    'rollout_particles': QosSpec(depth=200),
+    'rollout_markers': QosSpec(depth=1, durability='transient_local'),
 }
 
 
@@ -401,8 +415,9 @@ class RunRecorder:
         path: bag directory to create.
         spec: the run's :class:`~diffdesign_ros.optim.run.RunSpec`.
         run_id: the run's identifier (stored in ``custom_data``).
-        topics: topic names by role (``goal task candidates energies result``), default
-            :data:`DEFAULT_TOPICS`.
+        topics: topic names by role (``goal task candidates energies result`` and
+            ``rollout_particles rollout_markers``), default :data:`DEFAULT_TOPICS` and
+            :data:`ROLLOUT_TOPICS`.
         store: rosbags type store of the messages (default: this package's ``msg_defs/``).
         custom_data: more ``custom_data`` entries (e.g. the prior version that proposed the
             run's designs).
@@ -414,7 +429,7 @@ class RunRecorder:
                  custom_data: dict[str, str] | None = None) -> None:
         """Create the bag and write the goal and the task spec (flushed at once)."""
         self.spec = spec
-        self.topics = {**DEFAULT_TOPICS, **(topics or {})}
+        self.topics = {**DEFAULT_TOPICS, **ROLLOUT_TOPICS, **(topics or {})}
         self.bag = BagWriter(path, store=store, custom_data={
             **(custom_data or {}),
             'diffdesign.run_id': run_id, 'diffdesign.method': spec.method,
@@ -444,6 +459,31 @@ class RunRecorder:
 
     def on_iteration(self, progress) -> None:
         """Make the completed iteration durable (flush it to a new file)."""
+        self.bag.flush()
+
+    def on_rollout(self, rollout) -> None:
+        """Record the best design's rollout: its scene, then one cloud per frame.
+
+        ``rollout`` is an :class:`~diffdesign_ros.optim.run.BestRollout`. The markers are
+        stamped with the first frame; frame k ``k * frame_dt`` of simulated time later, so a
+        bag played at 1x shows the water move once.
+        """
+        from diffdesign_ros.bags import viz  # noqa: PLC0415
+        from diffdesign_ros.physics.kinematics import collider_segments  # noqa: PLC0415
+
+        for role, msgtype in ROLLOUT_TYPES.items():
+            if self.topics[role] not in self.bag.topics:
+                self.bag.add_topic(self.topics[role], msgtype, ROLE_QOS[role])
+        task = self.spec.resolve()
+        design = task.validate_designs(np.asarray(rollout.design, np.float64)[None])
+        segments = collider_segments(task, design)
+        self.bag.write(self.topics['rollout_markers'], viz.marker_fields(
+            task, segments, task.tool.n_segments, rollout.stamp_ns, ROLLOUT_FRAME),
+            rollout.stamp_ns)
+        stamps = viz.frame_stamps(rollout.stamp_ns, len(rollout.frames), rollout.frame_dt)
+        for frame, stamp in zip(rollout.frames, stamps, strict=True):
+            self.bag.write(self.topics['rollout_particles'],
+                           viz.cloud_fields(frame[None], stamp, ROLLOUT_FRAME), stamp)
         self.bag.flush()
 
     def on_result(self, result) -> None:

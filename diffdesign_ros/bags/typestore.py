@@ -157,7 +157,8 @@ def make_message(store, typename: str, values: dict | None = None):
     """Instantiate a rosbags message from nested field values (missing fields: zero/empty).
 
     ``values`` maps field names to plain Python values, arrays or nested dicts; arrays of base
-    types become numpy arrays of the field's dtype. Raises KeyError for an unknown field name.
+    types become numpy arrays of the field's dtype, sequences of messages take lists of dicts.
+    Raises KeyError for an unknown field name.
     """
     from rosbags.typesys.base import Nodetype  # noqa: PLC0415
 
@@ -172,11 +173,16 @@ def make_message(store, typename: str, values: dict | None = None):
             typ = rest[0]
             default = '' if typ == 'string' else (False if typ == 'bool' else 0)
             kwargs[field] = default if value is None else value
-        else:  # sequence / array of base types (the only kind these files use)
-            (sub_kind, (typ, _)), _count = rest
-            if sub_kind != Nodetype.BASE:
-                raise TypeError(f'{typename}.{field}: only arrays of base types are supported')
-            kwargs[field] = np.asarray([] if value is None else value, dtype=np.dtype(typ))
+        else:  # sequence / array: of base types (numpy) or of messages (a list)
+            (sub_kind, sub), _count = rest
+            if sub_kind == Nodetype.NAME:
+                kwargs[field] = [v if not isinstance(v, dict) else make_message(store, sub, v)
+                                 for v in (value or [])]
+            elif sub_kind == Nodetype.BASE:
+                kwargs[field] = np.asarray([] if value is None else value,
+                                           dtype=np.dtype(sub[0]))
+            else:
+                raise TypeError(f'{typename}.{field}: nested arrays are not supported')
     if values:
         raise KeyError(f'{typename} has no field(s) {", ".join(sorted(values))}')
     return store.types[typename](**kwargs)

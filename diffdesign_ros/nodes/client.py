@@ -84,9 +84,9 @@ def optimize(task: str, method: str = 'cem', budget: int = 256, *, seed: int = 0
         on_feedback: called with each feedback as a dict (iteration, calls_used, ...).
 
     The dict holds the result fields (``error_code``, ``error_msg``, ``best_design``,
-    ``best_energy``, ``calls_used``, ``iterations``, ``bag_path``), the goal ``status``
-    (``succeeded``, ``aborted``, ``canceled``) and every feedback received. Raises
-    ClientError if no server answers.
+    ``best_energy``, ``calls_used``, ``iterations``, ``bag_path``, ``rollout_calls``), the
+    goal ``status`` (``succeeded``, ``aborted``, ``canceled``) and every feedback received.
+    Raises ClientError if no server answers.
     """
     ensure_ros_environment()
     from action_msgs.msg import GoalStatus  # noqa: PLC0415
@@ -152,7 +152,7 @@ def optimize(task: str, method: str = 'cem', budget: int = 256, *, seed: int = 0
                     'best_energy': float(res.best_energy), 'calls_used': int(res.calls_used),
                     'gradient_calls': int(res.gradient_calls),
                     'iterations': int(res.iterations), 'bag_path': res.bag_path,
-                    'feedback': feedback}
+                    'rollout_calls': int(res.rollout_calls), 'feedback': feedback}
         finally:
             if bar is not None:
                 bar.close()

@@ -37,11 +37,26 @@ def _ros_value(current, value):
     return value
 
 
+def _element_class(msg, name: str):
+    """Return the message class of the elements of ``msg``'s sequence field ``name``."""
+    import importlib  # noqa: PLC0415
+
+    kind = msg.get_fields_and_field_types()[name]  # e.g. 'sequence<sensor_msgs/PointField>'
+    pkg, cls = kind.split('<', 1)[1].rstrip('>').split(',')[0].strip().split('/')
+    return getattr(importlib.import_module(f'{pkg}.msg'), cls)
+
+
 def fill(msg, fields: dict):
-    """Set ``msg``'s fields from nested dicts (numpy arrays become ``array.array``); return it."""
+    """Set ``msg``'s fields from nested dicts; return it.
+
+    Numpy arrays become ``array.array`` (or lists), lists of dicts sequences of messages.
+    """
     for name, value in fields.items():
         if isinstance(value, dict):
             fill(getattr(msg, name), value)
+        elif isinstance(value, list) and value and isinstance(value[0], dict):
+            cls = _element_class(msg, name)
+            setattr(msg, name, [fill(cls(), v) for v in value])
         else:
             setattr(msg, name, _ros_value(getattr(msg, name), value))
     return msg

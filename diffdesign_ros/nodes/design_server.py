@@ -6,7 +6,12 @@ Action ``optimize`` (diffdesign_msgs/action/Optimize): a goal names a task, a me
 method options (JSON). Each iteration asks the evaluator's ``evaluate`` service for the
 energies (Adam, energy-guided diffusion, the Adam refiner: and gradients) of the method's
 candidates, publishes feedback, and publishes and records the batches on ``~/candidates`` /
-``~/energies`` (plus ``~/goal``, ``~/task``, ``~/result``).
+``~/energies`` (plus ``~/goal``, ``~/task``, ``~/result``). At the end of a run that
+succeeded, the best design is simulated once more (``record_rollout``; outside the budget,
+counted in the result's ``rollout_calls``) and its frames are recorded and published as
+``~/rollout/particles`` (sensor_msgs/PointCloud2, one per frame, stamped at the simulated
+frame times) and ``~/rollout/markers`` (visualization_msgs/MarkerArray: tool, walls, goal
+region and points) in frame ``world``: what Foxglove and RViz show (config/).
 Invalid goals are accepted and then aborted with an error code and message (nav2 style), so
 the caller always learns why; a goal refused before it runs leaves no bag. Checks, in order,
 before anything runs (the first that fails answers):
@@ -56,6 +61,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 from diffdesign_msgs.action import Optimize
 from diffdesign_msgs.msg import DesignBatch, EnergyBatch, TaskSpec
 from diffdesign_msgs.srv import Evaluate, SampleDesigns
@@ -63,9 +69,11 @@ from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.task import Future
+from sensor_msgs.msg import PointCloud2
+from visualization_msgs.msg import MarkerArray
 
 from diffdesign_ros.backends import BACKENDS
-from diffdesign_ros.bags import fields
+from diffdesign_ros.bags import fields, viz
 from diffdesign_ros.bags import recorder as rec
 from diffdesign_ros.diffusion.prior import (
     WEIGHTS_DIR,
@@ -102,6 +110,7 @@ from diffdesign_ros.optim.run import (
     new_run_id,
     run_optimization,
 )
+from diffdesign_ros.physics.kinematics import collider_segments
 
 #: Largest ``n`` a SampleDesigns request may ask for.
 MAX_SAMPLES = 4096
@@ -136,10 +145,10 @@ class _Refused(Exception):
 
 
 class _Publisher:
-    """Run observer: publishes the batches and feedback of one goal."""
+    """Run observer: publishes the batches, feedback and best rollout of one goal."""
 
-    def __init__(self, node, spec, goal_handle) -> None:
-        self.node, self.spec, self.goal_handle = node, spec, goal_handle
+    def __init__(self, node, spec, task, goal_handle) -> None:
+        self.node, self.spec, self.task, self.goal_handle = node, spec, task, goal_handle
 
     def on_candidates(self, batch) -> None:
         self.node.pubs['candidates'].publish(
@@ -154,6 +163,28 @@ class _Publisher:
             iteration=p.iteration, calls_used=p.calls_used, best_energy=p.best_energy,
             mean_energy=p.mean_energy))
 
+    def on_rollout(self, rollout) -> None:
+        """Publish the scene, then the frames paced at the simulated frame interval.
+
+        Paced in a thread of its own (the run's result does not wait for it), so a live
+        viewer sees the water move; the bag holds the same messages with the same stamps.
+        """
+        segments = collider_segments(self.task, rollout.design[None])
+        self.node.pubs['rollout_markers'].publish(fill(MarkerArray(), viz.marker_fields(
+            self.task, segments, self.task.tool.n_segments, rollout.stamp_ns,
+            rec.ROLLOUT_FRAME)))
+        stamps = viz.frame_stamps(rollout.stamp_ns, len(rollout.frames), rollout.frame_dt)
+        pub = self.node.pubs['rollout_particles']
+
+        def pace() -> None:
+            start = time.monotonic()
+            for k, (frame, stamp) in enumerate(zip(rollout.frames, stamps, strict=True)):
+                time.sleep(max(0.0, start + k * rollout.frame_dt - time.monotonic()))
+                pub.publish(fill(PointCloud2(), viz.cloud_fields(frame[None], stamp,
+                                                                 rec.ROLLOUT_FRAME)))
+
+        threading.Thread(target=pace, name='rollout-publisher', daemon=True).start()
+
     def on_result(self, result) -> None:
         pass  # the node publishes the result after the bag holds it
 
@@ -167,6 +198,10 @@ class DesignServerNode(Node):
         self.bag_dir = Path(declare(self, 'bag_dir', 'bags',
                                     'directory of the run bags (relative: to the cwd)'))
         self.record = declare(self, 'record', True, 'record every run to a bag')
+        declare(self, 'record_rollout', True,
+                "re-simulate each successful run's best design once (outside its budget; the "
+                "result's rollout_calls) and publish and record its frames on ~/rollout/*; "
+                'read at each goal (may be set while the node runs)', read_only=False)
         self.service_name = declare(self, 'evaluate_service', 'evaluate',
                                     'evaluate service of the evaluator node')
         self.timeout = declare(self, 'evaluate_timeout', 600.0,
@@ -204,8 +239,9 @@ class DesignServerNode(Node):
                                            callback_group=group, qos_profile=service_qos())
         # The QoS the bag records for each role is the QoS of its publisher here.
         types = {'goal': Optimize.Goal, 'task': TaskSpec, 'candidates': DesignBatch,
-                 'energies': EnergyBatch, 'result': Optimize.Result}
-        self.pubs = {role: self.create_publisher(cls, f'~/{role}',
+                 'energies': EnergyBatch, 'result': Optimize.Result,
+                 'rollout_particles': PointCloud2, 'rollout_markers': MarkerArray}
+        self.pubs = {role: self.create_publisher(cls, '~/' + role.replace('_', '/'),
                                                  qos_profile(rec.ROLE_QOS[role]))
                      for role, cls in types.items()}
         self._active: set[str] = set()
@@ -252,8 +288,9 @@ class DesignServerNode(Node):
             except ServiceCallError as exc:
                 raise EvaluationError(str(exc)) from None
 
-        def call(designs, iteration, want_gradient: bool):
-            req = Evaluate.Request(task=task_msg, want_gradient=want_gradient)
+        def call(designs, iteration, want_gradient: bool, return_frames: bool = False):
+            req = Evaluate.Request(task=task_msg, want_gradient=want_gradient,
+                                   return_frames=return_frames)
             # the run id lets the evaluator serve goals first come, first served
             fill(req.designs, fields.designs_fields(designs, run_id=run_id, iteration=iteration))
             req.designs.task = task_msg
@@ -271,7 +308,16 @@ class DesignServerNode(Node):
             resp = call(designs, iteration, True)
             return list(resp.energies), list(resp.gradients), int(resp.simulator_calls)
 
-        return evaluate, evaluate_grad
+        def rollout(designs):
+            resp = call(designs, 0, False, return_frames=True)
+            frames = np.asarray(resp.frames, np.float32)
+            shape = (int(resp.n_frames), int(resp.n_particles), 2)
+            if frames.size != math.prod(shape):
+                raise EvaluationError(f'evaluator returned {frames.size} frame values, '
+                                      f'not {shape}')
+            return frames.reshape(shape), int(resp.simulator_calls)
+
+        return evaluate, evaluate_grad, rollout
 
     # ----------------------------------------------------------- the action
     async def execute(self, goal_handle):
@@ -372,7 +418,7 @@ class DesignServerNode(Node):
 
     def _run(self, goal_handle, spec, task, run_id: str, version=None):
         topics = {role: pub.topic_name for role, pub in self.pubs.items()}
-        observers = [_Publisher(self, spec, goal_handle)]
+        observers = [_Publisher(self, spec, task, goal_handle)]
         bag_path = ''
         if self.record:
             prior = {} if version is None else {
@@ -393,10 +439,11 @@ class DesignServerNode(Node):
         def should_stop() -> bool:
             return goal_handle.is_cancel_requested or self._stopping.is_set()
 
-        evaluate, evaluate_grad = self._evaluate(spec, should_stop, run_id)
+        evaluate, evaluate_grad, rollout = self._evaluate(spec, should_stop, run_id)
         result = run_optimization(
             spec, task, evaluate, evaluate_grad=evaluate_grad, observers=tuple(observers),
-            run_id=run_id, should_stop=should_stop, max_budget=self.max_budget)
+            run_id=run_id, should_stop=should_stop, max_budget=self.max_budget,
+            rollout=rollout if self.get_parameter('record_rollout').value else None)
         out = fill(R(), fields.result_fields(result, bag_path))
         out.error_msg = bounded(out.error_msg)
         self.pubs['result'].publish(out)

@@ -9,9 +9,11 @@
   join and leave the pool by themselves). Shards of at most ``shard_size`` designs go to the
   simulators that are up; a shard whose simulator disappears or times out is re-run on
   another one, and the energies come back in design order (:mod:`diffdesign_ros.nodes.pool`).
-  ``mode: in_process`` rolls out in this process (no DDS hop). Gradients (``want_gradient``:
-  ``energy_and_grad`` of the backend, exact through the ground truth's differentiable MPM or
-  through the learned model) are computed in this process, one batch at a time.
+  ``mode: in_process`` rolls out in this process (no DDS hop). ``return_frames`` brings
+  every frame of each rollout back (the design server's recorded rollout). Gradients
+  (``want_gradient``: ``energy_and_grad`` of the backend, exact through the ground truth's
+  differentiable MPM or through the learned model) are computed in this process, one batch
+  at a time.
 
 No executor thread waits for a simulator: ``evaluate`` is an ``async`` callback that awaits
 the pool, so any number of concurrent requests is queued, never deadlocked.
@@ -47,6 +49,7 @@ from diffdesign_ros.nodes.common import (
     task_of,
 )
 from diffdesign_ros.nodes.pool import ArrivalOrder, Pool, ShardFailed, WorkerDown
+from diffdesign_ros.physics.energy import energy
 
 MODES = ('ros', 'in_process')
 SCHEDULING = ('goals', 'batches')
@@ -70,6 +73,7 @@ class _Request(NamedTuple):
     backend: str
     want_gradient: bool
     priority: int = 0  # the pool's order: the arrival number of the request's run
+    return_frames: bool = False  # every frame of each rollout comes back too
 
 
 def matches(name: str, patterns: list[str]) -> bool:
@@ -153,7 +157,7 @@ class EvaluatorNode(Node):
 
     def _remote_call(self, client):
         def call(payload, designs):
-            req = Simulate.Request(task=payload.task_msg, return_frames=False)
+            req = Simulate.Request(task=payload.task_msg, return_frames=payload.return_frames)
             fill(req.designs, designs_fields(designs))
             try:
                 resp = call_service(client, req, self.timeout, wait_for_server=0.0)
@@ -161,7 +165,11 @@ class EvaluatorNode(Node):
                 raise WorkerDown(str(exc)) from None
             if resp.error_code != Simulate.Response.NONE:
                 raise ShardFailed(int(resp.error_code), resp.error_msg)
-            return {'energies': np.asarray(resp.energies, np.float64)}
+            out = {'energies': np.asarray(resp.energies, np.float64)}
+            if payload.return_frames:
+                out['frames'] = np.asarray(resp.frames, np.float32).reshape(
+                    len(designs), int(resp.n_frames), int(resp.n_particles), 2)
+            return out
         return call
 
     def _rollout_here(self, payload, designs):
@@ -176,10 +184,14 @@ class EvaluatorNode(Node):
             e, g = sim.energy_and_grad(task, designs)
             return {'energies': np.asarray(e, np.float64),
                     'gradients': np.asarray(g, np.float64)}
+        if payload.return_frames:
+            roll = sim.rollout(task, designs, return_frames=True)
+            return {'energies': np.asarray(energy(task, roll.final_positions), np.float64),
+                    'frames': np.swapaxes(roll.frames, 0, 1)}  # [B, T, N, 2]
         return {'energies': np.asarray(sim.energy(task, designs), np.float64)}
 
     # ----------------------------------------------------------- the evaluation
-    def check(self, task_msg, batch_msg, want_gradient: bool):
+    def check(self, task_msg, batch_msg, want_gradient: bool, return_frames: bool = False):
         """Validate a request; return ``(_Request, designs [B, D])`` or raise."""
         try:
             task = task_of(task_msg)
@@ -200,8 +212,12 @@ class EvaluatorNode(Node):
         if want_gradient and not has_gradients(backend):
             raise EvaluationFailed(codes.INVALID_REQUEST, f'backend {backend!r} has no '
                                    'gradients (energy_and_grad)')
+        if want_gradient and return_frames:
+            raise EvaluationFailed(codes.INVALID_REQUEST, 'return_frames and want_gradient '
+                                   'cannot be asked together')
         priority = self.arrival(batch_msg.run_id) if self.scheduling == 'goals' else 0
-        return _Request(task_msg, task, backend, want_gradient, priority), designs
+        return _Request(task_msg, task, backend, want_gradient, priority,
+                        return_frames), designs
 
     def submit(self, payload, designs, done) -> None:
         """Queue a checked batch on the pool that computes it; ``done(batch)`` later."""
@@ -214,7 +230,8 @@ class EvaluatorNode(Node):
         """Answer an Evaluate request: the energies (and gradients) of its designs."""
         want_gradient = bool(req.want_gradient)
         try:
-            payload, designs = self.check(req.task, req.designs, want_gradient)
+            payload, designs = self.check(req.task, req.designs, want_gradient,
+                                          bool(req.return_frames))
         except EvaluationFailed as exc:
             resp.error_code, resp.error_msg = exc.code, str(exc)
             return resp
@@ -235,6 +252,10 @@ class EvaluatorNode(Node):
                   'simulator_calls': len(designs)}
         if want_gradient:
             fields['gradients'] = batch.results['gradients'].reshape(-1)
+        if payload.return_frames:
+            frames = batch.results['frames']  # [B, T, N, 2]
+            fields.update(n_frames=frames.shape[1], n_particles=frames.shape[2],
+                          frames=frames.reshape(-1))
         return fill(resp, fields)
 
     def on_designs(self, msg) -> None:

@@ -21,6 +21,11 @@ from pathlib import Path
 NODES = ('simulator', 'evaluator', 'design_server')
 
 
+def _kind(name: str) -> str:
+    """Return the node kind of process ``name`` (pool members are simulators)."""
+    return 'simulator' if name.startswith('simulator') else name
+
+
 def pool_member(k: int) -> str:
     """Process name of the k-th simulator (1-based): ``simulator``, ``simulator_2``, ..."""
     return 'simulator' if k == 1 else f'simulator_{k}'
@@ -43,6 +48,8 @@ class NodeGraph:
             runs and writes new prior versions); the design server's ``prior_dir`` is then
             the trainer's ``weights_dir`` (unless its own ``-p prior_dir:=...`` says otherwise),
             so each goal takes the newest version.
+        foxglove: also run the ``foxglove_bridge`` node, a Foxglove WebSocket server on this
+            port (0: any free port, which it logs) for the run topics and simulator states.
 
     """
 
@@ -50,13 +57,17 @@ class NodeGraph:
                  extra_ros_args: dict[str, list[str]] | None = None,
                  log_dir: str | Path | None = None, echo: bool = True,
                  env: dict[str, str] | None = None, cwd: str | Path | None = None,
-                 simulators: int = 1, trainer: bool = False) -> None:
+                 simulators: int = 1, trainer: bool = False,
+                 foxglove: int | None = None) -> None:
         """Configure the graph; :meth:`start` starts it."""
         if simulators < 1:
             raise ValueError(f'simulators must be >= 1, got {simulators}')
         self.names = [pool_member(k) for k in range(1, simulators + 1)] + list(NODES[1:])
         if trainer:
             self.names.append('prior_trainer')
+        if foxglove is not None:
+            self.names.append('foxglove_bridge')
+
         from diffdesign_ros.nodes.common import default_params_file  # noqa: PLC0415
 
         self.params_file = Path(params_file) if params_file else default_params_file()
@@ -64,6 +75,9 @@ class NodeGraph:
         if trainer:  # first, so that the caller's own -p prior_dir wins
             self.extra['design_server'] = ['-p', f'prior_dir:={self.trainer_weights_dir()}',
                                            *self.extra.get('design_server', [])]
+        if foxglove is not None:
+            self.extra['foxglove_bridge'] = ['-p', f'port:={int(foxglove)}',
+                                             *self.extra.get('foxglove_bridge', [])]
         self.log_dir = Path(log_dir) if log_dir else None
         self.echo = echo
         self.env = dict(os.environ if env is None else env)
@@ -90,7 +104,7 @@ class NodeGraph:
 
     def command(self, name: str) -> list[str]:
         """Return the command line of process ``name`` (a node, or a pool member)."""
-        node = 'simulator' if name.startswith('simulator') else name
+        node = _kind(name)
         cmd = [sys.executable, '-u', '-m', f'diffdesign_ros.nodes.{node}_node', '--ros-args']
         if self.params_file:
             cmd += ['--params-file', str(self.params_file)]

@@ -21,13 +21,14 @@ from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import MarkerArray
 
 from diffdesign_ros.backends import BACKENDS, make_simulator
+from diffdesign_ros.bags import viz
 from diffdesign_ros.malloc import map_large_blocks
-from diffdesign_ros.nodes import viz
 from diffdesign_ros.nodes.common import (
     as_array,
     bounded,
     declare,
     designs_array,
+    fill,
     service_qos,
     task_of,
 )
@@ -128,15 +129,16 @@ class SimulatorNode(Node):
         return resp
 
     def publish_rollout(self, task, roll) -> None:
-        """Markers, then clouds stamped request time + the frame's simulated time."""
-        from rclpy.duration import Duration  # noqa: PLC0415
+        """Markers, then clouds stamped request time + the frame's simulated time.
 
-        now = self.get_clock().now()
-        self.markers.publish(viz.markers(task, roll.segments, roll.n_tool_segments,
-                                         self.frame_id, now.to_msg(), self.spacing))
+        The builders are the recorded rollout's (:mod:`diffdesign_ros.bags.viz`).
+        """
+        now = self.get_clock().now().nanoseconds
+        self.markers.publish(fill(MarkerArray(), viz.marker_fields(
+            task, roll.segments, roll.n_tool_segments, now, self.frame_id, self.spacing)))
         frames = roll.frames if roll.frames is not None else roll.final_positions[None]
         frame_s = task.sim.frames * task.sim.frame_dt / max(1, len(frames) - 1)
+        stamps = viz.frame_stamps(now, len(frames), frame_s)
         for k in [*range(0, len(frames) - 1, self.stride), len(frames) - 1]:
-            stamp = (now + Duration(nanoseconds=int(k * frame_s * 1e9))).to_msg()
-            self.particles.publish(viz.point_cloud(frames[k], self.frame_id, stamp,
-                                                   self.spacing))
+            self.particles.publish(fill(PointCloud2(), viz.cloud_fields(
+                frames[k], stamps[k], self.frame_id, self.spacing)))

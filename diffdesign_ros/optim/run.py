@@ -145,6 +145,7 @@ class Energies:
         compute_seconds: wall-clock seconds of the evaluation.
         stamp_ns: wall-clock time the energies arrived [ns since the epoch].
         gradient_calls: how many of ``simulator_calls`` were gradient evaluations.
+        best_energy: lowest energy of the run up to and including this batch.
 
     """
 
@@ -155,6 +156,31 @@ class Energies:
     compute_seconds: float
     stamp_ns: int
     gradient_calls: int = 0
+    best_energy: float = float('nan')
+
+
+@dataclass(frozen=True)
+class BestRollout:
+    """The rollout of a run's best design, simulated once more at the end for viewers.
+
+    Attributes:
+        run_id: identifier of the run.
+        design: float64 ``[D]``, the run's best design.
+        frames: fluid positions of every frame, float32 ``[F + 1, N, 2]`` (the initial one
+            first).
+        frame_dt: simulated seconds between two frames.
+        stamp_ns: wall-clock time the frames arrived [ns since the epoch]: the first frame's
+            stamp; frame k is stamped ``stamp_ns + k * frame_dt``.
+        simulator_calls: rollouts it cost (outside the run's budget).
+
+    """
+
+    run_id: str
+    design: np.ndarray
+    frames: np.ndarray
+    frame_dt: float
+    stamp_ns: int
+    simulator_calls: int
 
 
 @dataclass(frozen=True)
@@ -185,6 +211,8 @@ class RunResult:
         iterations: iterations completed (proposal and energies both done).
         stamp_ns: wall-clock end of the run [ns since the epoch].
         gradient_calls: how many of ``calls_used`` were gradient evaluations.
+        rollout_calls: rollouts spent on the best design's recorded rollout (not part of
+            ``calls_used`` or the budget; 0 without one).
 
     """
 
@@ -197,6 +225,7 @@ class RunResult:
     iterations: int
     stamp_ns: int
     gradient_calls: int = 0
+    rollout_calls: int = 0
 
 
 class RunObserver(Protocol):
@@ -215,10 +244,17 @@ class RunObserver(Protocol):
         """Handle the end of the run (any status)."""
 
 
+#: Optional observer method: ``on_rollout(BestRollout)``, called before ``on_result`` when the
+#: run was given a ``rollout`` function and succeeded with a best design.
+ON_ROLLOUT = 'on_rollout'
+
+
 #: ``evaluate(designs [B, D], iteration) -> (energies [B], simulator_calls)``
 Evaluate = Callable[[np.ndarray, int], tuple[np.ndarray, int]]
 #: ``evaluate_grad(designs [B, D], iteration) -> (energies [B], dE/dx [B, D], calls)``
 EvaluateGrad = Callable[[np.ndarray, int], tuple[np.ndarray, np.ndarray, int]]
+#: ``rollout(designs [1, D]) -> (frames [F + 1, N, 2], simulator_calls)``
+RolloutFn = Callable[[np.ndarray], tuple[np.ndarray, int]]
 
 
 def validate_budget(budget: int, max_budget: int = DEFAULT_MAX_BUDGET) -> int:
@@ -329,7 +365,8 @@ def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate | None, *,
                      evaluate_grad: EvaluateGrad | None = None,
                      observers: tuple[RunObserver, ...] = (), run_id: str | None = None,
                      should_stop: Callable[[], bool] = lambda: False,
-                     max_budget: int = DEFAULT_MAX_BUDGET) -> RunResult:
+                     max_budget: int = DEFAULT_MAX_BUDGET,
+                     rollout: RolloutFn | None = None) -> RunResult:
     """Run ``spec.method`` on ``task`` until the budget is spent, a stop or a failure.
 
     Batches a method asks gradients for (Adam; energy-guided diffusion) are evaluated with
@@ -340,6 +377,11 @@ def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate | None, *,
     ``should_stop()`` (checked before each iteration) and an evaluate that raises
     ``EvaluationCanceled`` end it with ``'canceled'``. Either way
     the result holds the best design so far, and observers get ``on_result``.
+
+    With ``rollout``, a run that succeeded simulates its best design once more, outside the
+    budget (``RunResult.rollout_calls``), and observers with ``on_rollout`` get the frames
+    (:class:`BestRollout`) before the result; a rollout that fails leaves the run succeeded
+    and says so in its message.
     """
     method = _method_of(spec.method)
     budget = validate_budget(spec.budget, max_budget)
@@ -386,21 +428,51 @@ def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate | None, *,
         seconds = time.perf_counter() - start
         calls += int(used)
         grad_total += grad_calls
-        batch = Energies(run_id, iteration, energies, int(used), seconds, time.time_ns(),
-                         grad_calls)
-        for obs in observers:
-            obs.on_energies(batch)
-        state = method.tell(state, designs, energies, grads)
         i = int(np.argmin(energies))
         if energies[i] < best_e:
             best_x, best_e = designs[i].copy(), float(energies[i])
+        batch = Energies(run_id, iteration, energies, int(used), seconds, time.time_ns(),
+                         grad_calls, best_e)
+        for obs in observers:
+            obs.on_energies(batch)
+        state = method.tell(state, designs, energies, grads)
         iteration += 1
         progress = Progress(iteration, calls, best_e, float(energies.mean()))
         for obs in observers:
             obs.on_iteration(progress)
 
+    rollout_calls = 0
+    if rollout is not None and status == SUCCEEDED and best_x.size:
+        try:
+            frames, rollout_calls = _best_rollout(task, rollout, best_x)
+        except (EvaluationError, EvaluationCanceled) as exc:
+            note = f'best design not re-simulated: {exc}'
+            message = f'{message}; {note}' if message else note
+        else:
+            event = BestRollout(run_id, best_x, frames, _frame_dt(task, len(frames)),
+                                time.time_ns(), rollout_calls)
+            for obs in observers:
+                if hasattr(obs, ON_ROLLOUT):
+                    obs.on_rollout(event)
     result = RunResult(run_id, status, message, best_x, best_e, calls, iteration,
-                       time.time_ns(), grad_total)
+                       time.time_ns(), grad_total, rollout_calls)
     for obs in observers:
         obs.on_result(result)
     return result
+
+
+def _frame_dt(task: Task, n_frames: int) -> float:
+    """Return the simulated seconds between ``n_frames`` frames of a task's rollout."""
+    return task.sim.frames * task.sim.frame_dt / max(1, n_frames - 1)
+
+
+def _best_rollout(task: Task, rollout: RolloutFn, design: np.ndarray):
+    """``(frames float32 [F + 1, N, 2], calls)`` of ``design``; EvaluationError if malformed."""
+    frames, used = rollout(design[None])
+    frames = np.asarray(frames, np.float32)
+    if frames.ndim != 3 or frames.shape[-1] != 2 or len(frames) < 1:
+        raise EvaluationError(f'rollout frames must have shape [F + 1, N, 2], got '
+                              f'{frames.shape}')
+    if not np.isfinite(frames).all():
+        raise EvaluationError('rollout frames are not finite')
+    return frames, int(used)

@@ -16,3 +16,8 @@ uint32 simulator_calls
 float64 compute_seconds
 # Of simulator_calls, how many were gradient evaluations dE/dx (Adam); 0 for CEM and random.
 uint32 gradient_calls
+# Lowest energy of the run up to and including this batch (the design server's topic; the
+# evaluator's own topic, which knows no run, gives the lowest energy of this batch).
+float64 best_energy
+# Mean energy of this batch.
+float64 mean_energy
