@@ -168,8 +168,27 @@ def cmd_up(args: argparse.Namespace) -> int:
 
     return run_until_interrupted(NodeGraph(args.params_file, log_dir=args.log_dir,
                                            simulators=args.simulators, trainer=args.trainer,
-                                           foxglove=args.foxglove))
+                                           foxglove=args.foxglove,
+                                           discovery_server=args.discovery_server,
+                                           only=args.only))
 
+
+def cmd_discovery_server(args: argparse.Namespace) -> int:
+    """Run the Fast DDS Discovery Server of the pinned wheels until Ctrl-C."""
+    import signal  # noqa: PLC0415
+
+    from diffdesign_ros.nodes.discovery import DiscoveryServer  # noqa: PLC0415
+
+    server = DiscoveryServer(args.address)
+    print(f'diffdesign: discovery server on UDP {server.address}; give every node '
+          f'ROS_DISCOVERY_SERVER={server.address} (diffdesign up --discovery-server '
+          f'{server.address}); Ctrl-C stops it', file=sys.stderr)
+    with server:
+        try:
+            return server.proc.wait()
+        except KeyboardInterrupt:
+            server.kill(signal.SIGINT)
+            return 0
 
 
 def _json_object(text: str | None, flag: str) -> dict | None:
@@ -747,8 +766,29 @@ def _add_ros_parsers(sub) -> None:
                    'it is viewed. Foxglove app -> Open connection -> Foxglove WebSocket -> '
                    'ws://HOST:PORT (host: foxglove_bridge in the params file, default '
                    '127.0.0.1)')
+    p.add_argument('--discovery-server', metavar='HOST[:PORT]',
+                   help='find the graph only through this Fast DDS Discovery Server (see '
+                   '`diffdesign discovery-server`; port 11811 if omitted): every node gets '
+                   'ROS_DISCOVERY_SERVER, the evaluator runs as a super client, multicast '
+                   'discovery is off. For hosts or subnets without multicast '
+                   '(docs/simulator-pool.md)')
+    p.add_argument('--only', nargs='+', metavar='NODE',
+                   choices=['simulator', 'evaluator', 'design_server', 'prior_trainer',
+                            'foxglove_bridge'],
+                   help='run only these nodes, e.g. `--only simulator --simulators 4` on a '
+                   'simulator host')
     p.set_defaults(func=cmd_up)
 
+    p = sub.add_parser('discovery-server',
+                       help='run a Fast DDS Discovery Server until Ctrl-C',
+                       description='Run the fast-discovery-server of the pinned Fast DDS '
+                       'wheels (with the library path they need) on UDP HOST:PORT. Nodes '
+                       'started with `diffdesign up --discovery-server HOST:PORT` (or '
+                       'ROS_DISCOVERY_SERVER=HOST:PORT) find each other through it alone; it '
+                       'may be killed and started again while they run.')
+    p.add_argument('address', nargs='?', default='0.0.0.0:11811', metavar='HOST[:PORT]',
+                   help='address to listen on (default 0.0.0.0:11811: every interface)')
+    p.set_defaults(func=cmd_discovery_server)
 
     p = sub.add_parser('optimize', help='run an optimisation through the design server',
                        description='Send an Optimize action goal to the design server, show '

@@ -50,6 +50,13 @@ class NodeGraph:
             so each goal takes the newest version.
         foxglove: also run the ``foxglove_bridge`` node, a Foxglove WebSocket server on this
             port (0: any free port, which it logs) for the run topics and simulator states.
+        discovery_server: ``HOST[:PORT]`` of a Fast DDS Discovery Server: every node finds
+            the graph only through it (``nodes/discovery.py``; the evaluator as a super
+            client, so that it sees the simulators' services).
+        only: run only these kinds of node (``simulator``, ``evaluator``, ``design_server``,
+            ``prior_trainer``, ``foxglove_bridge``), e.g. the simulators of one host.
+        prefix: command prefix of every node (a launch prefix, e.g. ``['nice']`` or
+            ``['ip', 'netns', 'exec', 'sims']``).
 
     """
 
@@ -58,7 +65,9 @@ class NodeGraph:
                  log_dir: str | Path | None = None, echo: bool = True,
                  env: dict[str, str] | None = None, cwd: str | Path | None = None,
                  simulators: int = 1, trainer: bool = False,
-                 foxglove: int | None = None) -> None:
+                 foxglove: int | None = None, discovery_server: str | None = None,
+                 only: tuple[str, ...] | list[str] | None = None,
+                 prefix: list[str] | None = None) -> None:
         """Configure the graph; :meth:`start` starts it."""
         if simulators < 1:
             raise ValueError(f'simulators must be >= 1, got {simulators}')
@@ -67,7 +76,19 @@ class NodeGraph:
             self.names.append('prior_trainer')
         if foxglove is not None:
             self.names.append('foxglove_bridge')
+        if only is not None:
+            kinds = (*NODES, 'prior_trainer', 'foxglove_bridge')
+            unknown = sorted(set(only) - set(kinds))
+            if unknown or not only:
+                raise ValueError(f'only: unknown or no node kind(s) {unknown}; known: '
+                                 f'{", ".join(kinds)}')
+            self.names = [n for n in self.names if _kind(n) in only]
+        if discovery_server is not None:
+            from diffdesign_ros.nodes.discovery import parse_address  # noqa: PLC0415
 
+            parse_address(discovery_server)  # a bad address fails here, not in every node
+        self.discovery_server = discovery_server
+        self.prefix = list(prefix or [])
         from diffdesign_ros.nodes.common import default_params_file  # noqa: PLC0415
 
         self.params_file = Path(params_file) if params_file else default_params_file()
@@ -105,7 +126,8 @@ class NodeGraph:
     def command(self, name: str) -> list[str]:
         """Return the command line of process ``name`` (a node, or a pool member)."""
         node = _kind(name)
-        cmd = [sys.executable, '-u', '-m', f'diffdesign_ros.nodes.{node}_node', '--ros-args']
+        cmd = [*self.prefix, sys.executable, '-u', '-m', f'diffdesign_ros.nodes.{node}_node',
+               '--ros-args']
         if self.params_file:
             cmd += ['--params-file', str(self.params_file)]
         if name != node:
@@ -129,9 +151,17 @@ class NodeGraph:
             self._spawn(name)
         return self
 
+    def env_of(self, name: str) -> dict[str, str]:
+        """Return the environment of process ``name``."""
+        if self.discovery_server is None:
+            return self.env
+        from diffdesign_ros.nodes.discovery import client_env  # noqa: PLC0415
+
+        return client_env(self.env, self.discovery_server, _kind(name))
+
     def _spawn(self, name: str, mode: str = 'w') -> None:
         proc = subprocess.Popen(self.command(name), stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, env=self.env, cwd=self.cwd,
+                                stderr=subprocess.STDOUT, env=self.env_of(name), cwd=self.cwd,
                                 start_new_session=True)
         self.procs[name] = proc
         t = threading.Thread(target=self._pump, args=(name, proc, mode), daemon=True)
