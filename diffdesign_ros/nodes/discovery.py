@@ -90,7 +90,7 @@ class DiscoveryServer:
         address: ``HOST[:PORT]`` to listen on (an address of this host; port 11811 if
             omitted).
         prefix: command prefix (e.g. ``['ip', 'netns', 'exec', 'ns1']``).
-        log: file the server's output goes to (default: discarded).
+        log: file the server's output goes to (default: this process's output).
 
     """
 
@@ -114,7 +114,7 @@ class DiscoveryServer:
 
     def start(self) -> DiscoveryServer:
         """Start the server (after :meth:`kill`: start it again)."""
-        out = open(self.log, 'a') if self.log else subprocess.DEVNULL  # noqa: SIM115
+        out = open(self.log, 'a') if self.log else None  # noqa: SIM115
         self.proc = subprocess.Popen(self.command(), stdout=out, stderr=subprocess.STDOUT,
                                      env=server_env(), start_new_session=True)
         return self
