@@ -132,8 +132,20 @@ def test_the_mcap_library_decodes_clouds_and_markers_a_viewer_needs(recorded):
 
 
 def assert_viewable_rollout(bag, task) -> None:
-    """Check the rollout of ``bag`` with the mcap library: what Foxglove and RViz need."""
+    """Check the rollout of ``bag`` with the mcap library and AnyReader: what viewers need."""
     from mcap_ros2.reader import read_ros2_messages
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic in (CLOUD, MARKERS)]
+        types = {c.topic: c.msgtype for c in conns}
+        counts = {c.topic: c.msgcount for c in conns}
+        first = next(reader.deserialize(raw, c.msgtype)
+                     for c, _, raw in reader.messages([x for x in conns if x.topic == CLOUD]))
+    assert types == {CLOUD: 'sensor_msgs/msg/PointCloud2',
+                     MARKERS: 'visualization_msgs/msg/MarkerArray'}
+    assert counts == {CLOUD: task.sim.frames + 1, MARKERS: 1}
+    assert [f.name for f in first.fields][:3] == ['x', 'y', 'z']
 
     (file,) = glob.glob(str(bag / '*.mcap'))
     clouds, markers = [], []
