@@ -13,8 +13,6 @@ Needs root and ``ip netns`` (skipped without them); the namespaces are removed a
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
 import sys
 import time
@@ -23,52 +21,24 @@ from pathlib import Path
 import pytest
 from rosutil import ROOT, dds_env, run_domain
 
+from diffdesign_ros.benchmarks import netns
 from diffdesign_ros.nodes.discovery import DiscoveryServer, client_env, parse_address
 from diffdesign_ros.nodes.launcher import NodeGraph
 
 CHILD = ROOT / 'test' / 'ros_child.py'
 
 
-def _ip(*args: str) -> None:
-    subprocess.run(['ip', *args], check=True, capture_output=True, text=True)
-
-
-def _netns_available() -> bool:
-    if os.geteuid() != 0 or shutil.which('ip') is None:
-        return False
-    probe = f'ddprobe{os.getpid()}'
-    ok = subprocess.run(['ip', 'netns', 'add', probe], capture_output=True).returncode == 0
-    subprocess.run(['ip', 'netns', 'del', probe], capture_output=True)
-    return ok
-
-
-pytestmark = pytest.mark.skipif(not _netns_available(), reason='needs root and ip netns')
+pytestmark = pytest.mark.skipif(not netns.available(), reason='needs root and ip netns')
 
 
 @pytest.fixture(scope='module')
 def hosts():
     """Two namespaces joined by a veth pair; ``{'graph': (ns, ip), 'sims': (ns, ip)}``."""
-    tag, net = os.getpid() % 100000, 10 + run_domain(3) % 240
-    a, b = f'ddg{tag}', f'dds{tag}'
-    made = []
-    try:
-        for ns in (a, b):
-            _ip('netns', 'add', ns)
-            made.append(ns)
-        _ip('link', 'add', f'vg{tag}', 'type', 'veth', 'peer', 'name', f'vs{tag}')
-        for ns, dev, host in ((a, f'vg{tag}', 1), (b, f'vs{tag}', 2)):
-            _ip('link', 'set', dev, 'netns', ns)
-            _ip('-n', ns, 'addr', 'add', f'10.201.{net}.{host}/24', 'dev', dev)
-            _ip('-n', ns, 'link', 'set', dev, 'up')
-            _ip('-n', ns, 'link', 'set', 'lo', 'up')
-        yield {'graph': (a, f'10.201.{net}.1'), 'sims': (b, f'10.201.{net}.2')}
-    finally:
-        for ns in made:  # removes the veth pair with them
-            subprocess.run(['ip', 'netns', 'del', ns], capture_output=True)
+    with netns.two_hosts(10 + run_domain(3) % 240) as made:
+        yield made
 
 
-def _in(ns: str) -> list[str]:
-    return ['ip', 'netns', 'exec', ns]
+_in = netns.exec_prefix
 
 
 def _wait_log(path: Path, text: str, timeout: float, graphs=()) -> None:

@@ -185,7 +185,8 @@ def _child(args) -> dict:
             if (k + 1) % every == 0:
                 at.append(k + 1)
                 rss.append({name: _rss_kib(pid) for name, pid in pids.items()})
-        first = max(0, len(at) // 10)  # growth from goal ~10 % of the soak to the last
+        # growth from the first sample at or after 10 % of the soak (goal 100 of 1000)
+        first = next(i for i, g in enumerate(at) if g >= args.soak // 10)
         out['soak'] = {
             'goals': args.soak, 'budget': args.soak_budget, 'population': args.soak_population,
             'sampled_at': at, 'rss_kib': rss,
@@ -224,9 +225,10 @@ def _cancel(args) -> dict:
             'error_code': int(r.error_code), 'iterations': int(r.iterations)}
 
 
-def _run_child(mode: str, argv: list[str], env: dict) -> dict:
-    proc = subprocess.run([sys.executable, '-m', 'diffdesign_ros.benchmarks.reliability',
-                           mode, *argv], env=env, capture_output=True, text=True, timeout=3600)
+def _run_child(mode: str, argv: list[str], env: dict, prefix: list[str] = ()) -> dict:
+    proc = subprocess.run([*prefix, sys.executable, '-m',
+                           'diffdesign_ros.benchmarks.reliability', mode, *argv], env=env,
+                          capture_output=True, text=True, timeout=3600)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(RESULT_MARK)]
     if proc.returncode != 0 or not lines:
         raise RuntimeError(f'benchmark client failed:\n{proc.stdout[-3000:]}'
@@ -234,32 +236,92 @@ def _run_child(mode: str, argv: list[str], env: dict) -> dict:
     return json.loads(lines[-1][len(RESULT_MARK):])
 
 
+def _child_argv(args, pids: dict) -> list[str]:
+    return ['--what', ','.join(args.what), '--pids', json.dumps(pids),
+            '--batch', str(args.batch), '--repeats', str(args.repeats),
+            '--goals', str(args.goals), '--budget', str(args.budget),
+            '--soak', str(args.soak), '--soak-budget', str(args.soak_budget),
+            '--soak-population', str(args.soak_population)]
+
+
+def _evaluator_one(prefix: list[str] = ()) -> list[str]:
+    """Return the command of the second evaluator, over the first simulator only."""
+    return [*prefix, sys.executable, '-m', 'diffdesign_ros.nodes.evaluator_node', '--ros-args',
+            '-r', '__node:=evaluator_one', '-r', 'evaluate:=evaluate_one',
+            '-p', "simulators:=['/simulate']"]
+
+
+def _bench_env(tmp: Path) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ('_ROS_WHEELS_BOOTSTRAP_COMPLETE',)}
+    env.update(ROS_DOMAIN_ID=env.get('BENCH_ROS_DOMAIN_ID', '96'),
+               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_LOG_DIR=str(tmp / 'log'))
+    return env
+
+
+def run_netns(args) -> dict:
+    """Run the sections with the graph on two "hosts" that meet through a Discovery Server.
+
+    The discovery server, both evaluators, the design server and the client in one network
+    namespace, the two simulators in another (:mod:`diffdesign_ros.benchmarks.netns`): every
+    message between them crosses the veth pair. Sections pool, goals and soak.
+    """
+    from diffdesign_ros.benchmarks import netns  # noqa: PLC0415
+    from diffdesign_ros.nodes.discovery import DiscoveryServer, client_env  # noqa: PLC0415
+    from diffdesign_ros.nodes.launcher import NodeGraph  # noqa: PLC0415
+
+    if not netns.available():
+        raise RuntimeError('--netns needs root and ip netns')
+    if 'faults' in args.what:
+        raise ValueError('--netns runs the sections pool, goals and soak')
+    tmp = Path(tempfile.mkdtemp(prefix='bench_reliability_netns_'))
+    env = _bench_env(tmp)
+    with netns.two_hosts(int(env['ROS_DOMAIN_ID']) % 256) as hosts:
+        (ns_g, ip_g), (ns_s, _) = hosts['graph'], hosts['sims']
+        at_g, at_s = netns.exec_prefix(ns_g), netns.exec_prefix(ns_s)
+        server = DiscoveryServer(f'{ip_g}:11811', prefix=at_g, log=tmp / 'discovery.log')
+        common = dict(env=env, cwd=tmp, echo=False, discovery_server=server.address)
+        graph = NodeGraph(only=('evaluator', 'design_server'), prefix=at_g,
+                          log_dir=tmp / 'logs', **common, extra_ros_args={
+                              'design_server': ['-p', f'bag_dir:={tmp / "bags"}'],
+                              'evaluator': ['-p', f'scheduling:={args.scheduling}']})
+        sims = NodeGraph(only=('simulator',), simulators=2, prefix=at_s,
+                         log_dir=tmp / 'logs_sims', **common, extra_ros_args={
+                             'simulator': ['-p', 'publish_states:='
+                                           f'{str(args.publish_states).lower()}']})
+        with server, graph, sims:
+            second = subprocess.Popen(_evaluator_one(at_g), cwd=tmp,
+                                      env=client_env(env, server.address, 'evaluator'),
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            try:
+                pids = {name: p.pid for g in (graph, sims) for name, p in g.procs.items()}
+                out = _run_child('--child', _child_argv(args, pids),
+                                 client_env(env, server.address, 'client'), at_g)
+            finally:
+                second.terminate()
+                second.wait(timeout=30)
+    out.update(netns=True, cpu_count=os.cpu_count(), load_average=os.getloadavg())
+    return out
+
+
 def run(args) -> dict:
     """Bring the graph up, run the clients, return the figures."""
     from diffdesign_ros.nodes.launcher import NodeGraph  # noqa: PLC0415
 
+    if args.netns:
+        return run_netns(args)
     tmp = Path(tempfile.mkdtemp(prefix='bench_reliability_'))
-    env = {k: v for k, v in os.environ.items() if k not in ('_ROS_WHEELS_BOOTSTRAP_COMPLETE',)}
-    env.update(ROS_DOMAIN_ID=env.get('BENCH_ROS_DOMAIN_ID', '96'),
-               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_LOG_DIR=str(tmp / 'log'))
+    env = _bench_env(tmp)
     graph = NodeGraph(echo=False, env=env, cwd=tmp, log_dir=tmp / 'logs', simulators=2,
                       extra_ros_args={'simulator': ['-p', f'publish_states:='
                                                     f'{str(args.publish_states).lower()}'],
                                       'design_server': ['-p', f'bag_dir:={tmp / "bags"}'],
                                       'evaluator': ['-p', f'scheduling:={args.scheduling}']})
-    one = [sys.executable, '-m', 'diffdesign_ros.nodes.evaluator_node', '--ros-args',
-           '-r', '__node:=evaluator_one', '-r', 'evaluate:=evaluate_one',
-           '-p', "simulators:=['/simulate']"]
     with graph:
-        second = subprocess.Popen(one, env=env, cwd=tmp, stdout=subprocess.DEVNULL,
+        second = subprocess.Popen(_evaluator_one(), env=env, cwd=tmp, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.DEVNULL)
         try:
             pids = {name: p.pid for name, p in graph.procs.items()}
-            argv = ['--what', ','.join(args.what), '--pids', json.dumps(pids),
-                    '--batch', str(args.batch), '--repeats', str(args.repeats),
-                    '--goals', str(args.goals), '--budget', str(args.budget),
-                    '--soak', str(args.soak), '--soak-budget', str(args.soak_budget),
-                    '--soak-population', str(args.soak_population)]
+            argv = _child_argv(args, pids)
             out = _run_child('--child', argv, env)
             if 'faults' in args.what:
                 for name in ('simulator', 'simulator_2'):
@@ -299,6 +361,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--scheduling', default='goals', choices=['goals', 'batches'],
                         help="the evaluator's scheduling (goals: first come, first served "
                         'across goals; batches: FIFO)')
+    parser.add_argument('--netns', action='store_true',
+                        help='the simulators in a network namespace of their own, the rest in '
+                        'another, found through a Fast DDS Discovery Server (root; sections '
+                        'pool, goals, soak)')
     parser.add_argument('--pids', default='{}', help=argparse.SUPPRESS)
     parser.add_argument('--child', action='store_true', help=argparse.SUPPRESS)
     parser.add_argument('--cancel-child', action='store_true', help=argparse.SUPPRESS)
