@@ -163,45 +163,6 @@ def test_advertised_channels_carry_ros2msg_schemas_of_the_ros_types(graph):
     graph.wait_for_log(lines)
 
 
-def test_simulator_point_cloud_reaches_a_foxglove_client_as_cdr(graph, tmp_path):
-    from diffdesign_ros.physics.tasks import load_task
-
-    with connect(graph.url) as (ws, _info):
-        channels: dict = {}
-        read_until(ws, lambda _m: CLOUD_TOPIC in channels, 60, 'the cloud channel', channels)
-        ws.send(json.dumps({'op': 'subscribe', 'subscriptions': [
-            {'id': 1, 'channelId': channels[CLOUD_TOPIC]['id']}]}))
-        task = load_task('contain')
-        payload = {'task': 'contain', 'batch_size': 1, 'dim': task.design_dim,
-                   'data': task.flat_design(1).reshape(-1).tolist()}
-        (tmp_path / 'request.json').write_text(json.dumps(payload))
-        out = tmp_path / 'simulate.log'  # a file: a full pipe would block the child
-        before = time.time_ns()
-        with (tmp_path / 'request.json').open() as request, out.open('w') as log:
-            sim = subprocess.Popen([sys.executable, str(ROOT / 'test' / 'ros_child.py'),
-                                    'simulate'], env=graph.env, cwd=ROOT, stdin=request,
-                                   stdout=log, stderr=subprocess.STDOUT)
-        try:
-            frame = read_until(ws, lambda m: isinstance(m, bytes) and m[:1] == b'\x01', 300,
-                               'a MessageData frame', channels, producer=sim)
-        finally:
-            sim.wait(timeout=300)
-    after = time.time_ns()
-    assert sim.returncode == 0, f'{out.read_text()[-6000:]}\n{graph.logs()}'
-    sub_id, log_time = struct.unpack_from('<IQ', frame, 1)
-    assert sub_id == 1
-    assert before <= log_time <= after  # the bridge's receive time, in ns
-    proc = subprocess.run([sys.executable, '-c', DECODE], input=frame[13:].hex(),
-                          env=graph.env, cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-6000:]
-    cloud = json.loads(proc.stdout.splitlines()[-1])
-    for axis in 'xyz':
-        assert cloud['fields'][axis][0] == FLOAT32, cloud['fields']
-    n = len(task.initial_positions())
-    assert cloud['width'] * cloud['height'] == n  # one design: all its particles
-    assert cloud['data_len'] == n * cloud['point_step'] and cloud['frame_id'] == 'world'
-
-
 def _subscribe(ws, channels: dict, topics: list[str]) -> dict[int, str]:
     """Subscribe to ``topics`` (ids 1, 2, ...); return subscription id -> topic."""
     subs = {k: t for k, t in enumerate(topics, start=1)}
@@ -210,11 +171,52 @@ def _subscribe(ws, channels: dict, topics: list[str]) -> dict[int, str]:
     return subs
 
 
+def _first_message_while(ws, channels: dict, mode: str, payload: dict, tmp, graph) -> bytes:
+    """Run test/ros_child.py ``mode`` on ``payload``; return the first MessageData frame."""
+    (tmp / f'{mode}.json').write_text(json.dumps(payload))
+    out = tmp / f'{mode}.log'  # a file: a full pipe would block the child
+    with (tmp / f'{mode}.json').open() as request, out.open('w') as log:
+        child = subprocess.Popen([sys.executable, str(ROOT / 'test' / 'ros_child.py'), mode],
+                                 env=graph.env, cwd=ROOT, stdin=request, stdout=log,
+                                 stderr=subprocess.STDOUT)
+    try:
+        frame = read_until(ws, lambda m: isinstance(m, bytes) and m[:1] == b'\x01', 300,
+                           f'a MessageData frame during {mode}', channels, producer=child)
+    finally:
+        child.wait(timeout=300)
+    assert child.returncode == 0, f'{out.read_text()[-6000:]}\n{graph.logs()}'
+    return frame
+
+
 def _decode_cloud(frame: bytes, env) -> dict:
     proc = subprocess.run([sys.executable, '-c', DECODE], input=frame[13:].hex(), env=env,
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-6000:]
     return json.loads(proc.stdout.splitlines()[-1])
+
+
+def test_simulator_point_cloud_reaches_a_foxglove_client_as_cdr(graph, tmp_path):
+    from diffdesign_ros.physics.tasks import load_task
+
+    with connect(graph.url) as (ws, _info):
+        channels: dict = {}
+        read_until(ws, lambda _m: CLOUD_TOPIC in channels, 60, 'the cloud channel', channels)
+        _subscribe(ws, channels, [CLOUD_TOPIC])
+        task = load_task('contain')
+        payload = {'task': 'contain', 'batch_size': 1, 'dim': task.design_dim,
+                   'data': task.flat_design(1).reshape(-1).tolist()}
+        before = time.time_ns()
+        frame = _first_message_while(ws, channels, 'simulate', payload, tmp_path, graph)
+    after = time.time_ns()
+    sub_id, log_time = struct.unpack_from('<IQ', frame, 1)
+    assert sub_id == 1
+    assert before <= log_time <= after  # the bridge's receive time, in ns
+    cloud = _decode_cloud(frame, graph.env)
+    for axis in 'xyz':
+        assert cloud['fields'][axis][0] == FLOAT32, cloud['fields']
+    n = len(task.initial_positions())
+    assert cloud['width'] * cloud['height'] == n  # one design: all its particles
+    assert cloud['data_len'] == n * cloud['point_step'] and cloud['frame_id'] == 'world'
 
 
 def test_a_runs_rollout_reaches_a_client_during_the_run_and_its_scene_a_late_one(graph,
@@ -229,23 +231,12 @@ def test_a_runs_rollout_reaches_a_client_during_the_run_and_its_scene_a_late_one
     cloud_topic, scene_topic = '/design_server/rollout/particles', '/design_server/rollout/markers'
     goal = {'goals': [{'task': 'contain', 'method': 'random', 'budget': 4, 'seed': 2,
                        'options_json': '{"batch": 4}'}]}
-    (tmp_path / 'goal.json').write_text(json.dumps(goal))
     with connect(graph.url) as (ws, _info):
         channels: dict = {}
         read_until(ws, lambda _m: cloud_topic in channels, 60, 'the rollout channel', channels)
         assert channels[cloud_topic]['schemaName'] == 'sensor_msgs/msg/PointCloud2'
         subs = _subscribe(ws, channels, [cloud_topic])
-        with (tmp_path / 'goal.json').open() as request, \
-                (tmp_path / 'goal.log').open('w') as log:
-            run = subprocess.Popen([sys.executable, str(ROOT / 'test' / 'ros_child.py'),
-                                    'goals'], env=graph.env, cwd=ROOT, stdin=request,
-                                   stdout=log, stderr=subprocess.STDOUT)
-        try:
-            frame = read_until(ws, lambda m: isinstance(m, bytes) and m[:1] == b'\x01', 300,
-                               'a rollout frame', channels, producer=run)
-        finally:
-            run.wait(timeout=300)
-    assert run.returncode == 0, f'{(tmp_path / "goal.log").read_text()[-6000:]}\n{graph.logs()}'
+        frame = _first_message_while(ws, channels, 'goals', goal, tmp_path, graph)
     assert subs[struct.unpack_from('<I', frame, 1)[0]] == cloud_topic
     cloud = _decode_cloud(frame, graph.env)
     assert cloud['width'] * cloud['height'] == len(task.initial_positions())
