@@ -10,6 +10,7 @@
     default_backend: ground_truth # backend when a request leaves task.backend empty
     learned_weights: ''           # weights of the learned backend ('' = shipped weights)
     max_batch: 256                # largest design batch per request
+    max_frames_batch: 16          # largest batch of a request with return_frames
     publish_states: true          # publish ~/particles (PointCloud2) and ~/markers
     publish_stride: 10            # publish every n-th frame of a rollout
     design_spacing: 1.1           # x offset between the designs of a batch in the cloud [m]
@@ -25,6 +26,7 @@ evaluator:
     simulate_timeout: 600.0       # s per shard; a shard past it is re-run on another simulator
     unavailable_timeout: 5.0      # s a batch waits with no simulator up before it fails
     max_batch: 256                # largest batch per evaluate request
+    max_frames_batch: 16          # largest batch of a request with return_frames
     shard_size: 64                # most designs per simulate call
     scheduling: goals             # goals: oldest goal first (FCFS across goals); batches: FIFO
 

@@ -295,6 +295,17 @@ def test_peers_over_dds_spend_the_budget_repeat_under_a_seed_and_refuse_bad_opti
     assert [len(it.energies) for it in log.iterations] == sizes
 
 
+def test_every_frame_is_returned_only_for_small_batches(graph):
+    """``return_frames`` for more than ``max_frames_batch`` designs is refused, not simulated."""
+    from diffdesign_ros.physics.tasks import load_task
+
+    task = load_task('contain')
+    out = run_child('simulate', {'task': 'contain', 'batch_size': 17, 'dim': task.design_dim,
+                                 'data': task.flat_design(17).reshape(-1).tolist()}, graph.env)
+    assert out['error_code'] == 3  # INVALID_REQUEST
+    assert 'exceeds max_frames_batch 16' in out['error_msg']
+
+
 def test_simulator_publishes_states_for_rviz(graph):
     from diffdesign_ros.physics.tasks import load_task
 

@@ -111,6 +111,9 @@ class EvaluatorNode(Node):
                                    'fails', float_range=(0.1, 3600.0))
         self.max_batch = declare(self, 'max_batch', 256, 'largest batch per request',
                                  int_range=(1, 4096))
+        self.max_frames_batch = declare(
+            self, 'max_frames_batch', 16, 'largest batch of a request that asks for every '
+            'frame (return_frames)', int_range=(1, 4096))
         self.shard_size = declare(self, 'shard_size', 64,
                                   'most designs per simulate call (<= the simulators\' '
                                   'max_batch)', int_range=(1, 4096))
@@ -212,6 +215,10 @@ class EvaluatorNode(Node):
         if want_gradient and not has_gradients(backend):
             raise EvaluationFailed(codes.INVALID_REQUEST, f'backend {backend!r} has no '
                                    'gradients (energy_and_grad)')
+        if return_frames and int(batch_msg.batch_size) > self.max_frames_batch:
+            raise EvaluationFailed(codes.INVALID_REQUEST, f'return_frames for '
+                                   f'{batch_msg.batch_size} designs exceeds max_frames_batch '
+                                   f'{self.max_frames_batch}')
         if want_gradient and return_frames:
             raise EvaluationFailed(codes.INVALID_REQUEST, 'return_frames and want_gradient '
                                    'cannot be asked together')

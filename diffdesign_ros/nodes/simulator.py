@@ -56,6 +56,10 @@ class SimulatorNode(Node):
                                'weights file of the learned backend (empty = shipped)')
         self.max_batch = declare(self, 'max_batch', 256, 'largest batch per request',
                                  int_range=(1, 4096))
+        self.max_frames_batch = declare(
+            self, 'max_frames_batch', 16, 'largest batch of a request that asks for every '
+            'frame (return_frames: 151 frames x N particles x 8 bytes a design)',
+            int_range=(1, 4096))
         self.publish = declare(self, 'publish_states', True,
                                'publish particles and markers after each request')
         self.stride = declare(self, 'publish_stride', 10, 'publish every n-th frame',
@@ -103,6 +107,9 @@ class SimulatorNode(Node):
         if len(designs) > self.max_batch:
             return _error(resp, e.INVALID_REQUEST, f'batch of {len(designs)} designs '
                           f'exceeds max_batch {self.max_batch}')
+        if req.return_frames and len(designs) > self.max_frames_batch:
+            return _error(resp, e.INVALID_REQUEST, f'return_frames for {len(designs)} designs '
+                          f'exceeds max_frames_batch {self.max_frames_batch}')
         want_frames = bool(req.return_frames) or bool(self.publish)
         start = time.perf_counter()
         try:
