@@ -1,17 +1,22 @@
 #!/usr/bin/env bash
 # The scene prior's learning curve in scenes (docs/figures/scene_prior/curve/): the same
-# recipe as bench/scene_prior.sh trained on the first 16 and 32 of its 64 training scenes,
-# each scored on the same 16 held-out scenes (diffusion_ps to 64 calls, paired with CMA-ES to
-# 256 there). Needs bench/scene_prior.sh's data (data/scenes). Resumable.
+# recipe as bench/scene_prior.sh trained on the first N of its training scenes (seed 0), each
+# prior scored on the same 16 held-out scenes (diffusion_ps to 64 calls, paired with CMA-ES to
+# 256 there). Needs bench/scene_prior.sh's data (data/scenes); sizes above its 64 scenes extend
+# that campaign first (the draw is a prefix: the first 64 scenes are the ones already run).
+# Resumable.
 #
-# Usage: bash bench/scene_prior_curve.sh
+# Usage: [SIZES="16 32"] bash bench/scene_prior_curve.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 dd=.venv/bin/diffdesign
 data=data/scenes
 out=docs/figures/scene_prior/curve
+cmaes='{"cmaes": {"population": 16, "sigma0": 0.3}}'
 mkdir -p $out
-for n in 16 32; do
+for n in ${SIZES:-16 32}; do
+  $dd dataset generate --out $data/train --scenes "$n" --seed 0 --methods cmaes --budget 256 \
+    --options "$cmaes" --quiet
   prior=$data/curve/prior_scene_chain16_$n.pt
   if [ ! -f "$prior" ]; then
     bags=()
