@@ -222,10 +222,16 @@ def test_cancel_takes_effect_while_an_evaluation_is_pending(pool_graph):
 #: 512 KiB a goal the design server's slope is 477. One allocator step of a few MiB does not
 #: move the median of the pairwise slopes.
 MAX_KIB_PER_GOAL = 256
+#: Rounds of 4 goals before the measured ones. Each goal ends with its best design's rollout,
+#: 310 kB of frames through two DDS hops: the design server's receive buffers grow to the
+#: number of such responses in flight, about 7 MB over the first 9 rounds of 4 goals, then
+#: stay (measured; record_rollout off: flat from the start; 1000 goals one at a time: +0.16 %
+#: from goal 100 to 1000, BENCHMARKS.md). A leak keeps growing after them.
+SETTLING_ROUNDS = 10
 
 
 def test_node_memory_stays_flat_over_goals(pool_graph):
-    """A soak of 32 goals of batch 16 after 16 settling ones: RSS slope < MAX_KIB_PER_GOAL."""
+    """A soak of 32 goals of batch 16 after 40 settling ones: RSS slope < MAX_KIB_PER_GOAL."""
     from scipy.stats import theilslopes
 
     procs = pool_graph.graph.procs
@@ -236,12 +242,12 @@ def test_node_memory_stays_flat_over_goals(pool_graph):
                                             for s in range(4)]}, pool_graph.env)['results']
         assert all(r['error_code'] == R_NONE for r in res), res
 
-    for k in range(4):  # settling: imports, caches, first bags
+    for k in range(SETTLING_ROUNDS):  # imports, caches, first bags, DDS receive buffers
         round_of(k)
     rss = {name: [rss_kib(p.pid)] for name, p in procs.items()}
     rounds = 8
     for k in range(rounds):
-        round_of(4 + k)
+        round_of(SETTLING_ROUNDS + k)
         for name, p in procs.items():
             rss[name].append(rss_kib(p.pid))
     goals = 4 * np.arange(rounds + 1)
