@@ -6,31 +6,36 @@
 # that campaign first (the draw is a prefix: the first 64 scenes are the ones already run).
 # Resumable.
 #
-# Usage: [SIZES="16 32"] bash bench/scene_prior_curve.sh
+# STEPS (default 10000) sets the training steps; other than the default, the files are tagged
+# with it (STEPS=40000: prior_scene_chain16_256_40k.pt, heldout_256_40k.md).
+#
+# Usage: [SIZES="16 32"] [STEPS=10000] bash bench/scene_prior_curve.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 dd=.venv/bin/diffdesign
 data=data/scenes
 out=docs/figures/scene_prior/curve
 cmaes='{"cmaes": {"population": 16, "sigma0": 0.3}}'
+steps=${STEPS:-10000}
+tag=$([ "$steps" = 10000 ] || echo "_$((steps / 1000))k")
 mkdir -p $out
 for n in ${SIZES:-16 32}; do
   $dd dataset generate --out $data/train --scenes "$n" --seed 0 --methods cmaes --budget 256 \
     --options "$cmaes" --quiet
-  prior=$data/curve/prior_scene_chain16_$n.pt
+  prior=$data/curve/prior_scene_chain16_$n$tag.pt
   if [ ! -f "$prior" ]; then
     bags=()
     for ((i = 0; i < n; i++)); do bags+=("$data/train/chain16_s0_$(printf %03d $i)-cmaes-s0"); done
-    $dd train prior --bags "${bags[@]}" --family chain16 --steps 10000 --val-goals 0 \
-      --top-percentile 0.0025 --top-share 0.35 --run-dir $data/curve/run_$n --out "$prior" \
+    $dd train prior --bags "${bags[@]}" --family chain16 --steps "$steps" --val-goals 0 \
+      --top-percentile 0.0025 --top-share 0.35 --run-dir $data/curve/run_$n$tag --out "$prior" \
       --quiet
   fi
-  eval=$data/curve/heldout_$n
+  eval=$data/curve/heldout_$n$tag
   mkdir -p $eval
   for b in $data/heldout/*-cmaes-s0; do cp -rn "$b" $eval/; done
   $dd dataset generate --out $eval --scenes 16 --seed 4242 --methods diffusion_ps --budget 64 \
     --options "{\"diffusion_ps\": {\"weights\": \"$prior\"}}" --quiet
-  .venv/bin/python bench/paired_bags.py $eval $out/heldout_$n.json \
-    --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 > $out/heldout_$n.md
+  .venv/bin/python bench/paired_bags.py $eval $out/heldout_$n$tag.json \
+    --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 > $out/heldout_$n$tag.md
 done
 cat $out/heldout_*.md
