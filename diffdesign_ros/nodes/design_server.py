@@ -176,10 +176,14 @@ class _Publisher:
         stamps = viz.frame_stamps(rollout.stamp_ns, len(rollout.frames), rollout.frame_dt)
         pub = self.node.pubs['rollout_particles']
 
+        stopping = self.node._stopping
+
         def pace() -> None:
             start = time.monotonic()
             for k, (frame, stamp) in enumerate(zip(rollout.frames, stamps, strict=True)):
-                time.sleep(max(0.0, start + k * rollout.frame_dt - time.monotonic()))
+                # a node shutting down stops the replay: its publisher may be gone next
+                if stopping.wait(max(0.0, start + k * rollout.frame_dt - time.monotonic())):
+                    return
                 pub.publish(fill(PointCloud2(), viz.cloud_fields(frame[None], stamp,
                                                                  rec.ROLLOUT_FRAME)))
 
