@@ -30,8 +30,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from diffdesign_ros.bags.fields import (
     candidates_fields,
     energies_fields,
@@ -469,21 +467,14 @@ class RunRecorder:
         bag played at 1x shows the water move once.
         """
         from diffdesign_ros.bags import viz  # noqa: PLC0415
-        from diffdesign_ros.physics.kinematics import collider_segments  # noqa: PLC0415
 
         for role, msgtype in ROLLOUT_TYPES.items():
             if self.topics[role] not in self.bag.topics:
                 self.bag.add_topic(self.topics[role], msgtype, ROLE_QOS[role])
-        task = self.spec.resolve()
-        design = task.validate_designs(np.asarray(rollout.design, np.float64)[None])
-        segments = collider_segments(task, design)
-        self.bag.write(self.topics['rollout_markers'], viz.marker_fields(
-            task, segments, task.tool.n_segments, rollout.stamp_ns, ROLLOUT_FRAME),
-            rollout.stamp_ns)
-        stamps = viz.frame_stamps(rollout.stamp_ns, len(rollout.frames), rollout.frame_dt)
-        for frame, stamp in zip(rollout.frames, stamps, strict=True):
-            self.bag.write(self.topics['rollout_particles'],
-                           viz.cloud_fields(frame[None], stamp, ROLLOUT_FRAME), stamp)
+        markers, clouds = viz.rollout_fields(self.spec.resolve(), rollout, ROLLOUT_FRAME)
+        self.bag.write(self.topics['rollout_markers'], markers, rollout.stamp_ns)
+        for stamp, cloud in clouds:
+            self.bag.write(self.topics['rollout_particles'], cloud, stamp)
         self.bag.flush()
 
     def on_result(self, result) -> None:

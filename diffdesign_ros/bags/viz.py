@@ -32,6 +32,11 @@ def header(stamp_ns: int, frame_id: str) -> dict:
             'frame_id': frame_id}
 
 
+def frame_interval(task, n_frames: int) -> float:
+    """Return the simulated seconds between ``n_frames`` frames spanning a task's rollout."""
+    return task.sim.frames * task.sim.frame_dt / max(1, n_frames - 1)
+
+
 def frame_stamps(t0_ns: int, n_frames: int, frame_dt: float) -> np.ndarray:
     """Stamps [ns] of ``n_frames`` frames from ``t0_ns``, ``frame_dt`` [s] of simulated time apart.
 
@@ -110,6 +115,22 @@ def marker_fields(task, segments: np.ndarray, n_tool: int, stamp_ns: int,
                                np.asarray(region).reshape(-1, 2) + shift, stamp_ns, frame_id))
         markers.append(_marker(GOAL_NS, d, POINTS, 0.008, goals + shift, stamp_ns, frame_id))
     return {'markers': markers}
+
+
+def rollout_fields(task, rollout, frame_id: str) -> tuple[dict, list[tuple[int, dict]]]:
+    """``(markers, [(stamp_ns, cloud), ...])`` of a run's best rollout, one cloud per frame.
+
+    ``rollout`` is an :class:`~diffdesign_ros.optim.run.BestRollout` of ``task``; the scene
+    is stamped with the first frame, frame k ``k * frame_dt`` later. What the design server
+    publishes and what its bag records.
+    """
+    from diffdesign_ros.physics.kinematics import collider_segments  # noqa: PLC0415
+
+    segments = collider_segments(task, np.asarray(rollout.design, np.float64)[None])
+    markers = marker_fields(task, segments, task.tool.n_segments, rollout.stamp_ns, frame_id)
+    stamps = frame_stamps(rollout.stamp_ns, len(rollout.frames), rollout.frame_dt)
+    return markers, [(int(t), cloud_fields(f[None], t, frame_id))
+                     for f, t in zip(rollout.frames, stamps, strict=True)]
 
 
 # ----------------------------------------------------------------------------- reading back

@@ -110,7 +110,6 @@ from diffdesign_ros.optim.run import (
     new_run_id,
     run_optimization,
 )
-from diffdesign_ros.physics.kinematics import collider_segments
 
 #: Largest ``n`` a SampleDesigns request may ask for.
 MAX_SAMPLES = 4096
@@ -169,23 +168,17 @@ class _Publisher:
         Paced in a thread of its own (the run's result does not wait for it), so a live
         viewer sees the water move; the bag holds the same messages with the same stamps.
         """
-        segments = collider_segments(self.task, rollout.design[None])
-        self.node.pubs['rollout_markers'].publish(fill(MarkerArray(), viz.marker_fields(
-            self.task, segments, self.task.tool.n_segments, rollout.stamp_ns,
-            rec.ROLLOUT_FRAME)))
-        stamps = viz.frame_stamps(rollout.stamp_ns, len(rollout.frames), rollout.frame_dt)
-        pub = self.node.pubs['rollout_particles']
-
-        stopping = self.node._stopping
+        markers, clouds = viz.rollout_fields(self.task, rollout, rec.ROLLOUT_FRAME)
+        self.node.pubs['rollout_markers'].publish(fill(MarkerArray(), markers))
+        pub, stopping = self.node.pubs['rollout_particles'], self.node.stopping
 
         def pace() -> None:
             start = time.monotonic()
-            for k, (frame, stamp) in enumerate(zip(rollout.frames, stamps, strict=True)):
+            for k, (_stamp, cloud) in enumerate(clouds):
                 # a node shutting down stops the replay: its publisher may be gone next
                 if stopping.wait(max(0.0, start + k * rollout.frame_dt - time.monotonic())):
                     return
-                pub.publish(fill(PointCloud2(), viz.cloud_fields(frame[None], stamp,
-                                                                 rec.ROLLOUT_FRAME)))
+                pub.publish(fill(PointCloud2(), cloud))
 
         threading.Thread(target=pace, name='rollout-publisher', daemon=True).start()
 
@@ -251,7 +244,7 @@ class DesignServerNode(Node):
         self._active: set[str] = set()
         self._active_lock = threading.Lock()
         self._slots = threading.BoundedSemaphore(self.max_goals)
-        self._stopping = threading.Event()
+        self.stopping = threading.Event()  # set by request_stop: runs and replays end
         deep = service_qos()
         ActionServer(self, Optimize, 'optimize', self.execute, callback_group=group,
                      goal_service_qos_profile=deep, result_service_qos_profile=deep,
@@ -265,7 +258,7 @@ class DesignServerNode(Node):
     # ----------------------------------------------------------- lifecycle
     def request_stop(self) -> None:
         """Refuse new goals and let the running ones stop after their iteration."""
-        self._stopping.set()
+        self.stopping.set()
 
     def busy(self) -> bool:
         """Whether a run is in progress."""
@@ -358,7 +351,7 @@ class DesignServerNode(Node):
 
     def _check(self, g):
         """Check a goal (the table of the module docstring); ``(spec, task, prior version)``."""
-        if self._stopping.is_set():
+        if self.stopping.is_set():
             raise _Refused(R.INTERNAL, 'design_server is shutting down')
         try:
             name = g.task.name or (  # a definition may leave the name to itself
@@ -441,7 +434,7 @@ class DesignServerNode(Node):
         start = time.monotonic()
 
         def should_stop() -> bool:
-            return goal_handle.is_cancel_requested or self._stopping.is_set()
+            return goal_handle.is_cancel_requested or self.stopping.is_set()
 
         evaluate, evaluate_grad, rollout = self._evaluate(spec, should_stop, run_id)
         result = run_optimization(

@@ -22,6 +22,7 @@ from typing import Protocol
 import numpy as np
 
 from diffdesign_ros.backends import BACKENDS
+from diffdesign_ros.bags.viz import frame_interval
 from diffdesign_ros.optim.methods import get_method, parse_options
 from diffdesign_ros.physics.tasks import Task, available_tasks, resolve_task
 
@@ -449,7 +450,7 @@ def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate | None, *,
             note = f'best design not re-simulated: {exc}'
             message = f'{message}; {note}' if message else note
         else:
-            event = BestRollout(run_id, best_x, frames, _frame_dt(task, len(frames)),
+            event = BestRollout(run_id, best_x, frames, frame_interval(task, len(frames)),
                                 time.time_ns(), rollout_calls)
             for obs in observers:
                 if hasattr(obs, ON_ROLLOUT):
@@ -459,11 +460,6 @@ def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate | None, *,
     for obs in observers:
         obs.on_result(result)
     return result
-
-
-def _frame_dt(task: Task, n_frames: int) -> float:
-    """Return the simulated seconds between ``n_frames`` frames of a task's rollout."""
-    return task.sim.frames * task.sim.frame_dt / max(1, n_frames - 1)
 
 
 def _best_rollout(task: Task, rollout: RolloutFn, design: np.ndarray):
