@@ -8,8 +8,10 @@
 #   *_base  the shipped recipe before its fine-tuning rounds (10000 steps, 4 goals held
 #           out; bench/reproduce_prior.sh writes data/prior/prior_contain_base.pt)
 #   *_30k   the same trained 30000 steps (bench/contain_prior_selection.sh writes it)
-#   *_ft2   the shipped recipe before its last fine-tuning round, the one weighted toward each
-#           goal's best designs (bench/reproduce_prior.sh writes data/prior/prior_contain_ft2.pt)
+#   *_ft2   the shipped recipe before its top-weighted fine-tuning round (bench/reproduce_prior.sh
+#           writes data/prior/prior_contain_ft2.pt)
+#   *_top   the shipped recipe before its last round, the one beside CMA-ES runs
+#           (bench/reproduce_prior.sh writes data/prior/prior_contain_top.pt)
 # A label whose file is not here is run where it is and reported from its records alone.
 # Eight goals cannot tell a difference of 0.005 from 0; 32 can. Resumable: records in
 # docs/figures/contain_32_goals/runs/ are reused, rerun after a kill; two processes split the
@@ -23,14 +25,18 @@ labels=(cem random cmaes diffusion diffusion_ps diffusion_refine diffusion_256=d
         diffusion_ps_256=diffusion_ps)
 options="\"diffusion_256\": $old, \"diffusion_ps_256\": $old"
 for pair in base:data/prior/prior_contain_base.pt 30k:data/selftrain/len/prior_s30000_v4.pt \
-  ft2:data/prior/prior_contain_ft2.pt; do
+  ft2:data/prior/prior_contain_ft2.pt top:data/prior/prior_contain_top.pt; do
   tag=${pair%%:*} file=${pair#*:}
   if [ -f "$file" ] || [ "${1:-}" = --report ]; then
     labels+=(diffusion_$tag=diffusion diffusion_ps_$tag=diffusion_ps)
     options+=", \"diffusion_$tag\": {\"weights\": \"$file\"}"
     options+=", \"diffusion_ps_$tag\": {\"weights\": \"$file\"}"
   fi
+  if [ $tag = top ] && { [ -f "$file" ] || [ "${1:-}" = --report ]; }; then
+    labels+=(diffusion_refine_top=diffusion_refine)
+    options+=", \"diffusion_refine_top\": {\"weights\": \"$file\"}"
+  fi
 done
 .venv/bin/diffdesign study cost-vs-calls --out docs/figures/contain_32_goals --variants contain \
   --goals 32 --quiet --methods "${labels[@]}" --options "{$options}" \
-  --budget diffusion_refine=256 "$@"
+  --budget diffusion_refine=256 diffusion_refine_top=256 "$@"

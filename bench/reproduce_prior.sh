@@ -14,11 +14,13 @@
 # split (there is no c to hold out). Each prior trains 10000 steps with its validation goals
 # held out; Contain's is then fine-tuned twice on every goal, the validation goals included,
 # and a third time with its batches weighted toward each goal's best designs (cost percentile
-# <= 0.0025, 35 % of a batch): on 16 goals of their own (seed 777,
+# <= 0.0025, 35 % of a batch), and a fourth time so beside CMA-ES runs (below): on 16 goals of
+# their own (seed 777,
 # bench/contain_prior_selection.sh) and on the 32 evaluation goals these lower the best after
 # 64 calls and leave the typical sample no worse (docs/decisions/contain-prior-data.md).
 # Bi-modal's and Ramp's get the top-weighted round alone (docs/decisions/diffusion-prior.md,
-# docs/decisions/cmaes-training-data.md: on Ramp it lowers diffusion_ps@64 by 0.068). Adam
+# docs/decisions/cmaes-training-data.md: on Ramp it lowers diffusion_ps@64 by 0.068);
+# Bi-modal's then one more on its campaign beside 16 CMA-ES runs (below). Adam
 # is not in the data: a ground-truth gradient costs 9-10x a forward rollout (`diffdesign bench
 # grad`), and Adam's best on Contain is worse than random search's at the same calls
 # (BENCHMARKS.md).
@@ -46,7 +48,12 @@ for task in "${tasks[@]}"; do
     --budget 192 --options '{"cem": {"population": 16}}' --quiet
   $dd dataset generate --out "$out/bags" --tasks "$task" "${runs[@]}" --methods random \
     --budget "$random_calls" --options '{"random": {"batch": 16}}' --quiet
-  $dd dataset build "$out"/bags/"$task"-c*/ --out "$out/$task.npz"
+  # the CEM and random-search bags of every goal, goal by goal (CMA-ES bags join below)
+  campaign=()
+  for b in "$out"/bags/"$task"-c*/; do
+    case $b in *-cem-s*|*-random-s*) campaign+=("$b") ;; esac
+  done
+  $dd dataset build "${campaign[@]}" --out "$out/$task.npz"
   resume=()
   [ -f "$out/train_$task/checkpoint.pt" ] && resume=(--resume)
   $dd train prior --data "$out/$task.npz" --run-dir "$out/train_$task" "${val[@]}" \
@@ -59,10 +66,33 @@ for task in "${tasks[@]}"; do
     if [ "$r" -eq "$finetunes" ]; then
       next=$weights/prior_$task.pt top=(--top-percentile 0.0025 --top-share 0.35)
     fi
-    $dd train prior --bags "$out"/bags/"$task"-c*/ --init-from "$prior" --seed "$r" \
+    $dd train prior --bags "${campaign[@]}" --init-from "$prior" --seed "$r" \
       --steps 2000 --batch 256 --lr 3e-4 --lr-final 3e-5 --ema 0.99 --quiet --out "$next" \
       "${top[@]}"
     prior=$next
   done
+  # Contain's and Bi-modal's priors get one more top-weighted round on their campaign beside
+  # CMA-ES runs of 1000 calls (Contain: one a training goal; Bi-modal: run seeds 100-115, none
+  # an evaluation seed): each goal's best designs are then the best of both, which the
+  # campaign alone never reached (docs/decisions/cmaes-training-data.md). The same commands as
+  # bench/contain_cmaes_data.sh's `beside` prior and bench/cmaes_data.sh's `cmaes` prior, so
+  # they give the same files.
+  cmaes=(--methods cmaes --budget 1000 --options '{"cmaes": {"population": 16, "sigma0": 0.3}}')
+  if [ "$task" = contain ] || [ "$task" = bimodal ]; then
+    mv "$prior" "$out/prior_${task}_top.pt"
+  fi
+  if [ "$task" = contain ]; then
+    $dd dataset generate --out "$out/bags" --tasks "$task" "${runs[@]}" "${cmaes[@]}" --quiet
+    $dd train prior --bags "${campaign[@]}" "$out"/bags/"$task"-c*-cmaes-s0/ \
+      --init-from "$out/prior_${task}_top.pt" --seed 4 --steps 2000 --batch 256 --lr 3e-4 \
+      --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 --quiet --out "$prior"
+  fi
+  if [ "$task" = bimodal ]; then
+    $dd dataset generate --out "$out/bags" --tasks "$task" "${runs[@]}" --first-seed 100 \
+      "${cmaes[@]}" --quiet
+    $dd train prior --bags "$out"/bags/"$task"-c000-*/ --init-from "$out/prior_${task}_top.pt" \
+      --seed 1 --steps 2000 --batch 256 --lr 3e-4 --lr-final 3e-5 --ema 0.99 \
+      --top-percentile 0.0025 --top-share 0.35 --quiet --out "$prior"
+  fi
 done
 sha256sum "$weights"/prior_*.pt
