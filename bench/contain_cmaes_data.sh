@@ -7,8 +7,8 @@
 #    goals (seed-0 draw, as bench/reproduce_prior.sh draws them), recorded to bags; and the
 #    shipped prior's own campaign (CEM 192 calls and random search 1024 a goal, as
 #    bench/reproduce_prior.sh makes it, into data/prior/bags).
-# 2. The shipped prior fine-tuned one more round by the recipe of its last round (2000 steps,
-#    batches weighted toward each goal's best 0.25 % of designs, 35 %; seed 4) on
+# 2. The prior shipped before, fine-tuned one more round by the recipe of its last round
+#    (2000 steps, batches weighted toward each goal's best 0.25 % of designs, 35 %; seed 4) on
 #      cmaes    the CMA-ES runs alone,
 #      beside   the campaign and the CMA-ES runs (each goal's best designs are the best of both),
 #      control  the campaign alone (what one more round gives without new data).
@@ -17,32 +17,74 @@
 #    the shipped prior's diffusion_ps_top and random search's 1000 calls).
 # With --eval, also on the 32 evaluation goals (docs/figures/contain_32_goals/: diffusion_ps to
 # 64 calls, and diffusion_refine to 256 for cmaes and beside, beside CMA-ES to 1000).
+# With --shift, the `beside` round for Contain with shift instead: CMA-ES on its 16 training
+# goals, the shipped prior fine-tuned on its campaign beside them, scored on the cost-vs-calls
+# study's 8 held-out goals (diffusion_ps to 64, diffusion_refine to 256) in
+# docs/figures/top_round/contain_shift/, beside bench/top_round.sh's round on the campaign
+# alone (ps_top, refine_top: the control) and the study's shipped prior and peers.
 # Resumable: campaigns skip complete bags, priors are kept, scored runs are records.
 #
-# Usage: bash bench/contain_cmaes_data.sh [--eval]
+# Usage: bash bench/contain_cmaes_data.sh [--eval | --shift]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 dd=.venv/bin/diffdesign
+if [ "${1:-}" = --shift ]; then
+  task=contain_shift out=docs/figures/top_round/contain_shift
+  bags=data/cmaes_data/bags_$task prior=docs/figures/cmaes_data/priors/prior_${task}_beside.pt
+  $dd dataset generate --out $bags --tasks $task --goals 16 --methods cmaes --budget 1000 \
+    --options '{"cmaes": {"population": 16, "sigma0": 0.3}}' --quiet
+  campaign=()
+  for b in data/prior/bags/$task-c*/; do
+    case $b in *-cem-s*|*-random-s*) campaign+=("$b") ;; esac
+  done
+  [ -f $prior ] || $dd train prior --bags "${campaign[@]}" $bags \
+    --init-from diffdesign_ros/diffusion/weights/prior_$task.pt --seed 1 --steps 2000 \
+    --batch 256 --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 \
+    --quiet --out $prior
+  mkdir -p $out/runs
+  for m in cmaes cem random diffusion_ps diffusion_refine; do
+    cp -n docs/figures/cost_vs_calls/runs/$task-$m-c0*.json $out/runs/
+  done
+  w="{\"weights\": \"$prior\"}"
+  $dd study cost-vs-calls --out $out --variants $task --quiet \
+    --methods ps_beside=diffusion_ps refine_beside=diffusion_refine \
+    --options "{\"ps_beside\": $w, \"refine_beside\": $w}" --budget refine_beside=256 > /dev/null
+  .venv/bin/python bench/paired_runs.py $out ps_beside:diffusion_ps ps_beside:ps_top \
+    ps_beside:cmaes
+  .venv/bin/python bench/paired_runs.py $out --calls 256 refine_beside:diffusion_refine \
+    refine_beside:refine_top refine_beside:cmaes
+  exit 0
+fi
 cmaes_bags=data/cmaes_data/bags_contain
 priors=docs/figures/cmaes_data/priors
 mkdir -p $priors
+# the prior these rounds start from: Contain's shipped recipe before its CMA-ES round, which
+# bench/reproduce_prior.sh keeps (the shipped file already has that round)
+before=data/prior/prior_contain_top.pt
+if [ ! -f $before ]; then
+  echo "$before is missing: run bash bench/reproduce_prior.sh data/prior contain first" >&2
+  exit 2
+fi
 $dd dataset generate --out $cmaes_bags --tasks contain --goals 24 --seed 0 --methods cmaes \
   --budget 1000 --options '{"cmaes": {"population": 16, "sigma0": 0.3}}' --quiet
 $dd dataset generate --out data/prior/bags --tasks contain --goals 24 --methods cem \
   --budget 192 --options '{"cem": {"population": 16}}' --quiet
 $dd dataset generate --out data/prior/bags --tasks contain --goals 24 --methods random \
   --budget 1024 --options '{"random": {"batch": 16}}' --quiet
+campaign=()  # CEM and random search only (reproduce_prior.sh puts CMA-ES bags beside them)
+for b in data/prior/bags/contain-c*/; do
+  case $b in *-cem-s*|*-random-s*) campaign+=("$b") ;; esac
+done
 ps=() refine=() labels=() refines=()
 for variant in cmaes beside control; do
   case $variant in
     cmaes) bags=($cmaes_bags) ;;
-    beside) bags=(data/prior/bags/contain-c*/ $cmaes_bags) ;;
-    control) bags=(data/prior/bags/contain-c*/) ;;
+    beside) bags=("${campaign[@]}" $cmaes_bags) ;;
+    control) bags=("${campaign[@]}") ;;
   esac
   prior=$priors/prior_contain_$variant.pt
-  [ -f "$prior" ] || $dd train prior --bags "${bags[@]}" \
-    --init-from diffdesign_ros/diffusion/weights/prior_contain.pt --seed 4 --steps 2000 \
-    --batch 256 --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 \
+  [ -f "$prior" ] || $dd train prior --bags "${bags[@]}" --init-from "$before" --seed 4 \
+    --steps 2000 --batch 256 --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 \
     --top-share 0.35 --quiet --out "$prior"
   w="{\"weights\": \"$prior\"}"
   ps+=("\"diffusion_ps_$variant\": $w")

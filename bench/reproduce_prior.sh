@@ -71,12 +71,12 @@ for task in "${tasks[@]}"; do
       "${top[@]}"
     prior=$next
   done
-  # Contain's and Bi-modal's priors get one more top-weighted round on their campaign beside
-  # CMA-ES runs of 1000 calls (Contain: one a training goal; Bi-modal: run seeds 100-115, none
-  # an evaluation seed): each goal's best designs are then the best of both, which the
-  # campaign alone never reached (docs/decisions/cmaes-training-data.md). The same commands as
-  # bench/contain_cmaes_data.sh's `beside` prior and bench/cmaes_data.sh's `cmaes` prior, so
-  # they give the same files.
+  # Contain's and Bi-modal's priors get one more top-weighted round on
+  # their campaign beside CMA-ES runs of 1000 calls (one a training goal; Bi-modal: run seeds
+  # 100-115, none an evaluation seed): each goal's best designs are then the best of both,
+  # which the campaign alone never reached (docs/decisions/cmaes-training-data.md). The same
+  # commands as bench/contain_cmaes_data.sh's `beside` prior and
+  # bench/cmaes_data.sh's `cmaes` prior, so they give the same files.
   cmaes=(--methods cmaes --budget 1000 --options '{"cmaes": {"population": 16, "sigma0": 0.3}}')
   if [ "$task" = contain ] || [ "$task" = bimodal ]; then
     mv "$prior" "$out/prior_${task}_top.pt"
