@@ -4,9 +4,9 @@
 # The shipped Contain prior learns CEM and random search runs whose best design a goal averages
 # -0.360 on its 24 training goals; CMA-ES after 1000 calls reaches -0.390 on held-out goals.
 # 1. CMA-ES (population 16, sigma0 0.3, from the flat tool, 1000 calls) on the same 24 training
-#    goals (seed-0 draw, as bench/reproduce_prior.sh draws them), recorded to bags; and the
-#    shipped prior's own campaign (CEM 192 calls and random search 1024 a goal, as
-#    bench/reproduce_prior.sh makes it, into data/prior/bags).
+#    goals (seed-0 draw, as bench/reproduce_prior.sh draws them), recorded to bags, beside
+#    the shipped prior's own campaign (CEM 192 calls and random search 1024 a goal), which
+#    `bash bench/reproduce_prior.sh data/prior contain` makes with the prior shipped before.
 # 2. The prior shipped before, fine-tuned one more round by the recipe of its last round
 #    (2000 steps, batches weighted toward each goal's best 0.25 % of designs, 35 %; seed 4) on
 #      cmaes    the CMA-ES runs alone,
@@ -14,7 +14,7 @@
 #      control  the campaign alone (what one more round gives without new data).
 # 3. Scored as the shipped prior was chosen: diffusion_ps for 64 calls on the 16 selection goals
 #    of seed 777 (docs/figures/contain_prior_selection/, labels diffusion_ps_<variant>, beside
-#    the shipped prior's diffusion_ps_top and random search's 1000 calls).
+#    the prior shipped before, diffusion_ps_top, and random search's 1000 calls).
 # With --eval, also on the 32 evaluation goals (docs/figures/contain_32_goals/: diffusion_ps to
 # 64 calls, and diffusion_refine to 256 for cmaes and beside, beside CMA-ES to 1000).
 # With --shift, the `beside` round for Contain with shift instead: CMA-ES on its 16 training
@@ -28,19 +28,24 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 dd=.venv/bin/diffdesign
+cmaes=(--methods cmaes --budget 1000 --options '{"cmaes": {"population": 16, "sigma0": 0.3}}')
+# the recipe of the shipped prior's last round: 2000 steps, batches toward each goal's best
+round=(--steps 2000 --batch 256 --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025
+       --top-share 0.35 --quiet)
+campaign_of() {  # the CEM and random-search bags of a task's campaign, goal by goal
+  campaign=()
+  for b in data/prior/bags/"$1"-c*/; do
+    case $b in *-cem-s*|*-random-s*) campaign+=("$b") ;; esac
+  done
+}
 if [ "${1:-}" = --shift ]; then
   task=contain_shift out=docs/figures/top_round/contain_shift
   bags=data/cmaes_data/bags_$task prior=docs/figures/cmaes_data/priors/prior_${task}_beside.pt
-  $dd dataset generate --out $bags --tasks $task --goals 16 --methods cmaes --budget 1000 \
-    --options '{"cmaes": {"population": 16, "sigma0": 0.3}}' --quiet
-  campaign=()
-  for b in data/prior/bags/$task-c*/; do
-    case $b in *-cem-s*|*-random-s*) campaign+=("$b") ;; esac
-  done
+  $dd dataset generate --out $bags --tasks $task --goals 16 "${cmaes[@]}" --quiet
+  campaign_of $task
   [ -f $prior ] || $dd train prior --bags "${campaign[@]}" $bags \
-    --init-from diffdesign_ros/diffusion/weights/prior_$task.pt --seed 1 --steps 2000 \
-    --batch 256 --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 \
-    --quiet --out $prior
+    --init-from diffdesign_ros/diffusion/weights/prior_$task.pt --seed 1 "${round[@]}" \
+    --out $prior
   mkdir -p $out/runs
   for m in cmaes cem random diffusion_ps diffusion_refine; do
     cp -n docs/figures/cost_vs_calls/runs/$task-$m-c0*.json $out/runs/
@@ -59,22 +64,14 @@ cmaes_bags=data/cmaes_data/bags_contain
 priors=docs/figures/cmaes_data/priors
 mkdir -p $priors
 # the prior these rounds start from: Contain's shipped recipe before its CMA-ES round, which
-# bench/reproduce_prior.sh keeps (the shipped file already has that round)
+# bench/reproduce_prior.sh keeps (the shipped file already has that round), with its campaign
 before=data/prior/prior_contain_top.pt
 if [ ! -f $before ]; then
   echo "$before is missing: run bash bench/reproduce_prior.sh data/prior contain first" >&2
   exit 2
 fi
-$dd dataset generate --out $cmaes_bags --tasks contain --goals 24 --seed 0 --methods cmaes \
-  --budget 1000 --options '{"cmaes": {"population": 16, "sigma0": 0.3}}' --quiet
-$dd dataset generate --out data/prior/bags --tasks contain --goals 24 --methods cem \
-  --budget 192 --options '{"cem": {"population": 16}}' --quiet
-$dd dataset generate --out data/prior/bags --tasks contain --goals 24 --methods random \
-  --budget 1024 --options '{"random": {"batch": 16}}' --quiet
-campaign=()  # CEM and random search only (reproduce_prior.sh puts CMA-ES bags beside them)
-for b in data/prior/bags/contain-c*/; do
-  case $b in *-cem-s*|*-random-s*) campaign+=("$b") ;; esac
-done
+$dd dataset generate --out $cmaes_bags --tasks contain --goals 24 --seed 0 "${cmaes[@]}" --quiet
+campaign_of contain
 ps=() refine=() labels=() refines=()
 for variant in cmaes beside control; do
   case $variant in
@@ -84,8 +81,7 @@ for variant in cmaes beside control; do
   esac
   prior=$priors/prior_contain_$variant.pt
   [ -f "$prior" ] || $dd train prior --bags "${bags[@]}" --init-from "$before" --seed 4 \
-    --steps 2000 --batch 256 --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 \
-    --top-share 0.35 --quiet --out "$prior"
+    "${round[@]}" --out "$prior"
   w="{\"weights\": \"$prior\"}"
   ps+=("\"diffusion_ps_$variant\": $w")
   labels+=(diffusion_ps_$variant=diffusion_ps)
