@@ -32,11 +32,6 @@ def header(stamp_ns: int, frame_id: str) -> dict:
             'frame_id': frame_id}
 
 
-def frame_interval(task, n_frames: int) -> float:
-    """Return the simulated seconds between ``n_frames`` frames spanning a task's rollout."""
-    return task.sim.frames * task.sim.frame_dt / max(1, n_frames - 1)
-
-
 def frame_stamps(t0_ns: int, n_frames: int, frame_dt: float) -> np.ndarray:
     """Stamps [ns] of ``n_frames`` frames from ``t0_ns``, ``frame_dt`` [s] of simulated time apart.
 

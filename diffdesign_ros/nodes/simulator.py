@@ -144,7 +144,7 @@ class SimulatorNode(Node):
         self.markers.publish(fill(MarkerArray(), viz.marker_fields(
             task, roll.segments, roll.n_tool_segments, now, self.frame_id, self.spacing)))
         frames = roll.frames if roll.frames is not None else roll.final_positions[None]
-        stamps = viz.frame_stamps(now, len(frames), viz.frame_interval(task, len(frames)))
+        stamps = viz.frame_stamps(now, len(frames), task.sim.frame_interval(len(frames)))
         for k in [*range(0, len(frames) - 1, self.stride), len(frames) - 1]:
             self.particles.publish(fill(PointCloud2(), viz.cloud_fields(
                 frames[k], stamps[k], self.frame_id, self.spacing)))

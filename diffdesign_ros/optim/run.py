@@ -22,7 +22,6 @@ from typing import Protocol
 import numpy as np
 
 from diffdesign_ros.backends import BACKENDS
-from diffdesign_ros.bags.viz import frame_interval
 from diffdesign_ros.optim.methods import get_method, parse_options
 from diffdesign_ros.physics.tasks import Task, available_tasks, resolve_task
 
@@ -450,7 +449,7 @@ def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate | None, *,
             note = f'best design not re-simulated: {exc}'
             message = f'{message}; {note}' if message else note
         else:
-            event = BestRollout(run_id, best_x, frames, frame_interval(task, len(frames)),
+            event = BestRollout(run_id, best_x, frames, task.sim.frame_interval(len(frames)),
                                 time.time_ns(), rollout_calls)
             for obs in observers:
                 if hasattr(obs, ON_ROLLOUT):

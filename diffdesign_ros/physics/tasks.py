@@ -64,6 +64,10 @@ class SimConfig:
         """Grid spacing (domain size 1)."""
         return 1.0 / self.n_grid
 
+    def frame_interval(self, n_frames: int) -> float:
+        """Return the simulated seconds between ``n_frames`` frames spanning the rollout."""
+        return self.frames * self.frame_dt / max(1, n_frames - 1)
+
     @property
     def particle_bounds(self) -> tuple[float, float]:
         """Range ``(lo, hi)`` particles are kept in per axis: 2 cells off each wall."""
