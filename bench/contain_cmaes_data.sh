@@ -18,10 +18,13 @@
 # With --eval, also on the 32 evaluation goals (docs/figures/contain_32_goals/: diffusion_ps to
 # 64 calls, and diffusion_refine to 256 for cmaes and beside, beside CMA-ES to 1000).
 # With --shift, the `beside` round for Contain with shift instead: CMA-ES on its 16 training
-# goals, the shipped prior fine-tuned on its campaign beside them, scored on the cost-vs-calls
-# study's 8 held-out goals (diffusion_ps to 64, diffusion_refine to 256) in
-# docs/figures/top_round/contain_shift/, beside bench/top_round.sh's round on the campaign
-# alone (ps_top, refine_top: the control) and the study's shipped prior and peers.
+# goals, reproduce_prior.sh's prior for it before the round (data/prior/
+# prior_contain_shift_base.pt) fine-tuned on its campaign beside them (the shipped file:
+# reproduce_prior.sh runs the same command), scored on the cost-vs-calls study's 8 held-out
+# goals (diffusion_ps to 64, diffusion_refine to 256) in docs/figures/top_round/contain_shift/
+# beside bench/top_round.sh's round on the campaign alone (ps_top, refine_top: the control),
+# the prior shipped before it (ps_before, refine_before: sha256 21eb8ca3, records copied from
+# the cost-vs-calls study when it was replaced) and the study's peers.
 # Resumable: campaigns skip complete bags, priors are kept, scored runs are records.
 #
 # Usage: bash bench/contain_cmaes_data.sh [--eval | --shift]
@@ -41,23 +44,22 @@ campaign_of() {  # the CEM and random-search bags of a task's campaign, goal by 
 if [ "${1:-}" = --shift ]; then
   task=contain_shift out=docs/figures/top_round/contain_shift
   bags=data/cmaes_data/bags_$task prior=docs/figures/cmaes_data/priors/prior_${task}_beside.pt
+  base=data/prior/prior_${task}_base.pt
+  if [ ! -f $base ]; then
+    echo "$base is missing: run bash bench/reproduce_prior.sh data/prior $task first" >&2
+    exit 2
+  fi
   $dd dataset generate --out $bags --tasks $task --goals 16 "${cmaes[@]}" --quiet
   campaign_of $task
-  [ -f $prior ] || $dd train prior --bags "${campaign[@]}" $bags \
-    --init-from diffdesign_ros/diffusion/weights/prior_$task.pt --seed 1 "${round[@]}" \
-    --out $prior
-  mkdir -p $out/runs
-  for m in cmaes cem random diffusion_ps diffusion_refine; do
-    cp -n docs/figures/cost_vs_calls/runs/$task-$m-c0*.json $out/runs/
-  done
+  [ -f $prior ] || $dd train prior --bags "${campaign[@]}" $bags --init-from $base --seed 1 \
+    "${round[@]}" --out $prior
   w="{\"weights\": \"$prior\"}"
   $dd study cost-vs-calls --out $out --variants $task --quiet \
     --methods ps_beside=diffusion_ps refine_beside=diffusion_refine \
     --options "{\"ps_beside\": $w, \"refine_beside\": $w}" --budget refine_beside=256 > /dev/null
-  .venv/bin/python bench/paired_runs.py $out ps_beside:diffusion_ps ps_beside:ps_top \
-    ps_beside:cmaes
-  .venv/bin/python bench/paired_runs.py $out --calls 256 refine_beside:diffusion_refine \
-    refine_beside:refine_top refine_beside:cmaes
+  .venv/bin/python bench/paired_runs.py $out ps_beside:ps_before ps_beside:ps_top
+  .venv/bin/python bench/paired_runs.py $out --calls 256 refine_beside:refine_before \
+    refine_beside:refine_top
   exit 0
 fi
 cmaes_bags=data/cmaes_data/bags_contain

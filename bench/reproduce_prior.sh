@@ -13,11 +13,12 @@
 # (ramp, obstacle, bimodal, multitool) get 16 runs a method (run seeds 0-15) and no validation
 # split (there is no c to hold out). Each prior trains 10000 steps with its validation goals
 # held out; Contain's is then fine-tuned twice on every goal, the validation goals included,
-# and a third time with its batches weighted toward each goal's best designs (cost percentile
-# <= 0.0025, 35 % of a batch), and a fourth time so beside CMA-ES runs (below): on 16 goals of
-# their own (seed 777,
-# bench/contain_prior_selection.sh) and on the 32 evaluation goals these lower the best after
-# 64 calls and leave the typical sample no worse (docs/decisions/contain-prior-data.md).
+# a third time with its batches weighted toward each goal's best designs (cost percentile
+# <= 0.0025, 35 % of a batch), and a fourth time on its campaign beside CMA-ES runs (below).
+# On 16 goals of their own (seed 777, bench/contain_prior_selection.sh) and on the 32
+# evaluation goals these lower the best after 64 calls and leave the typical sample no worse
+# (docs/decisions/contain-prior-data.md). Contain with shift's gets the CMA-ES round alone
+# (on its 8 held-out goals diffusion_ps@64 -0.030 against the prior without it).
 # Bi-modal's and Ramp's get the top-weighted round alone (docs/decisions/diffusion-prior.md,
 # docs/decisions/cmaes-training-data.md: on Ramp it lowers diffusion_ps@64 by 0.068);
 # Bi-modal's then one more on its campaign beside 16 CMA-ES runs (below). Adam
@@ -43,7 +44,9 @@ for task in "${tasks[@]}"; do
     *) runs=(--seeds 16); val=(--val-goals 0); random_calls=64; finetunes=0 ;;
   esac
   prior=$weights/prior_$task.pt
-  [ "$finetunes" -gt 0 ] && prior=$out/prior_${task}_base.pt
+  if [ "$finetunes" -gt 0 ] || [ "$task" = contain_shift ]; then
+    prior=$out/prior_${task}_base.pt
+  fi
   $dd dataset generate --out "$out/bags" --tasks "$task" "${runs[@]}" --methods cem \
     --budget 192 --options '{"cem": {"population": 16}}' --quiet
   $dd dataset generate --out "$out/bags" --tasks "$task" "${runs[@]}" --methods random \
@@ -71,20 +74,22 @@ for task in "${tasks[@]}"; do
       "${top[@]}"
     prior=$next
   done
-  # Contain's and Bi-modal's priors get one more top-weighted round on
+  # Contain's, Contain with shift's and Bi-modal's priors get one more top-weighted round on
   # their campaign beside CMA-ES runs of 1000 calls (one a training goal; Bi-modal: run seeds
   # 100-115, none an evaluation seed): each goal's best designs are then the best of both,
   # which the campaign alone never reached (docs/decisions/cmaes-training-data.md). The same
-  # commands as bench/contain_cmaes_data.sh's `beside` prior and
+  # commands as bench/contain_cmaes_data.sh's `beside` priors (Contain; --shift) and
   # bench/cmaes_data.sh's `cmaes` prior, so they give the same files.
   cmaes=(--methods cmaes --budget 1000 --options '{"cmaes": {"population": 16, "sigma0": 0.3}}')
   if [ "$task" = contain ] || [ "$task" = bimodal ]; then
     mv "$prior" "$out/prior_${task}_top.pt"
   fi
-  if [ "$task" = contain ]; then
+  if [ "$task" = contain ] || [ "$task" = contain_shift ]; then
+    from=$out/prior_${task}_top.pt seed=4
+    [ "$task" = contain_shift ] && from=$prior seed=1 prior=$weights/prior_$task.pt
     $dd dataset generate --out "$out/bags" --tasks "$task" "${runs[@]}" "${cmaes[@]}" --quiet
     $dd train prior --bags "${campaign[@]}" "$out"/bags/"$task"-c*-cmaes-s0/ \
-      --init-from "$out/prior_${task}_top.pt" --seed 4 --steps 2000 --batch 256 --lr 3e-4 \
+      --init-from "$from" --seed "$seed" --steps 2000 --batch 256 --lr 3e-4 \
       --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 --quiet --out "$prior"
   fi
   if [ "$task" = bimodal ]; then

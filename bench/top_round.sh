@@ -7,7 +7,9 @@
 # round Contain, Bi-modal and Ramp ship), scored as the cost-vs-calls study scores the shipped
 # prior (diffusion_ps to 64 calls, diffusion_refine to 256, its held-out goals or run seeds 0-7)
 # beside the shipped prior's and the peers' records (copied from docs/figures/cost_vs_calls).
-# Resumable (bags, the prior file, scored records).
+# Resumable (bags, the prior file, scored records). Contain with shift's ps_top and refine_top
+# records came from the prior it shipped before its CMA-ES round (sha256 21eb8ca3; the shipped
+# file has that round now, bench/contain_cmaes_data.sh --shift).
 #
 # Usage: bash bench/top_round.sh [TASK ...]   (default: contain_shift obstacle multitool)
 set -euo pipefail
@@ -26,7 +28,11 @@ for task in "${tasks[@]}"; do
   $dd dataset generate --out "$data/bags" --tasks "$task" "${runs[@]}" --methods random \
     --budget 64 --options '{"random": {"batch": 16}}' --quiet
   prior=$out/priors/prior_${task}_top.pt
-  [ -f "$prior" ] || $dd train prior --bags "$data"/bags/"$task"-c*/ \
+  campaign=()  # the CEM and random-search bags (CMA-ES bags may share the folder)
+  for b in "$data"/bags/"$task"-c*/; do
+    case $b in *-cem-s*|*-random-s*) campaign+=("$b") ;; esac
+  done
+  [ -f "$prior" ] || $dd train prior --bags "${campaign[@]}" \
     --init-from diffdesign_ros/diffusion/weights/prior_$task.pt --seed 1 --steps 2000 \
     --batch 256 --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 \
     --quiet --out "$prior"
