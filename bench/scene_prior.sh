@@ -65,9 +65,9 @@ $dd dataset generate --out $seen --scenes 8 --seed 0 --methods diffusion_ps --bu
   --pair diffusion_ps@16:cmaes@$calls --pair diffusion_ps@64:cmaes@$calls \
   | tee $out/training_scenes.md
 mkdir -p $out/tasks/runs
-for f in docs/figures/cost_vs_calls/runs/{contain,ramp}-{diffusion_ps,cmaes}-c0*.json; do
-  cp -n "$f" $out/tasks/runs/
-done
+# the task priors' and CMA-ES's records as the cost-vs-calls study has them now (a task prior
+# shipped since replaces its old records here)
+cp docs/figures/cost_vs_calls/runs/{contain,ramp}-{diffusion_ps,cmaes}-c0*.json $out/tasks/runs/
 o="{\"ps_scene\": {\"weights\": \"$prior\"}}"
 $dd study cost-vs-calls --out $out/tasks --variants contain ramp --quiet \
   --methods ps_scene=diffusion_ps --options "$o" > /dev/null
