@@ -5,12 +5,14 @@
 # 1. Training campaign: 1024 scenes drawn with seed 0, CMA-ES (population 16, sigma0 0.3, from
 #    the flat tool, 64 calls) on the ground truth, each run recorded with its definition
 #    (data/scenes/train64; about 80 min on one core, two processes on the same folder split
-#    it). Many scenes with short runs beat fewer scenes with longer ones at the same cost
-#    (docs/decisions/scene-prior.md).
+#    it). Many scenes with short runs beat fewer scenes with longer ones at the same cost, and
+#    runs of 16 calls are too short (docs/decisions/scene-prior.md).
 # 2. The prior: 10000 steps on those bags (scene features in place of the task embedding and
 #    goal c; no validation split), batches weighted toward each scene's best designs as the
-#    shipped Contain prior's last round (percentile <= 0.0025, 35 %). The same command as
-#    bench/scene_prior_curve.sh's point at 1024 scenes, so both give the same file.
+#    shipped Contain prior's last round (percentile <= 0.0025, 35 %): the learning curve's
+#    point at 1024 scenes of 64 calls (bench/scene_prior_curve.sh). Then one more round on its
+#    own runs (bench/scene_prior_round.sh: its diffusion_ps on 512 of the training scenes,
+#    fine-tuned on the campaign beside them): the shipped file.
 # 3. Held-out scenes: 16 scenes drawn with seed 4242 (a separate draw; no training scene
 #    repeats), CMA-ES to 256 calls (data/scenes/heldout) and the prior's diffusion_ps to 64 on
 #    each, in a folder named after the prior's sha256 (a prior trained again is scored again);
@@ -21,8 +23,7 @@
 #    a prior trained by this run replaces the old prior's records.
 # Resumable: campaigns skip complete bags, the trained prior is kept, scored runs are records.
 #
-# Usage: [SCENES=1024] [CALLS=64] bash bench/scene_prior.sh   (remove the shipped prior first
-#        to train it again)
+# Usage: bash bench/scene_prior.sh   (remove the shipped prior first to train it again)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 dd=.venv/bin/diffdesign
@@ -30,19 +31,15 @@ data=data/scenes
 out=docs/figures/scene_prior
 prior=diffdesign_ros/diffusion/weights/prior_scene_chain16.pt  # the shipped scene prior
 cmaes='{"cmaes": {"population": 16, "sigma0": 0.3}}'
-scenes=${SCENES:-1024} calls=${CALLS:-64}
+scenes=1024 calls=64
 train=$data/train$calls
 mkdir -p "$out"
 $dd dataset generate --out $train --scenes "$scenes" --seed 0 --methods cmaes \
   --budget "$calls" --options "$cmaes" --quiet
 if [ ! -f "$prior" ]; then
-  bags=() resume=()
-  for ((i = 0; i < scenes; i++)); do bags+=("$train/chain16_s0_$(printf %03d $i)-cmaes-s0"); done
-  [ -f $data/train_run/checkpoint.pt ] && resume=(--resume)
-  $dd train prior --bags "${bags[@]}" --family chain16 --steps 10000 --val-goals 0 \
-    --top-percentile 0.0025 --top-share 0.35 --run-dir $data/train_run --out "$prior" \
-    "${resume[@]}" --quiet
-  rm -f $out/tasks/runs/*-ps_scene-*.json
+  CALLS=$calls SIZES=$scenes bash bench/scene_prior_curve.sh
+  bash bench/scene_prior_round.sh
+  cp $data/curve/prior_scene_chain16_${scenes}_c${calls}_round512.pt "$prior"
 fi
 sha=$(sha256sum "$prior" | cut -c1-8)
 ps="{\"diffusion_ps\": {\"weights\": \"$prior\"}}"
@@ -69,6 +66,10 @@ mkdir -p $out/tasks/runs
 # shipped since replaces its old records here)
 cp docs/figures/cost_vs_calls/runs/{contain,ramp}-{diffusion_ps,cmaes}-c0*.json $out/tasks/runs/
 o="{\"ps_scene\": {\"weights\": \"$prior\"}}"
+# records of another scene prior than the shipped one are scored again
+for f in $out/tasks/runs/*-ps_scene-*.json; do
+  if [ -f "$f" ] && ! grep -q "sha256:$sha" "$f"; then rm "$f"; fi
+done
 $dd study cost-vs-calls --out $out/tasks --variants contain ramp --quiet \
   --methods ps_scene=diffusion_ps --options "$o" > /dev/null
 $dd study cost-vs-calls --out $out/tasks --variants contain ramp --report --quiet \

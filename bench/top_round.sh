@@ -37,8 +37,8 @@ for task in "${tasks[@]}"; do
     --batch 256 --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 \
     --quiet --out "$prior"
   mkdir -p "$out/$task/runs"
-  for f in docs/figures/cost_vs_calls/runs/"$task"-{cmaes,cem,random,diffusion_ps,diffusion_refine}-c0*.json; do
-    cp -n "$f" "$out/$task/runs/"
+  for m in cmaes cem random diffusion_ps diffusion_refine; do
+    cp -n docs/figures/cost_vs_calls/runs/"$task-$m"-c0*.json "$out/$task/runs/"
   done
   w="\"weights\": \"$prior\""
   o="{\"ps_top\": {$w}, \"refine_top\": {$w}}"

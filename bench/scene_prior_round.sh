@@ -1,0 +1,100 @@
+#!/usr/bin/env bash
+# Does the scene prior learn from its own runs? (docs/decisions/scene-prior.md)
+#
+# The learning curve's best prior (1024 scenes x 64 CMA-ES calls) learns one CMA-ES run a
+# training scene; on those scenes its own diffusion_ps beats them after 64 calls, so its runs
+# hold better designs than its data. This is the loop the prior trainer runs for a task, over
+# the family (bench/scene_prior.sh ships its result):
+# 1. That prior's diffusion_ps (64 calls) on the first SCENES (default 512) of its
+#    1024 training scenes of seed 0 (data/scenes/train64_ps; about 10 s a scene on one core,
+#    WORKERS processes, default 2, split the folder).
+# 2. One top-weighted round from that prior on its whole CMA-ES campaign
+#    (data/scenes/train64) beside those runs: 2000 steps, batches weighted toward each scene's
+#    best 0.25 % of designs (35 %), seed 1, the task priors' CMA-ES round.
+# 3. Scored as the learning curve scores a prior (bench/scene_prior_curve.sh): diffusion_ps to
+#    64 calls on the 16 held-out scenes of seed 4242, paired with CMA-ES to 256 there
+#    (docs/figures/scene_prior/curve/heldout_1024_c64_round<SCENES>.md).
+# 4. Confirmed on a draw no decision has seen: 32 scenes of seed 5353, CMA-ES to 256 calls and
+#    both priors' diffusion_ps to 64 (data/scenes/confirm_<sha>), paired by scene
+#    (docs/figures/scene_prior/curve/confirm.md): the 16 held-out scenes of seed 4242 chose every
+#    point of the learning curve.
+# Resumable: campaigns skip complete bags, the prior is kept, scored runs are bags.
+#
+# Usage: [SCENES=512] [WORKERS=2] bash bench/scene_prior_round.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+dd=.venv/bin/diffdesign
+data=data/scenes
+out=docs/figures/scene_prior/curve
+base=$data/curve/prior_scene_chain16_1024_c64.pt  # the learning curve's 1024 x 64 prior
+if [ ! -f $base ]; then
+  echo "$base is missing: run CALLS=64 SIZES=1024 bash bench/scene_prior_curve.sh first" >&2
+  exit 2
+fi
+runs=$data/train64_ps
+n=${SCENES:-512}
+prior=$data/curve/prior_scene_chain16_1024_c64_round$n.pt
+ps="{\"diffusion_ps\": {\"weights\": \"$base\"}}"
+pids=()
+for ((w = 0; w < ${WORKERS:-2}; w++)); do
+  $dd dataset generate --out $runs --scenes "$n" --seed 0 --methods diffusion_ps --budget 64 \
+    --options "$ps" --quiet > /dev/null &
+  pids+=($!)
+  sleep 5  # the next worker finds the first one's runs busy
+done
+for p in "${pids[@]}"; do wait "$p"; done  # a worker's error stops the script
+if [ ! -f $prior ]; then
+  bags=()
+  for ((i = 0; i < 1024; i++)); do
+    bags+=("$data/train64/chain16_s0_$(printf %03d $i)-cmaes-s0")
+  done
+  for ((i = 0; i < n; i++)); do bags+=("$runs/chain16_s0_$(printf %03d $i)-diffusion_ps-s0"); done
+  $dd train prior --bags "${bags[@]}" --init-from $base --seed 1 --steps 2000 --batch 256 \
+    --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 --quiet \
+    --out $prior
+fi
+eval=$data/curve/heldout_1024_c64_round$n
+mkdir -p $eval
+for b in $data/heldout/*-cmaes-s0; do cp -rn "$b" $eval/; done
+$dd dataset generate --out $eval --scenes 16 --seed 4242 --methods diffusion_ps --budget 64 \
+  --options "{\"diffusion_ps\": {\"weights\": \"$prior\"}}" --quiet
+.venv/bin/python bench/paired_bags.py $eval $out/heldout_1024_c64_round$n.json \
+  --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 \
+  > $out/heldout_1024_c64_round$n.md
+cat $out/heldout_1024_c64_round$n.md
+# 4. the confirmation draw
+cmaes='{"cmaes": {"population": 16, "sigma0": 0.3}}'
+confirm=$data/confirm
+gen() { $dd dataset generate --out "$1" --scenes 32 --seed 5353 --budget "$2" --quiet "${@:3}"; }
+gen $confirm 256 --methods cmaes --options "$cmaes" > /dev/null &
+sleep 5
+gen $confirm 256 --methods cmaes --options "$cmaes" > /dev/null
+wait $!
+pairs=()
+for p in $base $prior; do
+  sha=$(sha256sum "$p" | cut -c1-8)
+  mkdir -p ${confirm}_$sha
+  for b in $confirm/*-cmaes-s0; do cp -rn "$b" ${confirm}_$sha/; done
+  o="{\"diffusion_ps\": {\"weights\": \"$p\"}}"
+  gen ${confirm}_$sha 64 --methods diffusion_ps --options "$o" > /dev/null &
+  sleep 5
+  gen ${confirm}_$sha 64 --methods diffusion_ps --options "$o" > /dev/null
+  wait $!
+  .venv/bin/python bench/paired_bags.py ${confirm}_$sha $out/confirm_$sha.json \
+    --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 > $out/confirm_$sha.md
+  pairs+=($out/confirm_$sha.json)
+done
+.venv/bin/python - "${pairs[@]}" <<'PY' | tee $out/confirm.md
+import json, sys
+import numpy as np
+old, new = (json.load(open(f))['runs'] for f in sys.argv[1:])
+print('| on 32 scenes of seed 5353 | before | round | round - before (paired) |')
+print('| --- | ---: | ---: | ---: |')
+for a, b in (('diffusion_ps@16', 'cmaes@64'), ('diffusion_ps@64', 'cmaes@256')):
+    o = np.array([old[s][a] - old[s][b] for s in old])
+    n = np.array([new[s][a] - new[s][b] for s in old])
+    d = n - o
+    cells = [f'{x.mean():+.3f} +- {x.std(ddof=1) / np.sqrt(len(x)):.3f} '
+             f'({(x <= 0).sum()}/{len(x)})' for x in (o, n, d)]
+    print(f'| {a} - {b} | ' + ' | '.join(cells) + ' |')
+PY
