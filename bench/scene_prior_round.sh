@@ -7,7 +7,7 @@
 # the family (bench/scene_prior.sh ships its result):
 # 1. That prior's diffusion_ps (64 calls) on the first SCENES (default 512) of its
 #    1024 training scenes of seed 0 (data/scenes/train64_ps; about 10 s a scene on one core,
-#    WORKERS processes, default 2, split the folder).
+#    two processes split the folder, as they do every campaign below).
 # 2. One top-weighted round from that prior on its whole CMA-ES campaign
 #    (data/scenes/train64) beside those runs: 2000 steps, batches weighted toward each scene's
 #    best 0.25 % of designs (35 %), seed 1, the task priors' CMA-ES round.
@@ -20,7 +20,7 @@
 #    point of the learning curve.
 # Resumable: campaigns skip complete bags, the prior is kept, scored runs are bags.
 #
-# Usage: [SCENES=512] [WORKERS=2] bash bench/scene_prior_round.sh
+# Usage: [SCENES=512] bash bench/scene_prior_round.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 dd=.venv/bin/diffdesign
@@ -35,14 +35,15 @@ runs=$data/train64_ps
 n=${SCENES:-512}
 prior=$data/curve/prior_scene_chain16_1024_c64_round$n.pt
 ps="{\"diffusion_ps\": {\"weights\": \"$base\"}}"
-pids=()
-for ((w = 0; w < ${WORKERS:-2}; w++)); do
-  $dd dataset generate --out $runs --scenes "$n" --seed 0 --methods diffusion_ps --budget 64 \
-    --options "$ps" --quiet > /dev/null &
-  pids+=($!)
-  sleep 5  # the next worker finds the first one's runs busy
-done
-for p in "${pids[@]}"; do wait "$p"; done  # a worker's error stops the script
+twice() {  # a campaign command on two processes; the second finds the first one's runs busy
+  "$@" > /dev/null &
+  local first=$!
+  sleep 5
+  "$@" > /dev/null
+  wait "$first"  # its error stops the script too
+}
+twice $dd dataset generate --out $runs --scenes "$n" --seed 0 --methods diffusion_ps \
+  --budget 64 --options "$ps" --quiet
 if [ ! -f $prior ]; then
   bags=()
   for ((i = 0; i < 1024; i++)); do
@@ -66,20 +67,14 @@ cat $out/heldout_1024_c64_round$n.md
 cmaes='{"cmaes": {"population": 16, "sigma0": 0.3}}'
 confirm=$data/confirm
 gen() { $dd dataset generate --out "$1" --scenes 32 --seed 5353 --budget "$2" --quiet "${@:3}"; }
-gen $confirm 256 --methods cmaes --options "$cmaes" > /dev/null &
-sleep 5
-gen $confirm 256 --methods cmaes --options "$cmaes" > /dev/null
-wait $!
+twice gen $confirm 256 --methods cmaes --options "$cmaes"
 pairs=()
 for p in $base $prior; do
   sha=$(sha256sum "$p" | cut -c1-8)
   mkdir -p ${confirm}_$sha
   for b in $confirm/*-cmaes-s0; do cp -rn "$b" ${confirm}_$sha/; done
   o="{\"diffusion_ps\": {\"weights\": \"$p\"}}"
-  gen ${confirm}_$sha 64 --methods diffusion_ps --options "$o" > /dev/null &
-  sleep 5
-  gen ${confirm}_$sha 64 --methods diffusion_ps --options "$o" > /dev/null
-  wait $!
+  twice gen ${confirm}_$sha 64 --methods diffusion_ps --options "$o"
   .venv/bin/python bench/paired_bags.py ${confirm}_$sha $out/confirm_$sha.json \
     --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 > $out/confirm_$sha.md
   pairs+=($out/confirm_$sha.json)
