@@ -30,10 +30,16 @@ def _plain(msg):
 
 
 class Spinner:
-    """A node spun by a MultiThreadedExecutor in a background thread."""
+    """A node spun by a MultiThreadedExecutor in a background thread.
 
-    def __init__(self, name: str) -> None:
-        """Create the node and start spinning it."""
+    An rclpy ActionClient must be created before the spinning starts (``start=False``, create
+    it, then ``start()``): its constructor adds it to the node's waitables before it sets its
+    lock, so a spinning executor can ask it for its entities half-built (AttributeError
+    '_lock' in the spin thread, and the goal responses never arrive).
+    """
+
+    def __init__(self, name: str, start: bool = True) -> None:
+        """Create the node; spin it at once unless ``start`` is False."""
         import rclpy
         from rclpy.executors import MultiThreadedExecutor
 
@@ -41,6 +47,11 @@ class Spinner:
         self.executor = MultiThreadedExecutor(num_threads=4)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        if start:
+            self.start()
+
+    def start(self) -> None:
+        """Start spinning the node in the background thread."""
         self.thread.start()
 
     def close(self) -> None:
@@ -96,12 +107,13 @@ def mode_goals(payload: dict) -> dict:
     from diffdesign_msgs.action import Optimize
     from rclpy.action import ActionClient
 
-    spin = Spinner('test_goals')
     from diffdesign_ros.nodes.common import service_qos
 
+    spin = Spinner('test_goals', start=False)  # the action client first (see Spinner)
     deep = service_qos()  # 20 goal responses at once: rclpy's default reader keeps 10
     client = ActionClient(spin.node, Optimize, 'optimize', goal_service_qos_profile=deep,
                           result_service_qos_profile=deep, cancel_service_qos_profile=deep)
+    spin.start()
     if not client.wait_for_server(timeout_sec=90):
         raise TimeoutError('no optimize action server')
     futures = []
