@@ -148,6 +148,12 @@ def test_a_scene_prior_follows_the_scene_it_is_given(tmp_path, monkeypatch):
     ua = sc.to_unit(prior.sample(a, 64, seed=1)).mean()
     ub = sc.to_unit(prior.sample(b, 64, seed=1)).mean()
     assert ua > 0.3 and ub < -0.3, (ua, ub)
+    # a round on runs of its scenes keeps it a family prior: no per-scene keys (the family's
+    # features identify a scene; keys of its training scenes would only grow the file)
+    from diffdesign_ros.diffusion.finetune import FinetuneConfig, finetune_prior
+
+    again = finetune_prior(prior, ds, FinetuneConfig(steps=2, batch=16))
+    assert again.family == 'chain16' and 'scene_keys' not in again.meta
     with pytest.raises(prior_mod.PriorError, match='one fluid box'):
         prior.sample(load_task('bimodal'), 2)
     # the saved file keeps its family; a member without a prior of its own is served by it

@@ -89,7 +89,9 @@ def finetune_prior(prior: Prior, ds: Dataset, cfg: FinetuneConfig | None = None)
 
     cfg = cfg or FinetuneConfig()
     cfg.validate()
-    keys, known = scene_keys_of(ds), prior.meta.get('scene_keys', {})
+    # a family prior knows a scene by its features, a task prior by name and scene key
+    keys = {} if prior.family else scene_keys_of(ds)
+    known = prior.meta.get('scene_keys', {})
     clash = sorted(n for n in keys if known.get(n, keys[n]) != keys[n])
     if clash:
         raise PriorError(f'the data hold other scenes under the names {", ".join(clash)} than '
