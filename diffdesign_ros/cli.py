@@ -388,7 +388,8 @@ def cmd_dataset(args: argparse.Namespace) -> int:
                              goals_per_task=args.goals, seeds_per_goal=args.seeds,
                              first_seed=args.first_seed, budget=args.budget,
                              backend=args.backend, options=options,
-                             seed=args.seed, scenes=args.scenes, definitions=definitions)
+                             seed=args.seed, scenes=args.scenes, family=args.family,
+                             definitions=definitions)
         summary = run_campaign(cfg, args.out, progress=not args.quiet)
         print(json.dumps({k: v for k, v in summary.items() if k != 'bags'}))
         return 0 if summary['failed'] == 0 else 1
@@ -879,6 +880,11 @@ def _add_ros_parsers(sub) -> None:
     g.add_argument('--scenes', type=int, default=0, metavar='N',
                    help='run on N generated scenes of the chain family instead of --tasks '
                    '(physics/scenes.py; each recorded with its definition)')
+    from diffdesign_ros.physics.scenes import FAMILIES  # noqa: PLC0415
+
+    g.add_argument('--family', default='chain16', choices=list(FAMILIES),
+                   help='scene family of --scenes: chain16 (no tool shift, 16 joint angles) or '
+                   'chain16_shift (the same scenes with the shift on: 18 dimensions)')
     g.add_argument('--quiet', action='store_true', help='no progress bar')
     g.set_defaults(func=cmd_dataset)
     b = dsub.add_parser('build', help='read bags into a training set (.npz)')

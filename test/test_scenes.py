@@ -1,6 +1,8 @@
-"""The chain16 scene family, its features, scene campaigns and the scene-conditioned prior."""
+"""The chain16 scene families, their features, scene campaigns and the scene-conditioned prior."""
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -15,6 +17,7 @@ from diffdesign_ros.physics.definitions import (
 )
 from diffdesign_ros.physics.scenes import (
     CHAIN16,
+    CHAIN16_SHIFT,
     FEATURES,
     draw_scenes,
     scene_features,
@@ -23,19 +26,26 @@ from diffdesign_ros.physics.scenes import (
 from diffdesign_ros.physics.tasks import available_tasks, load_task
 
 
-def test_the_generator_only_yields_valid_scenes_with_the_flat_tool_clear():
-    for scene in draw_scenes(300, seed=11):
+@pytest.mark.parametrize('fam', [CHAIN16, CHAIN16_SHIFT], ids=lambda f: f.name)
+def test_the_generator_only_yields_valid_scenes_with_the_flat_tool_clear(fam):
+    shift_bounds = load_task('contain_shift').shift_bounds
+    for scene in draw_scenes(300, seed=11, fam=fam):
         assert task_from_definition(task_to_definition(scene)) == scene  # validates
         (fl, fr, fb, ft), = scene.fluid_boxes
         ax, ay = scene.tool.anchor
-        assert ay <= fb - CHAIN16.drop[0] + 1e-12  # the flat tool starts below the fluid
-        assert ax + scene.tool.length <= CHAIN16.reach + 1e-12
+        assert ay <= fb - fam.drop[0] + 1e-12  # the flat tool starts below the fluid
+        assert ax + scene.tool.length <= fam.reach + 1e-12
         assert len(scene.obstacles) <= 2
         for wall in scene.obstacles:  # walls stand on the floor, below the flat tool
             (x0, y0), (x1, y1) = wall.points
-            assert x0 == x1 and y0 == 0 and 0 < y1 <= ay - CHAIN16.wall_gap + 1e-12
-        assert scene.design_dim == 16 and not scene.shift
-    counts = np.bincount([len(s.obstacles) for s in draw_scenes(300, seed=11)], minlength=3)
+            assert x0 == x1 and y0 == 0 and 0 < y1 <= ay - fam.wall_gap + 1e-12
+        if fam.shift:  # the design of Contain with shift: 16 angles and the mount's x, y
+            assert scene.design_dim == 18 and scene.shift
+            assert scene.shift_bounds == shift_bounds
+        else:
+            assert scene.design_dim == 16 and not scene.shift
+    counts = np.bincount([len(s.obstacles) for s in draw_scenes(300, seed=11, fam=fam)],
+                         minlength=3)
     assert (counts > 30).all(), counts  # zero, one and two walls all occur
 
 
@@ -63,13 +73,14 @@ def _same_scene(a, b) -> bool:
             and np.allclose(*zip(*num, strict=True), rtol=0, atol=1e-12))
 
 
-def test_the_features_fully_determine_the_scene():
-    for scene in draw_scenes(100, seed=3):
-        f = scene_features(scene)
+@pytest.mark.parametrize('fam', [CHAIN16, CHAIN16_SHIFT], ids=lambda f: f.name)
+def test_the_features_fully_determine_the_scene(fam):
+    for scene in draw_scenes(100, seed=3, fam=fam):
+        f = scene_features(scene, fam)
         assert f.shape == (len(FEATURES),) and (np.abs(f) <= 1 + 1e-9).all()
-        assert _same_scene(scene_from_features(f, scene.name), scene)
-    one, two = draw_scenes(2, seed=5)
-    assert not np.allclose(scene_features(one), scene_features(two))
+        assert _same_scene(scene_from_features(f, scene.name, fam), scene)
+    one, two = draw_scenes(2, seed=5, fam=fam)
+    assert not np.allclose(scene_features(one, fam), scene_features(two, fam))
 
 
 def test_contain_and_ramp_are_members_and_the_other_tasks_are_refused_by_name():
@@ -84,6 +95,25 @@ def test_contain_and_ramp_are_members_and_the_other_tasks_are_refused_by_name():
             scene_features(load_task(name))
 
 
+def test_the_shift_family_holds_contain_with_shift_and_no_scene_of_the_other():
+    for c in [(0.35, 0.15), (0.65, 0.25), (0.5, 0.2)]:
+        assert (np.abs(scene_features(load_task('contain_shift', goal=c), CHAIN16_SHIFT))
+                <= 1).all()
+    for name in ('contain', 'ramp'):  # the same scenes without the shift are the other family's
+        with pytest.raises(ValueError, match='tool shift'):
+            scene_features(load_task(name), CHAIN16_SHIFT)
+    on, off = draw_scenes(4, 7, CHAIN16_SHIFT), draw_scenes(4, 7)
+    for a, b in zip(on, off, strict=True):  # one draw, the shift on or off
+        np.testing.assert_array_equal(scene_features(a, CHAIN16_SHIFT), scene_features(b))
+        with pytest.raises(ValueError, match='no tool shift'):
+            scene_features(a)
+        with pytest.raises(ValueError, match='tool shift'):
+            scene_features(b, CHAIN16_SHIFT)
+    narrow = replace(load_task('contain_shift'), shift_bounds=((-0.1, 0.1), (-0.1, 0.1)))
+    with pytest.raises(ValueError, match="shift within the table's bounds"):
+        scene_features(narrow, CHAIN16_SHIFT)
+
+
 def test_a_scene_campaign_records_each_run_with_its_definition(tmp_path):
     from diffdesign_ros.experiments.campaign import CampaignConfig, plan_campaign, run_campaign
 
@@ -91,6 +121,12 @@ def test_a_scene_campaign_records_each_run_with_its_definition(tmp_path):
         def energy(self, task, designs):
             return -np.cos(designs).mean(1) * task.tool.length
 
+    shifted = plan_campaign(CampaignConfig(methods=('random',), scenes=2, seed=9,
+                                           family='chain16_shift'))
+    assert [r.spec.task for r in shifted] == [s.name for s in draw_scenes(2, 9, CHAIN16_SHIFT)]
+    assert task_from_definition(shifted[0].spec.definition).shift
+    with pytest.raises(ValueError, match='unknown scene family'):
+        plan_campaign(CampaignConfig(methods=('random',), scenes=2, family='chain17'))
     cfg = CampaignConfig(methods=('random',), scenes=3, seed=9, budget=8,
                          options={'random': {'batch': 4}})
     plan = plan_campaign(cfg)
@@ -161,5 +197,9 @@ def test_a_scene_prior_follows_the_scene_it_is_given(tmp_path, monkeypatch):
     prior.save(tmp_path / 'prior_scene_chain16.pt')
     new = draw_scenes(1, seed=99)[0]
     assert prior_mod.load_prior_for('', new).family == 'chain16'
+    # the same scene with the shift on is the other family's: this prior does not serve it
+    with pytest.raises(prior_mod.PriorError, match='no scene family it belongs to has one'):
+        prior_mod.load_prior_for('', draw_scenes(1, seed=99, fam=CHAIN16_SHIFT)[0])
     with pytest.raises(prior_mod.PriorError, match='train prior'):
         prior_mod.load_prior_for('', load_task('bimodal'))
+

@@ -155,10 +155,10 @@ def add_train_parser(tsub) -> None:
                    '--top-percentile 0.0025 (sampling asks for percentile 0; in uniform '
                    'batches percentiles <= 0.01 are about 1 %% of the examples)')
     p.add_argument('--family', metavar='NAME',
-                   help='train a scene prior of this family (chain16): one prior for every '
-                   'scene of it, conditioned on the scene features of each run\'s task '
-                   '(physics/scenes.py); ship it as prior_scene_NAME.pt to serve members that '
-                   'have no prior of their own')
+                   help='train a scene prior of this family (chain16, chain16_shift): one '
+                   'prior for every scene of it, conditioned on the scene features of each '
+                   'run\'s task (physics/scenes.py); ship it as prior_scene_NAME.pt to serve '
+                   'members that have no prior of their own')
     p.add_argument('--threads', type=int, default=1, help='torch threads (0: torch default)')
     p.add_argument('--quiet', action='store_true')
     p.set_defaults(func=cmd_train_prior)

@@ -46,9 +46,11 @@ class CampaignConfig:
         options: method options by method name (``init``, where a method has it, defaults
             to ``'flat'``).
         seed: seed of the draw of c (and of the scenes).
-        scenes: with ``scenes > 0``, the runs are on that many generated scenes of the chain
-            family (:mod:`diffdesign_ros.physics.scenes`) drawn under ``seed``, sent and
-            recorded as definitions, instead of on ``tasks``.
+        scenes: with ``scenes > 0``, the runs are on that many generated scenes of the scene
+            family ``family`` (:mod:`diffdesign_ros.physics.scenes`) drawn under ``seed``,
+            sent and recorded as definitions, instead of on ``tasks``.
+        family: the scene family of ``scenes`` (``chain16``, or ``chain16_shift``: the same
+            scenes with the tool shift on).
         definitions: definition texts of tasks of one's own (``--task-file``), run as the
             generated scenes are, beside ``tasks`` (drawn goals c where a definition has a
             goal range).
@@ -65,6 +67,7 @@ class CampaignConfig:
     options: dict = field(default_factory=lambda: {'cem': {'population': 16}})
     seed: int = 0
     scenes: int = 0
+    family: str = 'chain16'
     definitions: tuple[str, ...] = ()
 
     def validate(self) -> None:
@@ -77,6 +80,9 @@ class CampaignConfig:
             raise ValueError(f'scenes must be >= 0, got {self.scenes}')
         if self.first_seed < 0:
             raise ValueError(f'first_seed must be >= 0, got {self.first_seed}')
+        from diffdesign_ros.physics.scenes import family_of  # noqa: PLC0415
+
+        family_of(self.family)  # ValueError naming the known families
 
 
 @dataclass(frozen=True)
@@ -112,9 +118,9 @@ def plan_campaign(cfg: CampaignConfig) -> list[PlannedRun]:
 
 def _plan_scenes(cfg: CampaignConfig) -> list[PlannedRun]:
     from diffdesign_ros.physics.definitions import task_to_definition  # noqa: PLC0415
-    from diffdesign_ros.physics.scenes import draw_scenes  # noqa: PLC0415
+    from diffdesign_ros.physics.scenes import draw_scenes, family_of  # noqa: PLC0415
 
-    return [run for scene in draw_scenes(cfg.scenes, cfg.seed) for run in
+    return [run for scene in draw_scenes(cfg.scenes, cfg.seed, family_of(cfg.family)) for run in
             _method_runs(cfg, scene.name, scene.name, None, task_to_definition(scene))]
 
 

@@ -6,6 +6,11 @@ space) anchored below and left of the fluid, and zero to two walls: vertical seg
 on the floor, below the flat tool. Every drawn scene starts with the flat tool clear of the
 fluid and of the walls. Contain (every goal c of its range) and Ramp are members.
 
+Its twin :data:`CHAIN16_SHIFT` draws the same scenes with the tool shift on (the design adds
+the mount's x, y within the table's shift bounds: 18 dimensions); Contain with shift is a
+member. A family is one design space, so one scene prior serves it; the shift on or off is the
+family a scene belongs to, and each family has a prior of its own.
+
 A scene's features are 13 numbers in ``[-1, 1]`` (:data:`FEATURES`): fluid centre, tool
 anchor, tool length, reward centre, and per wall slot (sorted by x) presence, x and height.
 They determine the scene: :func:`scene_from_features` rebuilds the same task, and
@@ -41,6 +46,7 @@ class SceneFamily:
         walls: the most walls; wall_x, wall_h: range of a wall's x and height.
         wall_gap: a wall's top stays this far or more below the flat tool.
         wall_spacing: two walls stand this far apart or more.
+        shift: the tool shift is on (the design space of Contain with shift).
 
     """
 
@@ -63,10 +69,14 @@ class SceneFamily:
     reward_size: float = 0.2
     sigma: float = 0.1
     segments: int = 16
+    shift: bool = False
 
     def template(self) -> Task:
-        """Return the member every scene varies (Ramp: its tool, bounds and simulation)."""
-        return load_task('ramp')
+        """Return the member every scene varies (Ramp: its tool, bounds and simulation).
+
+        With ``shift``, Ramp with the tool shift on (the table's shift bounds).
+        """
+        return replace(load_task('ramp'), shift=self.shift)
 
     def ranges(self) -> np.ndarray:
         """``[F, 2]`` the (lo, hi) of every feature before normalisation."""
@@ -80,8 +90,9 @@ class SceneFamily:
 
 
 CHAIN16 = SceneFamily()
+CHAIN16_SHIFT = SceneFamily(name='chain16_shift', shift=True)
 #: The scene families by name.
-FAMILIES = {CHAIN16.name: CHAIN16}
+FAMILIES = {f.name: f for f in (CHAIN16, CHAIN16_SHIFT)}
 
 
 def family_of(name: str) -> SceneFamily:
@@ -104,7 +115,7 @@ def _scene(fam: SceneFamily, name: str, fluid, anchor, length, reward, walls) ->
                        reward[1] + half_r),),
         sigma=fam.sigma, tool=replace(base.tool, anchor=(float(anchor[0]), float(anchor[1])),
                                       length=float(length)),
-        shift=False, obstacles=obstacles, goal=None, goal_range=None, notes='')
+        shift=fam.shift, obstacles=obstacles, goal=None, goal_range=None, notes='')
 
 
 def draw_scene(rng: np.random.Generator, name: str, fam: SceneFamily = CHAIN16) -> Task:
@@ -138,7 +149,8 @@ def _raw_features(task: Task, fam: SceneFamily) -> np.ndarray:
         (len(task.current_reward_boxes) == 1, 'one reward box'),
         (task.tool.kind == 'chain' and task.tool.segments == fam.segments,
          f'a chain tool of {fam.segments} segments'),
-        (not task.shift, 'no tool shift'),
+        (task.shift == fam.shift and (not fam.shift or task.shift_bounds == base.shift_bounds),
+         "the tool shift within the table's bounds" if fam.shift else 'no tool shift'),
         (abs(task.sigma - fam.sigma) < 1e-9, f'sigma {fam.sigma}'),
         (task.sim == base.sim, "the table's simulation settings"),
         (task.joint_angle_bound == base.joint_angle_bound, "the table's joint-angle bound"),

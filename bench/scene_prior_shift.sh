@@ -1,0 +1,114 @@
+#!/usr/bin/env bash
+# The scene prior of the chain16_shift family (docs/figures/scene_prior/shift/): the scenes of
+# chain16 with the tool shift on (physics/scenes.py; 18 design dimensions, Contain with shift a
+# member), made with the recipe bench/scene_prior.sh chose for chain16 and scored as it is.
+#
+# 1. Training campaign: 1024 scenes of seed 0, CMA-ES (population 16, sigma0 0.3, from the flat
+#    tool, 64 calls) on the ground truth, each run recorded with its definition
+#    (data/scenes_shift/train64).
+# 2. The base prior: 10000 steps on those bags, batches weighted toward each scene's best
+#    designs (percentile <= 0.0025, 35 %), no validation split (chain16's learning-curve point
+#    at 1024 scenes of 64 calls).
+# 3. One round on its own runs (chain16's bench/scene_prior_round.sh): its diffusion_ps (64
+#    calls) on the first 512 training scenes (data/scenes_shift/train64_ps), then 2000
+#    top-weighted steps from it on the campaign beside those runs, seed 1: the shipped file.
+# 4. Held-out scenes, drawn as chain16's are (the same seeds give the same scenes, shift on):
+#    16 of seed 4242 and 32 of seed 5353, CMA-ES to 256 calls, and both priors' diffusion_ps
+#    to 64 (folders named after each prior's sha256), paired by scene (bench/paired_bags.py).
+#    No choice here looks at them: the recipe is chain16's.
+# 5. Contain with shift: the shipped prior's diffusion_ps on the cost-vs-calls study's 8 goals
+#    beside the task prior's and CMA-ES's records there.
+# Every campaign runs on two processes (they split the folder). Resumable: campaigns skip
+# complete bags, trained priors are kept, scored runs are records.
+#
+# Usage: bash bench/scene_prior_shift.sh   (remove the shipped prior first to train it again)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+dd=.venv/bin/diffdesign
+fam=chain16_shift
+data=data/scenes_shift
+out=docs/figures/scene_prior/shift
+prior=diffdesign_ros/diffusion/weights/prior_scene_$fam.pt  # the shipped scene prior
+base=$data/prior_base.pt
+cmaes='{"cmaes": {"population": 16, "sigma0": 0.3}}'
+ps() { echo "{\"diffusion_ps\": {\"weights\": \"$1\"}}"; }
+twice() {  # a campaign command on two processes; the second finds the first one's runs busy
+  "$@" > /dev/null &
+  local first=$!
+  sleep 5
+  "$@" > /dev/null
+  wait "$first"  # its error stops the script too
+}
+gen() { $dd dataset generate --family $fam --quiet --out "$@"; }
+bags_of() {  # DIR METHOD N: the bags of the first N training scenes' runs
+  for ((i = 0; i < $3; i++)); do echo "$1/${fam}_s0_$(printf %03d $i)-$2-s0"; done
+}
+mkdir -p "$out" $data
+twice gen $data/train64 --scenes 1024 --seed 0 --methods cmaes --budget 64 --options "$cmaes"
+if [ ! -f "$prior" ]; then
+  if [ ! -f $base ]; then
+    mapfile -t bags < <(bags_of $data/train64 cmaes 1024)
+    $dd train prior --bags "${bags[@]}" --family $fam --steps 10000 --val-goals 0 \
+      --top-percentile 0.0025 --top-share 0.35 --run-dir $data/run --out $base --quiet
+  fi
+  twice gen $data/train64_ps --scenes 512 --seed 0 --methods diffusion_ps --budget 64 \
+    --options "$(ps $base)"
+  mapfile -t bags < <(bags_of $data/train64 cmaes 1024; bags_of $data/train64_ps diffusion_ps 512)
+  $dd train prior --bags "${bags[@]}" --init-from $base --seed 1 --steps 2000 --batch 256 \
+    --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 --quiet \
+    --out $data/prior_round512.pt
+  cp $data/prior_round512.pt "$prior"
+fi
+records=()
+for p in $base "$prior"; do
+  sha=$(sha256sum "$p" | cut -c1-8)
+  for draw in 4242:16 5353:32; do
+    seed=${draw%:*} n=${draw#*:}
+    twice gen $data/heldout_s$seed --scenes "$n" --seed "$seed" --methods cmaes --budget 256 \
+      --options "$cmaes"
+    eval=$data/heldout_s${seed}_$sha
+    mkdir -p "$eval"
+    for b in $data/heldout_s$seed/*-cmaes-s0; do cp -rn "$b" "$eval"/; done
+    twice gen "$eval" --scenes "$n" --seed "$seed" --methods diffusion_ps --budget 64 \
+      --options "$(ps "$p")"
+    .venv/bin/python bench/paired_bags.py "$eval" $out/heldout_s${seed}_$sha.json \
+      --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 \
+      --pair diffusion_ps@16:cmaes@16 > $out/heldout_s${seed}_$sha.md
+    records+=($out/heldout_s${seed}_$sha.json)
+  done
+done
+# base 4242, base 5353, shipped 4242, shipped 5353
+.venv/bin/python - "${records[@]}" <<'PY' | tee $out/heldout.md
+import json, sys
+import numpy as np
+old4, old5, new4, new5 = (json.load(open(f))['runs'] for f in sys.argv[1:5])
+old, new = {**old4, **old5}, {**new4, **new5}  # by scene
+
+
+def cell(d):
+    return f'{d.mean():+.3f} +- {d.std(ddof=1) / np.sqrt(len(d)):.3f} ({(d <= 0).sum()}/{len(d)})'
+
+
+print(f'| chain16_shift prior diffusion_ps | 16 scenes (4242) | 32 scenes (5353) | all {len(new)} '
+      f'| all {len(old)}, before its round | round - before |')
+print('| --- | ---: | ---: | ---: | ---: | ---: |')
+for a, b in (('diffusion_ps@16', 'cmaes@64'), ('diffusion_ps@64', 'cmaes@256'),
+             ('diffusion_ps@16', 'cmaes@16')):
+    gap = {s: r[a] - r[b] for s, r in new.items()}
+    before = {s: r[a] - r[b] for s, r in old.items()}
+    cols = [[gap[s] for s in new4], [gap[s] for s in new5], list(gap.values()),
+            list(before.values()), [gap[s] - before[s] for s in new]]
+    print(f'| @{a.split("@")[1]} minus {b.replace("cmaes", "CMA-ES")} | '
+          + ' | '.join(cell(np.array(c)) for c in cols) + ' |')
+PY
+sha=$(sha256sum "$prior" | cut -c1-8)
+mkdir -p $out/tasks/runs
+cp docs/figures/cost_vs_calls/runs/contain_shift-{diffusion_ps,cmaes}-c0*.json $out/tasks/runs/
+for f in $out/tasks/runs/*-ps_scene-*.json; do  # records of another scene prior: scored again
+  if [ -f "$f" ] && ! grep -q "sha256:$sha" "$f"; then rm "$f"; fi
+done
+o="{\"ps_scene\": {\"weights\": \"$prior\"}}"
+$dd study cost-vs-calls --out $out/tasks --variants contain_shift --quiet \
+  --methods ps_scene=diffusion_ps --options "$o" > /dev/null
+.venv/bin/python bench/paired_runs.py $out/tasks --variant contain_shift ps_scene:diffusion_ps \
+  | tee $out/tasks/contain_shift.txt
