@@ -109,6 +109,27 @@ def test_energy_guidance_asks_gradients_at_every_step_and_costs_n_steps_plus_one
     assert energy(log.batches[-1]).mean() < energy(plain_log.batches[-1]).mean()
 
 
+def test_guidance_driven_past_float_range_ends_the_run_before_a_simulator_sees_it(
+        two_mode_prior_file):
+    """Finite but huge gradients (a learned model's, 4e24 seen) overflow linear guidance."""
+    task = load_task('contain')
+    energy, _ = _energy(task)
+    seen = []
+
+    def huge(x, _i):
+        seen.append(np.asarray(x))
+        return energy(x), np.full(np.shape(x), 1e30), len(x)
+
+    spec = RunSpec(task='contain', method='diffusion', budget=24, seed=0,
+                   options={'weights': str(two_mode_prior_file), 'batch': 4, 'steps': 5,
+                            'guidance': 'linear', 'guidance_scale': 1.0})
+    result = run_optimization(spec, task, lambda x, _i: (energy(x), len(x)),
+                              evaluate_grad=huge)
+    assert result.status == 'method_failed' and 'non-finite design' in result.message
+    assert seen and all(np.isfinite(x).all() for x in seen)  # nothing non-finite evaluated
+    assert result.calls_used == 4 * len(seen) and np.isfinite(result.best_energy)
+
+
 def test_bad_options_and_priors_are_refused_before_the_run(two_mode_prior_file, top5_prior_file,
                                                             tmp_path):
     m = get_method('diffusion_ps')

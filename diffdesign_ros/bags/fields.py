@@ -52,7 +52,7 @@ def energies_fields(spec, batch) -> dict:
 
 
 #: Optimize.Result error codes of the run statuses (msg_defs/action/Optimize.action).
-STATUS_CODES = {'succeeded': 0, 'simulation_failed': 5, 'canceled': 6}
+STATUS_CODES = {'succeeded': 0, 'simulation_failed': 5, 'canceled': 6, 'method_failed': 7}
 
 
 def result_fields(result, bag_path: str = '') -> dict:

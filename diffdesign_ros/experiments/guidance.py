@@ -97,7 +97,8 @@ def _run_one(settings: dict, gi: int, simulator, ground_truth) -> dict:
     start = time.perf_counter()
     result = run_optimization(spec, task, evaluate, evaluate_grad=evaluate_grad,
                               observers=(curve,))
-    if result.status == 'simulation_failed':  # e.g. non-finite gradients: a finding, kept
+    # non-finite gradients, or guidance driven past float range by huge ones: a finding, kept
+    if result.status in ('simulation_failed', 'method_failed'):
         return {'failed': result.message, 'final_energies': [], 'final_gt': [],
                 'final_designs': [], 'calls': int(result.calls_used),
                 'gradient_calls': int(result.gradient_calls),

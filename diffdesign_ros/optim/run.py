@@ -195,6 +195,8 @@ class Progress:
 
 #: Run outcomes; they map one-to-one to ``Optimize.Result`` error codes in the node.
 SUCCEEDED, CANCELED, SIMULATION_FAILED = 'succeeded', 'canceled', 'simulation_failed'
+#: The method proposed designs no simulator can take (non-finite): ``INTERNAL`` in the node.
+METHOD_FAILED = 'method_failed'
 
 
 @dataclass(frozen=True)
@@ -203,7 +205,8 @@ class RunResult:
 
     Attributes:
         run_id: identifier of the run.
-        status: ``'succeeded'``, ``'canceled'`` or ``'simulation_failed'``.
+        status: ``'succeeded'``, ``'canceled'``, ``'simulation_failed'`` or
+            ``'method_failed'``.
         message: human-readable detail (empty on success).
         best_design: float64 ``[D]``, or empty if no batch was evaluated.
         best_energy: energy of ``best_design`` (inf if none).
@@ -374,6 +377,8 @@ def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate | None, *,
     run (status ``'succeeded'``). Raises ValueError *before anything runs* for an unknown
     method, bad options, a budget outside ``[1, max_budget]`` or a missing evaluate function.
     Failures during the run (``EvaluationError``) end it with status ``'simulation_failed'``;
+    a method that proposes non-finite designs (energy guidance driven past float range by a
+    huge gradient) ends it with ``'method_failed'`` before they reach a simulator;
     ``should_stop()`` (checked before each iteration) and an evaluate that raises
     ``EvaluationCanceled`` end it with ``'canceled'``. Either way
     the result holds the best design so far, and observers get ``on_result``.
@@ -404,6 +409,12 @@ def run_optimization(spec: RunSpec, task: Task, evaluate: Evaluate | None, *,
         designs = np.asarray(method.ask(state, budget - calls), dtype=np.float64)
         if len(designs) == 0:  # the method has nothing more to propose
             message = f'method finished after {iteration} iteration(s)'
+            break
+        bad = ~np.isfinite(designs).all(axis=-1)
+        if bad.any():
+            status, message = METHOD_FAILED, (
+                f'iteration {iteration}: method {spec.method!r} proposed {int(bad.sum())} '
+                f'non-finite design(s) of {len(designs)}')
             break
         cand = Candidates(run_id, iteration, designs, time.time_ns())
         for obs in observers:
