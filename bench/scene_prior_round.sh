@@ -35,13 +35,7 @@ runs=$data/train64_ps
 n=${SCENES:-512}
 prior=$data/curve/prior_scene_chain16_1024_c64_round$n.pt
 ps="{\"diffusion_ps\": {\"weights\": \"$base\"}}"
-twice() {  # a campaign command on two processes; the second finds the first one's runs busy
-  "$@" > /dev/null &
-  local first=$!
-  sleep 5
-  "$@" > /dev/null
-  wait "$first"  # its error stops the script too
-}
+source bench/twice.sh  # twice CMD: a campaign command on two processes
 twice $dd dataset generate --out $runs --scenes "$n" --seed 0 --methods diffusion_ps \
   --budget 64 --options "$ps" --quiet
 if [ ! -f $prior ]; then

@@ -32,13 +32,7 @@ prior=diffdesign_ros/diffusion/weights/prior_scene_$fam.pt  # the shipped scene 
 base=$data/prior_base.pt
 cmaes='{"cmaes": {"population": 16, "sigma0": 0.3}}'
 ps() { echo "{\"diffusion_ps\": {\"weights\": \"$1\"}}"; }
-twice() {  # a campaign command on two processes; the second finds the first one's runs busy
-  "$@" > /dev/null &
-  local first=$!
-  sleep 5
-  "$@" > /dev/null
-  wait "$first"  # its error stops the script too
-}
+source bench/twice.sh  # twice CMD: a campaign command on two processes
 gen() { $dd dataset generate --family $fam --quiet --out "$@"; }
 bags_of() {  # DIR METHOD N: the bags of the first N training scenes' runs
   for ((i = 0; i < $3; i++)); do echo "$1/${fam}_s0_$(printf %03d $i)-$2-s0"; done
@@ -110,5 +104,8 @@ done
 o="{\"ps_scene\": {\"weights\": \"$prior\"}}"
 $dd study cost-vs-calls --out $out/tasks --variants contain_shift --quiet \
   --methods ps_scene=diffusion_ps --options "$o" > /dev/null
+$dd study cost-vs-calls --out $out/tasks --variants contain_shift --report --quiet \
+  --methods diffusion_ps ps_scene=diffusion_ps cmaes --options "$o" > /dev/null
 .venv/bin/python bench/paired_runs.py $out/tasks --variant contain_shift ps_scene:diffusion_ps \
   | tee $out/tasks/contain_shift.txt
+rm $out/tasks/runs/contain_shift-{diffusion_ps,cmaes}-c0*.json  # copies of the study's records

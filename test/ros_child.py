@@ -188,6 +188,7 @@ def mode_sample(payload: dict) -> dict:
             seed=r.get('seed', 0), weights=r.get('weights', ''))
         req.task.name = r.get('task', 'contain')
         req.task.goal = [float(x) for x in r.get('goal', [])]
+        req.task.definition = r.get('definition', '')
         future = client.call_async(req)
         wait_for(future.done, 120, 'sample_designs response')
         resp = future.result()

@@ -189,6 +189,26 @@ def test_sample_designs_equals_the_prior_in_process(graph, two_mode_prior_file, 
     np.testing.assert_allclose(via_out['designs'], prior.sample(task, 3, **args), **tol)
 
 
+def test_scenes_sent_as_data_get_the_shipped_prior_of_their_family(graph):
+    """A generated scene of each family, never trained on: its family's prior, over DDS."""
+    from diffdesign_ros.diffusion.prior import load_prior_for
+    from diffdesign_ros.physics.definitions import task_to_definition
+    from diffdesign_ros.physics.scenes import CHAIN16, CHAIN16_SHIFT, draw_scenes
+
+    scenes = [draw_scenes(1, seed=2718, fam=fam)[0] for fam in (CHAIN16, CHAIN16_SHIFT)]
+    args = {'n': 4, 'sampler': 'ddim', 'steps': 8, 'seed': 3, 'cfg_scale': 2.0}
+    reqs = [{'task': '', 'definition': task_to_definition(s), **args} for s in scenes]
+    got = run_child('sample', {'requests': reqs}, graph.env)['responses']
+    assert [r['error_code'] for r in got] == [S_NONE] * 2, (got, graph.logs())
+    for r, scene in zip(got, scenes, strict=True):
+        d = r['designs']
+        assert d['dim'] == scene.design_dim  # 16 joint angles; 18 with the shift
+        want = load_prior_for('', scene).sample(scene, 4, **{k: v for k, v in args.items()
+                                                             if k != 'n'})
+        np.testing.assert_allclose(np.reshape(d['data'], (4, d['dim'])), want, atol=1e-5,
+                                   rtol=0)
+
+
 def test_bootstrap_gives_a_new_scene_a_prior_that_is_served_without_a_restart(
         install_prefix, tmp_path):
     """An unknown scene: INVALID_PRIOR, `diffdesign bootstrap`, then served by the same server.

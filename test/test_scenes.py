@@ -203,3 +203,18 @@ def test_a_scene_prior_follows_the_scene_it_is_given(tmp_path, monkeypatch):
     with pytest.raises(prior_mod.PriorError, match='train prior'):
         prior_mod.load_prior_for('', load_task('bimodal'))
 
+
+@pytest.mark.parametrize('fam', [CHAIN16, CHAIN16_SHIFT], ids=lambda f: f.name)
+def test_every_family_has_a_shipped_prior_that_serves_its_new_scenes(fam):
+    """A scene no campaign drew gets its family's prior and designs within its bounds.
+
+    The designs are of the scene's own design space: 18 numbers with the shift on.
+    """
+    from diffdesign_ros.diffusion.prior import load_prior_for
+
+    scene = draw_scenes(1, seed=31337, fam=fam)[0]
+    prior = load_prior_for('', scene)
+    assert prior.family == fam.name
+    designs = prior.sample(scene, 8, seed=0)
+    assert designs.shape == (8, scene.design_dim)
+    assert (designs >= scene.lower - 1e-9).all() and (designs <= scene.upper + 1e-9).all()
