@@ -19,8 +19,9 @@
 #    bench/paired_bags.py pairs them by scene. The first 8 training scenes the same way, against
 #    their own training runs.
 # 4. Shipped tasks: the scene prior's diffusion_ps on the cost-vs-calls study's Contain goals and
-#    Ramp seeds beside the task priors' records (the other four tasks are outside the family);
-#    a prior trained by this run replaces the old prior's records.
+#    Ramp seeds beside the task priors' and CMA-ES's records (the other four tasks are outside
+#    the family), paired by goal against both; a prior trained by this run replaces the old
+#    prior's records.
 # Resumable: campaigns skip complete bags, the trained prior is kept, scored runs are records.
 #
 # Usage: bash bench/scene_prior.sh   (remove the shipped prior first to train it again)
@@ -74,7 +75,12 @@ $dd study cost-vs-calls --out $out/tasks --variants contain ramp --quiet \
   --methods ps_scene=diffusion_ps --options "$o" > /dev/null
 $dd study cost-vs-calls --out $out/tasks --variants contain ramp --report --quiet \
   --methods diffusion_ps ps_scene=diffusion_ps cmaes --options "$o" > /dev/null
-for task in contain ramp; do
-  .venv/bin/python bench/paired_runs.py $out/tasks --variant $task ps_scene:diffusion_ps \
-    | tee $out/tasks/$task.txt
+for task in contain ramp; do  # against the task prior, then against CMA-ES at 4x the calls
+  {
+    .venv/bin/python bench/paired_runs.py $out/tasks --variant $task ps_scene:diffusion_ps
+    for c in 16 64; do
+      .venv/bin/python bench/paired_runs.py $out/tasks --variant $task ps_scene:cmaes \
+        --calls $c --baseline-calls $((4 * c)) | grep '^ps_scene - cmaes, best'
+    done
+  } | tee $out/tasks/$task.txt
 done

@@ -17,7 +17,7 @@
 #    to 64 (folders named after each prior's sha256), paired by scene (bench/paired_bags.py).
 #    No choice here looks at them: the recipe is chain16's.
 # 5. Contain with shift: the shipped prior's diffusion_ps on the cost-vs-calls study's 8 goals
-#    beside the task prior's and CMA-ES's records there.
+#    beside the task prior's and CMA-ES's records there, paired by goal against both.
 # Every campaign runs on two processes (they split the folder). Resumable: campaigns skip
 # complete bags, trained priors are kept, scored runs are records.
 #
@@ -39,12 +39,12 @@ bags_of() {  # DIR METHOD N: the bags of the first N training scenes' runs
 }
 mkdir -p "$out" $data
 twice gen $data/train64 --scenes 1024 --seed 0 --methods cmaes --budget 64 --options "$cmaes"
+if [ ! -f $base ]; then  # the prior before its round (scored beside it below)
+  mapfile -t bags < <(bags_of $data/train64 cmaes 1024)
+  $dd train prior --bags "${bags[@]}" --family $fam --steps 10000 --val-goals 0 \
+    --top-percentile 0.0025 --top-share 0.35 --run-dir $data/run --out $base --quiet
+fi
 if [ ! -f "$prior" ]; then
-  if [ ! -f $base ]; then
-    mapfile -t bags < <(bags_of $data/train64 cmaes 1024)
-    $dd train prior --bags "${bags[@]}" --family $fam --steps 10000 --val-goals 0 \
-      --top-percentile 0.0025 --top-share 0.35 --run-dir $data/run --out $base --quiet
-  fi
   twice gen $data/train64_ps --scenes 512 --seed 0 --methods diffusion_ps --budget 64 \
     --options "$(ps $base)"
   mapfile -t bags < <(bags_of $data/train64 cmaes 1024; bags_of $data/train64_ps diffusion_ps 512)
@@ -68,7 +68,7 @@ for p in $base "$prior"; do
     .venv/bin/python bench/paired_bags.py "$eval" $out/heldout_s${seed}_$sha.json \
       --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 \
       --pair diffusion_ps@16:cmaes@16 > $out/heldout_s${seed}_$sha.md
-    records+=($out/heldout_s${seed}_$sha.json)
+    records+=("$out/heldout_s${seed}_$sha.json")
   done
 done
 # base 4242, base 5353, shipped 4242, shipped 5353
@@ -106,6 +106,11 @@ $dd study cost-vs-calls --out $out/tasks --variants contain_shift --quiet \
   --methods ps_scene=diffusion_ps --options "$o" > /dev/null
 $dd study cost-vs-calls --out $out/tasks --variants contain_shift --report --quiet \
   --methods diffusion_ps ps_scene=diffusion_ps cmaes --options "$o" > /dev/null
-.venv/bin/python bench/paired_runs.py $out/tasks --variant contain_shift ps_scene:diffusion_ps \
-  | tee $out/tasks/contain_shift.txt
+{  # against the task prior, then against CMA-ES at 4x the calls
+  .venv/bin/python bench/paired_runs.py $out/tasks --variant contain_shift ps_scene:diffusion_ps
+  for c in 16 64; do
+    .venv/bin/python bench/paired_runs.py $out/tasks --variant contain_shift ps_scene:cmaes \
+      --calls $c --baseline-calls $((4 * c)) | grep '^ps_scene - cmaes, best'
+  done
+} | tee $out/tasks/contain_shift.txt
 rm $out/tasks/runs/contain_shift-{diffusion_ps,cmaes}-c0*.json  # copies of the study's records

@@ -382,13 +382,16 @@ def cmd_dataset(args: argparse.Namespace) -> int:
 
             definitions = tuple(task_to_definition(t) for f in args.task_file
                                 for t in read_task_file(f))
+        if args.family and not args.scenes:
+            raise ValueError('--family picks the family of --scenes N; give --scenes too')
         tasks = args.tasks if args.tasks is not None else (
             [] if definitions or args.scenes else ['contain', 'contain_shift'])
         cfg = CampaignConfig(tasks=tuple(tasks), methods=tuple(args.methods),
                              goals_per_task=args.goals, seeds_per_goal=args.seeds,
                              first_seed=args.first_seed, budget=args.budget,
                              backend=args.backend, options=options,
-                             seed=args.seed, scenes=args.scenes, family=args.family,
+                             seed=args.seed, scenes=args.scenes,
+                             family=args.family or 'chain16',
                              definitions=definitions)
         summary = run_campaign(cfg, args.out, progress=not args.quiet)
         print(json.dumps({k: v for k, v in summary.items() if k != 'bags'}))
@@ -878,13 +881,14 @@ def _add_ros_parsers(sub) -> None:
     g.add_argument('--seed', type=int, default=0,
                    help='seed of the draw of the goals c (and of --scenes)')
     g.add_argument('--scenes', type=int, default=0, metavar='N',
-                   help='run on N generated scenes of the chain family instead of --tasks '
+                   help='run on N generated scenes of --family instead of --tasks '
                    '(physics/scenes.py; each recorded with its definition)')
     from diffdesign_ros.physics.scenes import FAMILIES  # noqa: PLC0415
 
-    g.add_argument('--family', default='chain16', choices=list(FAMILIES),
-                   help='scene family of --scenes: chain16 (no tool shift, 16 joint angles) or '
-                   'chain16_shift (the same scenes with the shift on: 18 dimensions)')
+    g.add_argument('--family', choices=list(FAMILIES),
+                   help='scene family of --scenes: chain16 (the default: no tool shift, 16 '
+                   'joint angles) or chain16_shift (the same scenes with the shift on: 18 '
+                   'dimensions)')
     g.add_argument('--quiet', action='store_true', help='no progress bar')
     g.set_defaults(func=cmd_dataset)
     b = dsub.add_parser('build', help='read bags into a training set (.npz)')

@@ -57,7 +57,8 @@ class Spinner:
     def close(self) -> None:
         """Stop spinning (join the thread first) and destroy the node."""
         self.executor.shutdown(timeout_sec=2.0)
-        self.thread.join(timeout=10.0)
+        if self.thread.is_alive():
+            self.thread.join(timeout=10.0)
         self.node.destroy_node()
 
 

@@ -305,6 +305,17 @@ def test_error_code_constants(rclpy_probe):
     assert rclpy_probe['constants'] == ERROR_CODES
 
 
+def test_every_run_status_has_its_optimize_result_code():
+    """The codes a goal's result carries for each way a run ends (bags record the same)."""
+    from diffdesign_ros.bags.fields import STATUS_CODES
+    from diffdesign_ros.optim import run
+
+    codes = ERROR_CODES['action/Optimize_Result']
+    assert STATUS_CODES == {run.SUCCEEDED: codes['NONE'],
+                            run.SIMULATION_FAILED: codes['SIMULATION_FAILED'],
+                            run.CANCELED: codes['CANCELED'], run.METHOD_FAILED: codes['INTERNAL']}
+
+
 @pytest.mark.parametrize('key', sorted(SAMPLES))
 def test_rosbags_cdr_equals_rclpy(rclpy_probe, typestore, key):
     """Same CDR both ways; DesignBatch and EnergyBatch are what the bags record.

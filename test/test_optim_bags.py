@@ -735,3 +735,18 @@ def test_bag_plot_draws_one_labelled_line_a_run_and_bag_info_lists_topics(tmp_pa
     assert main(['bag', 'info', bags[0]]) == 0
     out = capsys.readouterr().out
     assert '/design_server/candidates  diffdesign_msgs/msg/DesignBatch  3 message(s)' in out
+
+
+def test_a_baseline_run_cut_short_stops_the_study_with_its_reason():
+    """A run that fails (here at its first batch) has no curve of its method to report."""
+    from diffdesign_ros.experiments.baselines import BaselineConfig, run_baselines
+
+    class Broken(StubModel):
+        def energy(self, task, designs):
+            return np.full(len(designs), np.nan)
+
+    cfg = BaselineConfig(variants=('contain',), n_tasks=1, budget=16, checkpoints=(16,),
+                         options={'cem': {'population': 8}}, backends={'cem': 'ground_truth'})
+    with pytest.raises(RuntimeError, match='contain/.*run failed: simulation_failed: '
+                       'iteration 0: evaluator returned non-finite energies'):
+        run_baselines(cfg, StubModel(), ground_truth=Broken(), progress=False)

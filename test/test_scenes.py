@@ -100,14 +100,14 @@ def test_the_shift_family_holds_contain_with_shift_and_no_scene_of_the_other():
         assert (np.abs(scene_features(load_task('contain_shift', goal=c), CHAIN16_SHIFT))
                 <= 1).all()
     for name in ('contain', 'ramp'):  # the same scenes without the shift are the other family's
-        with pytest.raises(ValueError, match='tool shift'):
+        with pytest.raises(ValueError, match="needs the tool shift within the table's bounds"):
             scene_features(load_task(name), CHAIN16_SHIFT)
     on, off = draw_scenes(4, 7, CHAIN16_SHIFT), draw_scenes(4, 7)
     for a, b in zip(on, off, strict=True):  # one draw, the shift on or off
         np.testing.assert_array_equal(scene_features(a, CHAIN16_SHIFT), scene_features(b))
         with pytest.raises(ValueError, match='no tool shift'):
             scene_features(a)
-        with pytest.raises(ValueError, match='tool shift'):
+        with pytest.raises(ValueError, match="needs the tool shift within the table's bounds"):
             scene_features(b, CHAIN16_SHIFT)
     narrow = replace(load_task('contain_shift'), shift_bounds=((-0.1, 0.1), (-0.1, 0.1)))
     with pytest.raises(ValueError, match="shift within the table's bounds"):
@@ -190,6 +190,9 @@ def test_a_scene_prior_follows_the_scene_it_is_given(tmp_path, monkeypatch):
 
     again = finetune_prior(prior, ds, FinetuneConfig(steps=2, batch=16))
     assert again.family == 'chain16' and 'scene_keys' not in again.meta
+    prior.meta['scene_keys'] = {a.name: 'written by an older round'}
+    assert 'scene_keys' not in finetune_prior(prior, ds, FinetuneConfig(steps=2)).meta
+    del prior.meta['scene_keys']
     with pytest.raises(prior_mod.PriorError, match='one fluid box'):
         prior.sample(load_task('bimodal'), 2)
     # the saved file keeps its family; a member without a prior of its own is served by it
@@ -218,3 +221,15 @@ def test_every_family_has_a_shipped_prior_that_serves_its_new_scenes(fam):
     designs = prior.sample(scene, 8, seed=0)
     assert designs.shape == (8, scene.design_dim)
     assert (designs >= scene.lower - 1e-9).all() and (designs <= scene.upper + 1e-9).all()
+
+
+def test_the_family_flag_needs_scenes_and_names_the_known_families(tmp_path, capsys):
+    from diffdesign_ros.cli import main
+
+    assert main(['dataset', 'generate', '--out', str(tmp_path), '--family',
+                 'chain16_shift']) == 2
+    assert '--family picks the family of --scenes' in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(['dataset', 'generate', '--out', str(tmp_path), '--scenes', '2', '--family', 'x'])
+    assert 'chain16_shift' in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # nothing ran

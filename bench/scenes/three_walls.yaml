@@ -1,4 +1,4 @@
-# A scene outside the chain16 family (three walls, a shifted tool): for bench/bootstrap_scenes.sh.
+# Outside both chain16 families (three walls, the tool shifted): for bench/bootstrap_scenes.sh.
 name: three_walls
 description: Pour the water over three low walls into the far right corner.
 fluid_boxes: [[0.2, 0.3, 0.55, 0.65]]

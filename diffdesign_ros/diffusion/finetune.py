@@ -70,7 +70,7 @@ class FinetuneConfig:
 
 
 def finetune_prior(prior: Prior, ds: Dataset, cfg: FinetuneConfig | None = None) -> Prior:
-    """Continue training ``prior`` on ``ds`` (every task of ``ds`` must be one of its tasks).
+    """Continue training ``prior`` on ``ds`` (its tasks, or members of its scene family).
 
     Returns a new Prior (``prior`` is not changed): the EMA weights, the goal and percentile
     ranges widened to those of ``ds``, and ``meta['finetune']`` listing every round.
@@ -143,7 +143,9 @@ def finetune_prior(prior: Prior, ds: Dataset, cfg: FinetuneConfig | None = None)
         lo = new_lo if not np.isfinite(lo).all() else np.minimum(lo, new_lo)
         hi = new_hi if not np.isfinite(hi).all() else np.maximum(hi, new_hi)
     meta = copy.deepcopy(prior.meta)
-    if keys:
+    if prior.family:  # keys an older round wrote too
+        meta.pop('scene_keys', None)
+    elif keys:
         meta['scene_keys'] = {**known, **keys}
     new_lo, new_hi = percentile_range(ds.percentiles)
     old_lo, old_hi = prior.percentile_range

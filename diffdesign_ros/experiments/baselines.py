@@ -309,8 +309,11 @@ def _run_one(cfg: BaselineConfig, models: dict, variant: str, method: str, gi: i
         observers.append(RunRecorder(bag, spec, run_id_of(variant, method, gi)))
 
     evaluate, evaluate_grad = evaluators(model, task)
-    run_optimization(spec, task, evaluate, evaluate_grad=evaluate_grad,
-                     observers=tuple(observers))
+    result = run_optimization(spec, task, evaluate, evaluate_grad=evaluate_grad,
+                              observers=tuple(observers))
+    if result.status != 'succeeded':  # a curve of a run cut short is not its method's curve
+        raise RuntimeError(f'{variant}/{method}/c{gi}: run failed: {result.status}: '
+                           f'{result.message}')
     idx = [tracker.at(c) if c <= spec.budget else -1 for c in cfg.checkpoints]
     first = tracker.best_x[0]
     designs = [tracker.best_x[i] for i in idx if i >= 0]

@@ -197,8 +197,8 @@ def summarise(runs: list[dict]) -> list[dict]:
 
     ``vs_unguided``: mean ground-truth energy of the final batch minus the unguided batch's
     (same backend, steps, goal and base points), mean +- standard error over goals.
-    ``failed``: runs whose simulator failed (e.g. non-finite gradients), left out of the
-    figures.
+    ``failed``: runs that could not go on (non-finite gradients, or guided designs past float
+    range), left out of the figures.
     """
     done = [r for r in runs if 'failed' not in r]
     base = {(r['backend'], r['steps'], r['goal_index']): np.mean(r['final_gt'])

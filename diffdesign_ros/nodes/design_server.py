@@ -38,7 +38,9 @@ an executor thread: the executor stays free to deliver evaluator responses, feed
 goals, so concurrent goals cannot starve it. Cancel takes effect within the iteration in
 flight: a pending evaluation is abandoned, the partial result is recorded. An evaluator that
 disappears mid-call is asked again once it is back (within ``unavailable_timeout``), else the
-run ends ``SIMULATION_FAILED`` with every completed iteration in the bag.
+run ends ``SIMULATION_FAILED`` with every completed iteration in the bag. A method that
+proposes non-finite designs ends it ``INTERNAL`` (run status ``method_failed``) before any
+simulator sees them.
 
 Service ``sample_designs`` (diffdesign_msgs/srv/SampleDesigns): ``n`` designs from the task's
 diffusion prior (:meth:`diffdesign_ros.diffusion.prior.Prior.sample`), no simulator call.

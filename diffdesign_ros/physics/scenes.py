@@ -1,4 +1,4 @@
-"""A family of generated scenes for the chain tool, and the feature vector of each.
+"""Families of generated scenes for the chain tool, and the feature vector of each scene.
 
 The family (:data:`CHAIN16`): one 0.1 x 0.1 fluid box, one 0.2 x 0.2 reward box (sigma 0.1),
 the 16-segment chain tool of Contain and Ramp (no shift, so every scene shares their design
