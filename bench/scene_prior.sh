@@ -84,3 +84,4 @@ for task in contain ramp; do  # against the task prior, then against CMA-ES at 4
     done
   } | tee $out/tasks/$task.txt
 done
+rm $out/tasks/runs/{contain,ramp}-{diffusion_ps,cmaes}-c0*.json  # copies of the study's records
