@@ -391,7 +391,7 @@ def cmd_dataset(args: argparse.Namespace) -> int:
                              first_seed=args.first_seed, budget=args.budget,
                              backend=args.backend, options=options,
                              seed=args.seed, scenes=args.scenes,
-                             family=args.family or 'chain16',
+                             family=args.family or CampaignConfig.family,
                              definitions=definitions)
         summary = run_campaign(cfg, args.out, progress=not args.quiet)
         print(json.dumps({k: v for k, v in summary.items() if k != 'bags'}))

@@ -81,7 +81,12 @@ def preset(backend: str, n_goals: int = 2) -> GuidanceConfig:
 
 
 def _run_one(settings: dict, gi: int, simulator, ground_truth) -> dict:
-    from diffdesign_ros.optim.run import RunSpec, run_optimization  # noqa: PLC0415
+    from diffdesign_ros.optim.run import (  # noqa: PLC0415
+        METHOD_FAILED,
+        SIMULATION_FAILED,
+        RunSpec,
+        run_optimization,
+    )
     from diffdesign_ros.physics.tasks import load_task  # noqa: PLC0415
 
     task = load_task('contain', goal=tuple(settings['goal']))
@@ -98,7 +103,7 @@ def _run_one(settings: dict, gi: int, simulator, ground_truth) -> dict:
     result = run_optimization(spec, task, evaluate, evaluate_grad=evaluate_grad,
                               observers=(curve,))
     # non-finite gradients, or guidance driven past float range by huge ones: a finding, kept
-    if result.status in ('simulation_failed', 'method_failed'):
+    if result.status in (SIMULATION_FAILED, METHOD_FAILED):
         return {'failed': result.message, 'final_energies': [], 'final_gt': [],
                 'final_designs': [], 'calls': int(result.calls_used),
                 'gradient_calls': int(result.gradient_calls),

@@ -101,8 +101,7 @@ from diffdesign_ros.optim.methods import METHODS
 from diffdesign_ros.optim.run import (
     CANCELED,
     MAX_OPTIONS_CHARS,
-    METHOD_FAILED,
-    SIMULATION_FAILED,
+    SUCCEEDED,
     EvaluationCanceled,
     EvaluationError,
     InvalidBudget,
@@ -453,9 +452,7 @@ class DesignServerNode(Node):
             f'{time.monotonic() - start:.1f} s; bag {bag_path or "(not recorded)"}')
         if result.status == CANCELED and goal_handle.is_cancel_requested:
             return out, 'canceled'
-        if result.status in (CANCELED, SIMULATION_FAILED, METHOD_FAILED):
-            return out, 'abort'
-        return out, 'succeed'
+        return out, 'succeed' if result.status == SUCCEEDED else 'abort'
 
     # ----------------------------------------------------------- sample_designs
     def sample_designs(self, req, resp):
