@@ -40,3 +40,7 @@ done
 .venv/bin/diffdesign study cost-vs-calls --out docs/figures/contain_32_goals --variants contain \
   --goals 32 --quiet --methods "${labels[@]}" --options "{$options}" \
   --budget diffusion_refine=256 diffusion_refine_top=256 "$@"
+# The claim against the peers, and where the prior falls short goal by goal (runs nothing).
+.venv/bin/python bench/peer_claims.py docs/figures/contain_32_goals \
+  --json docs/figures/contain_32_goals/peer_claims.json \
+  --per-goal docs/figures/contain_32_goals/per_goal.md > /dev/null

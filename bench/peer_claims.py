@@ -4,12 +4,16 @@ For each task of a cost-vs-calls study it prints, paired by goal (mean +- standa
 on how many goals the prior's method is lower), ``PRIOR`` after 64 and after 256 calls minus
 each search (``cmaes``, ``bo``, ``cem``, ``random``) after its full budget, and minus the best
 of those searches on each goal; and the calls CMA-ES needs to reach ``PRIOR``'s 64-call level
-(median over goals, an unreached goal counting as never; the goals it never reaches). Reads
+(median over goals, an unreached goal counting as never; the goals it never reaches). With
+``--per-goal FILE`` it also writes where the prior's method falls short, goal by goal: the
+prior's samples (its best after 16 calls) and its best after 64 and 256 calls beside every
+search's best after its full budget, sorted by the shortfall at 256. Reads
 ``<study>/runs/*.json``; runs nothing.
 
 Usage:
     python bench/peer_claims.py docs/figures/cost_vs_calls
     python bench/peer_claims.py docs/figures/contain_32_goals --prior diffusion_refine --json x
+    python bench/peer_claims.py docs/figures/contain_32_goals --per-goal per_goal.md
 """
 
 from __future__ import annotations
@@ -34,13 +38,20 @@ def paired(a: list[float], b: list[float]) -> dict:
     return {'mean': float(d.mean()), 'se': se, 'lower': int((d < 0).sum()), 'n': int(d.size)}
 
 
+def paired_goals(by: dict, prior: str) -> list[int]:
+    """Return the goals of ``prior`` that every search measured on all of them covers.
+
+    A search measured on fewer goals (BO) is paired on those and joins the best where it ran.
+    """
+    searches = [s for s in SEARCHES if s in by]
+    core = [s for s in searches if set(by[prior]) <= set(by[s])] or searches
+    return sorted(set(by[prior]).intersection(*(by[s] for s in core)))
+
+
 def task_claims(by: dict, prior: str, at: tuple[int, ...]) -> dict:
     """Return one task's figures: differences by (calls, search) and CMA-ES's calls to reach."""
     searches = [s for s in SEARCHES if s in by]
-    # the goals of the prior that every search measured on all of them covers; a search
-    # measured on fewer goals (BO) is paired on those and joins the best where it ran
-    core = [s for s in searches if set(by[prior]) <= set(by[s])] or searches
-    goals = sorted(set(by[prior]).intersection(*(by[s] for s in core)))
+    goals = paired_goals(by, prior)
     if not goals:
         return {}
     out = {'goals': len(goals), 'searches': searches, 'budgets': {
@@ -69,6 +80,33 @@ def task_claims(by: dict, prior: str, at: tuple[int, ...]) -> dict:
     return out
 
 
+def shortfall_rows(by: dict, prior: str, goals: list[int]) -> list[str]:
+    """Return Markdown rows, one a goal: the prior's bests beside each search's, worst first.
+
+    Columns: goal index, goal c (``-`` for a task without one), the prior's best after 16, 64
+    and 256 calls, each search's best after its full budget, the search that is best on the
+    goal, and the prior's best after 256 calls minus that search's (positive: short of it).
+    """
+    searches = [s for s in SEARCHES if s in by]
+    rows = []
+    for g in goals:
+        run = by[prior][g]
+        mine = [best_at(run, c) if run['calls'][-1] >= c else float('nan') for c in (16, 64, 256)]
+        theirs = {s: by[s][g]['best'][-1] for s in searches if g in by[s]}
+        winner = min(theirs, key=theirs.get)
+        c = run.get('goal')
+        where = '-' if c is None else '(' + ', '.join(f'{x:.3f}' for x in c) + ')'
+        cells = [f'{x:+.3f}' for x in mine] + [
+            f'{theirs[s]:+.3f}' if s in theirs else '-' for s in searches]
+        rows.append((mine[-1] - theirs[winner], f'| {g} | {where} | ' + ' | '.join(cells)
+                     + f' | {winner} | {mine[-1] - theirs[winner]:+.3f} |'))
+    head = (f'| goal | c | {prior} @16 | @64 | @256 | '
+            + ' | '.join(f'{s} (full)' for s in searches)
+            + ' | best search | @256 minus it |')
+    return [head, '| ' + ' | '.join(['---'] * 2 + ['---:'] * (3 + len(searches)) + ['---', '---:'])
+            + ' |'] + [r for _, r in sorted(rows, key=lambda x: -x[0])]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Print the figures of every task of the study; exit 2 without records."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
@@ -77,13 +115,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--calls', type=int, nargs='+', default=[64, 256])
     p.add_argument('--json', help='write the figures here too')
     p.add_argument('--markdown', action='store_true', help='print one table (BENCHMARKS.md)')
+    p.add_argument('--per-goal', type=Path, metavar='FILE',
+                   help='write the per-goal tables (where the prior falls short) here')
     args = p.parse_args(argv)
     variants = sorted({json.loads(f.read_text())['settings']['variant']
                        for f in (args.study / 'runs').glob('*.json')})
     if not variants:
         print(f'peer_claims: no run records in {args.study}/runs', file=sys.stderr)
         return 2
-    blob = {}
+    blob, where = {}, []
     for v in variants:
         by = runs_by_label(args.study, v)
         if args.prior not in by:
@@ -92,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         if not c:
             continue
         blob[v] = c
+        where += [f'\n## {v}\n'] + shortfall_rows(by, args.prior, paired_goals(by, args.prior))
         print(f'== {v}: {c["goals"]} goals; searches at their budgets '
               + ', '.join(f'{s} {n}' for s, n in c['budgets'].items()))
         for calls, row in c['diff'].items():
@@ -106,6 +147,9 @@ def main(argv: list[str] | None = None) -> int:
                   f'({per_goal})')
     if args.json:
         Path(args.json).write_text(json.dumps(blob, indent=1))
+    if args.per_goal:
+        args.per_goal.write_text(f'# Where {args.prior} falls short, goal by goal\n'
+                                 + '\n'.join(where) + '\n')
     if args.markdown:
         print(markdown(blob, args.prior))
     return 0
