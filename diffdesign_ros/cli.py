@@ -392,7 +392,9 @@ def cmd_dataset(args: argparse.Namespace) -> int:
                              backend=args.backend, options=options,
                              seed=args.seed, scenes=args.scenes,
                              family=args.family or CampaignConfig.family,
-                             definitions=definitions)
+                             definitions=definitions,
+                             goal_box=None if args.goal_box is None else (
+                                 tuple(args.goal_box[:2]), tuple(args.goal_box[2:])))
         summary = run_campaign(cfg, args.out, progress=not args.quiet)
         print(json.dumps({k: v for k, v in summary.items() if k != 'bags'}))
         return 0 if summary['failed'] == 0 else 1
@@ -871,6 +873,9 @@ def _add_ros_parsers(sub) -> None:
                    help='tasks of your own (definition files), recorded with their definitions')
     g.add_argument('--methods', nargs='+', default=['cem'])
     g.add_argument('--goals', type=int, default=8, help='goals c per task that has one')
+    g.add_argument('--goal-box', type=float, nargs=4, metavar=('X_LO', 'X_HI', 'Y_LO', 'Y_HI'),
+                   help='draw the goals c from this box inside the goal range (a campaign '
+                   'aimed where a prior is weak) instead of the whole range')
     g.add_argument('--seeds', type=int, default=1, help='runs per task, c and method')
     g.add_argument('--first-seed', type=int, default=0,
                    help='run seeds are FIRST_SEED .. FIRST_SEED + SEEDS - 1 (default 0)')

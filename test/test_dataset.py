@@ -59,6 +59,21 @@ def test_first_seed_moves_the_run_seeds_and_ids():
         plan_campaign(CampaignConfig(tasks=('ramp',), first_seed=-1))
 
 
+def test_goal_box_draws_every_goal_inside_it_and_rejects_a_box_outside_the_range():
+    box = ((0.59, 0.65), (0.15, 0.25))
+    plan = plan_campaign(CampaignConfig(tasks=('contain',), goals_per_task=40, goal_box=box))
+    goals = np.array([r.spec.goal for r in plan])
+    assert len(goals) == 40 and len(np.unique(goals, axis=0)) == 40
+    assert (goals[:, 0] >= 0.59).all() and (goals[:, 0] <= 0.65).all()
+    assert (goals[:, 1] >= 0.15).all() and (goals[:, 1] <= 0.25).all()
+    assert goals[:, 0].max() - goals[:, 0].min() > 0.03  # spread over the box, not one point
+    with pytest.raises(ValueError, match='not inside the goal range'):
+        plan_campaign(CampaignConfig(tasks=('contain',), goal_box=((0.6, 0.7), (0.15, 0.25))))
+    for bad in (((0.6, 0.59), (0.15, 0.25)), ((0.6, float('nan')), (0.15, 0.25)), ((0.6,), (0.1, 0.2)), 'x'):
+        with pytest.raises(ValueError, match='goal_box must be'):
+            plan_campaign(CampaignConfig(tasks=('contain',), goal_box=bad))
+
+
 @pytest.fixture(scope='module')
 def campaign(tmp_path_factory):
     out = tmp_path_factory.mktemp('campaign')

@@ -54,6 +54,9 @@ class CampaignConfig:
         definitions: definition texts of tasks of one's own (``--task-file``), run as the
             generated scenes are, beside ``tasks`` (drawn goals c where a definition has a
             goal range).
+        goal_box: ``((x_lo, x_hi), (y_lo, y_hi))``: draw the goals c from this box instead of
+            each task's whole goal range (a campaign aimed at a region where a prior is weak);
+            it must lie inside the goal range of every task that has one.
 
     """
 
@@ -69,6 +72,7 @@ class CampaignConfig:
     scenes: int = 0
     family: str = 'chain16'
     definitions: tuple[str, ...] = ()
+    goal_box: tuple[tuple[float, float], tuple[float, float]] | None = None
 
     def validate(self) -> None:
         """Raise ValueError for an unusable configuration."""
@@ -83,6 +87,32 @@ class CampaignConfig:
         from diffdesign_ros.physics.scenes import family_of  # noqa: PLC0415
 
         family_of(self.family)  # ValueError naming the known families
+        if self.goal_box is not None:
+            try:
+                box = np.asarray(self.goal_box, dtype=float)
+            except (TypeError, ValueError):  # ragged or not numbers
+                box = np.zeros(0)
+            if box.shape != (2, 2) or not np.isfinite(box).all() or (box[:, 0] >= box[:, 1]).any():
+                raise ValueError('goal_box must be ((x_lo, x_hi), (y_lo, y_hi)) with finite '
+                                 f'lo < hi, got {self.goal_box}')
+            if self.scenes:
+                raise ValueError('goal_box draws goals c of tasks; generated scenes have none')
+
+
+def _goals(task, cfg: CampaignConfig, rng: np.random.Generator) -> list[tuple[float, float]]:
+    """Draw ``cfg.goals_per_task`` goals c of ``task``: from its goal range or ``cfg.goal_box``.
+
+    Raises ValueError for a goal box outside the task's goal range.
+    """
+    if cfg.goal_box is None:
+        return task.draw_goals(cfg.goals_per_task, rng)
+    (xl, xh), (yl, yh) = task.goal_range
+    (bxl, bxh), (byl, byh) = cfg.goal_box
+    if not (xl <= bxl and bxh <= xh and yl <= byl and byh <= yh):
+        raise ValueError(f'goal_box {cfg.goal_box} is not inside the goal range '
+                         f'{task.goal_range} of task {task.name!r}')
+    return [(float(x), float(y)) for x, y in
+            rng.uniform([bxl, byl], [bxh, byh], size=(cfg.goals_per_task, 2))]
 
 
 @dataclass(frozen=True)
@@ -107,8 +137,7 @@ def plan_campaign(cfg: CampaignConfig) -> list[PlannedRun]:
         task, definition = defined.get(task_name, (None, ''))
         task = task or load_task(task_name)
         if task.goal_range is not None:
-            goals = [(round(x, 6), round(y, 6)) for x, y in
-                     task.draw_goals(cfg.goals_per_task, rng)]
+            goals = [(round(x, 6), round(y, 6)) for x, y in _goals(task, cfg, rng)]
         else:
             goals = [None]
         for gi, goal in enumerate(goals):
