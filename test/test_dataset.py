@@ -69,7 +69,9 @@ def test_goal_box_draws_every_goal_inside_it_and_rejects_a_box_outside_the_range
     assert goals[:, 0].max() - goals[:, 0].min() > 0.03  # spread over the box, not one point
     with pytest.raises(ValueError, match='not inside the goal range'):
         plan_campaign(CampaignConfig(tasks=('contain',), goal_box=((0.6, 0.7), (0.15, 0.25))))
-    for bad in (((0.6, 0.59), (0.15, 0.25)), ((0.6, float('nan')), (0.15, 0.25)), ((0.6,), (0.1, 0.2)), 'x'):
+    nan = float('nan')
+    for bad in (((0.6, 0.59), (0.15, 0.25)), ((0.6, nan), (0.15, 0.25)), ((0.6,), (0.1, 0.2)),
+                'x'):
         with pytest.raises(ValueError, match='goal_box must be'):
             plan_campaign(CampaignConfig(tasks=('contain',), goal_box=bad))
 
