@@ -28,10 +28,12 @@ if [ "$calls" != 256 ]; then
   train=$data/train$calls
   tag="${tag}_c$calls"
 fi
+source bench/twice.sh  # twice CMD: a campaign command on two processes
+source bench/scene_scoring.sh  # copy_runs, score_prior
 mkdir -p $out
 for n in ${SIZES:-16 32}; do
-  $dd dataset generate --out $train --scenes "$n" --seed 0 --methods cmaes --budget "$calls" \
-    --options "$cmaes" --quiet
+  twice $dd dataset generate --out $train --scenes "$n" --seed 0 --methods cmaes \
+    --budget "$calls" --options "$cmaes" --quiet
   prior=$data/curve/prior_scene_chain16_$n$tag.pt
   if [ ! -f "$prior" ]; then
     bags=()
@@ -40,12 +42,8 @@ for n in ${SIZES:-16 32}; do
       --top-percentile 0.0025 --top-share 0.35 --run-dir $data/curve/run_$n$tag --out "$prior" \
       --quiet
   fi
-  eval=$data/curve/heldout_$n$tag
-  mkdir -p $eval
-  for b in $data/heldout/*-cmaes-s0; do cp -rn "$b" $eval/; done
-  $dd dataset generate --out $eval --scenes 16 --seed 4242 --methods diffusion_ps --budget 64 \
-    --options "{\"diffusion_ps\": {\"weights\": \"$prior\"}}" --quiet
-  .venv/bin/python bench/paired_bags.py $eval $out/heldout_$n$tag.json \
-    --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 > $out/heldout_$n$tag.md
+  copy_runs $data/curve/heldout_$n$tag $data/heldout/*-cmaes-s0
+  score_prior chain16 $data/curve/heldout_$n$tag "$prior" 4242 16 $out/heldout_$n$tag \
+    diffusion_ps@16:cmaes@64 diffusion_ps@64:cmaes@256
 done
 cat $out/heldout_*.md

@@ -16,8 +16,9 @@
 #    (docs/figures/scene_prior/curve/heldout_1024_c64_round<SCENES>.md).
 # 4. Confirmed on a draw no decision has seen: 32 scenes of seed 5353, CMA-ES to 256 calls and
 #    both priors' diffusion_ps to 64 (data/scenes/confirm_<sha>), paired by scene
-#    (docs/figures/scene_prior/curve/confirm.md): the 16 held-out scenes of seed 4242 chose every
-#    point of the learning curve.
+#    (docs/figures/scene_prior/curve/confirm_round<SCENES>.md; a round on other than 512
+#    scenes is paired with the 512-scene round there too): the 16 held-out scenes of seed 4242
+#    chose every point of the learning curve.
 # Resumable: campaigns skip complete bags, the prior is kept, scored runs are bags.
 #
 # Usage: [SCENES=512] bash bench/scene_prior_round.sh
@@ -36,6 +37,7 @@ n=${SCENES:-512}
 prior=$data/curve/prior_scene_chain16_1024_c64_round$n.pt
 ps="{\"diffusion_ps\": {\"weights\": \"$base\"}}"
 source bench/twice.sh  # twice CMD: a campaign command on two processes
+source bench/scene_scoring.sh  # copy_runs, score_prior
 twice $dd dataset generate --out $runs --scenes "$n" --seed 0 --methods diffusion_ps \
   --budget 64 --options "$ps" --quiet
 if [ ! -f $prior ]; then
@@ -48,14 +50,9 @@ if [ ! -f $prior ]; then
     --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 --quiet \
     --out $prior
 fi
-eval=$data/curve/heldout_1024_c64_round$n
-mkdir -p $eval
-for b in $data/heldout/*-cmaes-s0; do cp -rn "$b" $eval/; done
-$dd dataset generate --out $eval --scenes 16 --seed 4242 --methods diffusion_ps --budget 64 \
-  --options "{\"diffusion_ps\": {\"weights\": \"$prior\"}}" --quiet
-.venv/bin/python bench/paired_bags.py $eval $out/heldout_1024_c64_round$n.json \
-  --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 \
-  > $out/heldout_1024_c64_round$n.md
+copy_runs $data/curve/heldout_1024_c64_round$n $data/heldout/*-cmaes-s0
+score_prior chain16 $data/curve/heldout_1024_c64_round$n $prior 4242 16 \
+  $out/heldout_1024_c64_round$n diffusion_ps@16:cmaes@64 diffusion_ps@64:cmaes@256
 cat $out/heldout_1024_c64_round$n.md
 # 4. the confirmation draw
 cmaes='{"cmaes": {"population": 16, "sigma0": 0.3}}'
@@ -63,27 +60,27 @@ confirm=$data/confirm
 gen() { $dd dataset generate --out "$1" --scenes 32 --seed 5353 --budget "$2" --quiet "${@:3}"; }
 twice gen $confirm 256 --methods cmaes --options "$cmaes"
 pairs=()
-for p in $base $prior; do
+others=()  # a round on other than 512 scenes is compared with the 512-scene round too
+[ "$n" = 512 ] || others=($data/curve/prior_scene_chain16_1024_c64_round512.pt)
+for p in $base $prior "${others[@]}"; do
   sha=$(sha256sum "$p" | cut -c1-8)
-  mkdir -p ${confirm}_$sha
-  for b in $confirm/*-cmaes-s0; do cp -rn "$b" ${confirm}_$sha/; done
-  o="{\"diffusion_ps\": {\"weights\": \"$p\"}}"
-  twice gen ${confirm}_$sha 64 --methods diffusion_ps --options "$o"
-  .venv/bin/python bench/paired_bags.py ${confirm}_$sha $out/confirm_$sha.json \
-    --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 > $out/confirm_$sha.md
+  copy_runs ${confirm}_$sha $confirm/*-cmaes-s0
+  score_prior chain16 ${confirm}_$sha "$p" 5353 32 $out/confirm_$sha diffusion_ps@16:cmaes@64 \
+    diffusion_ps@64:cmaes@256
   pairs+=($out/confirm_$sha.json)
 done
-.venv/bin/python - "${pairs[@]}" <<'PY' | tee $out/confirm.md
+.venv/bin/python - "${pairs[@]}" <<'PY' | tee $out/confirm_round$n.md
 import json, sys
 import numpy as np
-old, new = (json.load(open(f))['runs'] for f in sys.argv[1:])
-print('| on 32 scenes of seed 5353 | before | round | round - before (paired) |')
-print('| --- | ---: | ---: | ---: |')
+old, new, *more = (json.load(open(f))['runs'] for f in sys.argv[1:])
+head = ['before', 'round', 'round - before (paired)'] + ['round - round512 (paired)'] * len(more)
+print('| on 32 scenes of seed 5353 | ' + ' | '.join(head) + ' |')
+print('| --- |' + ' ---: |' * len(head))
 for a, b in (('diffusion_ps@16', 'cmaes@64'), ('diffusion_ps@64', 'cmaes@256')):
     o = np.array([old[s][a] - old[s][b] for s in old])
     n = np.array([new[s][a] - new[s][b] for s in old])
-    d = n - o
+    cols = [o, n, n - o] + [n - np.array([m[s][a] - m[s][b] for s in old]) for m in more]
     cells = [f'{x.mean():+.3f} +- {x.std(ddof=1) / np.sqrt(len(x)):.3f} '
-             f'({(x <= 0).sum()}/{len(x)})' for x in (o, n, d)]
+             f'({(x <= 0).sum()}/{len(x)})' for x in cols]
     print(f'| {a} - {b} | ' + ' | '.join(cells) + ' |')
 PY
