@@ -14,7 +14,8 @@
 # split (there is no c to hold out). Each prior trains 10000 steps with its validation goals
 # held out; Contain's is then fine-tuned twice on every goal, the validation goals included,
 # a third time with its batches weighted toward each goal's best designs (cost percentile
-# <= 0.0025, 35 % of a batch), and a fourth time on its campaign beside CMA-ES runs (below).
+# <= 0.0025, 35 % of a batch), and a fourth time on its campaign beside CMA-ES runs and runs
+# where the prior is weakest (below).
 # On 16 goals of their own (seed 777, bench/contain_prior_selection.sh) and on the 32
 # evaluation goals these lower the best after 64 calls and leave the typical sample no worse
 # (docs/decisions/contain-prior-data.md). Contain with shift's gets the CMA-ES round alone
@@ -85,12 +86,26 @@ for task in "${tasks[@]}"; do
     mv "$prior" "$out/prior_${task}_top.pt"
   fi
   if [ "$task" = contain ] || [ "$task" = contain_shift ]; then
-    from=$out/prior_${task}_top.pt seed=4
+    from=$out/prior_${task}_top.pt seed=4 prior=$out/prior_${task}_beside.pt
     [ "$task" = contain_shift ] && from=$prior seed=1 prior=$weights/prior_$task.pt
     $dd dataset generate --out "$out/bags" --tasks "$task" "${runs[@]}" "${cmaes[@]}" --quiet
     $dd train prior --bags "${campaign[@]}" "$out"/bags/"$task"-c*-cmaes-s0/ \
       --init-from "$from" --seed "$seed" --steps 2000 --batch 256 --lr 3e-4 \
       --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 --quiet --out "$prior"
+  fi
+  # Contain's round is then made again beside runs where that prior is weakest, the goals with
+  # x >= 0.59 (16 goals of seed 11 drawn there, none a training or evaluation goal): CMA-ES
+  # and that prior's diffusion_refine, 1000 calls each, the searches that win those goals
+  # between them (bench/contain_corner_data.sh runs the same commands and scores the file).
+  if [ "$task" = contain ]; then
+    corner=$out/bags_contain_corner
+    $dd dataset generate --out "$corner" --tasks contain --goals 16 --seed 11 \
+      --goal-box 0.59 0.65 0.15 0.25 --methods cmaes diffusion_refine --budget 1000 --quiet \
+      --options "{\"cmaes\": {\"population\": 16, \"sigma0\": 0.3}, \
+\"diffusion_refine\": {\"weights\": \"$prior\"}}"
+    $dd train prior --bags "${campaign[@]}" "$out"/bags/contain-c*-cmaes-s0/ "$corner" \
+      --init-from "$from" --seed 4 --steps 2000 --batch 256 --lr 3e-4 --lr-final 3e-5 \
+      --ema 0.99 --top-percentile 0.0025 --top-share 0.35 --quiet --out $weights/prior_contain.pt
   fi
   if [ "$task" = bimodal ]; then
     $dd dataset generate --out "$out/bags" --tasks "$task" "${runs[@]}" --first-seed 100 \
