@@ -11,8 +11,10 @@
 #    goal c; no validation split), batches weighted toward each scene's best designs as the
 #    shipped Contain prior's last round (percentile <= 0.0025, 35 %): the learning curve's
 #    point at 1024 scenes of 64 calls (bench/scene_prior_curve.sh). Then one more round on its
-#    own runs (bench/scene_prior_round.sh: its diffusion_ps on 512 of the training scenes,
-#    fine-tuned on the campaign beside them): the shipped file.
+#    own runs (SCENES=1024 bench/scene_prior_round.sh: its diffusion_ps on every training
+#    scene, fine-tuned on the campaign beside them): the shipped file. A round on 512 of them
+#    scores the same on the held-out scenes and 0.025 worse on Ramp
+#    (docs/decisions/scene-prior.md).
 # 3. Held-out scenes: 16 scenes drawn with seed 4242 (a separate draw; no training scene
 #    repeats), CMA-ES to 256 calls (data/scenes/heldout) and the prior's diffusion_ps to 64 on
 #    each, in a folder named after the prior's sha256 (a prior trained again is scored again);
@@ -35,53 +37,25 @@ cmaes='{"cmaes": {"population": 16, "sigma0": 0.3}}'
 scenes=1024 calls=64
 train=$data/train$calls
 mkdir -p "$out"
-$dd dataset generate --out $train --scenes "$scenes" --seed 0 --methods cmaes \
+source bench/twice.sh  # twice CMD: a campaign command on two processes
+source bench/scene_scoring.sh  # copy_runs, score_prior, score_tasks
+twice $dd dataset generate --out $train --scenes "$scenes" --seed 0 --methods cmaes \
   --budget "$calls" --options "$cmaes" --quiet
 if [ ! -f "$prior" ]; then
   CALLS=$calls SIZES=$scenes bash bench/scene_prior_curve.sh
-  bash bench/scene_prior_round.sh
-  cp $data/curve/prior_scene_chain16_${scenes}_c${calls}_round512.pt "$prior"
+  SCENES=$scenes bash bench/scene_prior_round.sh
+  cp $data/curve/prior_scene_chain16_${scenes}_c${calls}_round$scenes.pt "$prior"
 fi
 sha=$(sha256sum "$prior" | cut -c1-8)
-ps="{\"diffusion_ps\": {\"weights\": \"$prior\"}}"
-$dd dataset generate --out $data/heldout --scenes 16 --seed 4242 --methods cmaes --budget 256 \
-  --options "$cmaes" --quiet
-eval=$data/heldout_$sha
-mkdir -p $eval
-for b in $data/heldout/*-cmaes-s0; do cp -rn "$b" $eval/; done
-$dd dataset generate --out $eval --scenes 16 --seed 4242 --methods diffusion_ps --budget 64 \
-  --options "$ps" --quiet
-.venv/bin/python bench/paired_bags.py $eval $out/heldout.json \
-  --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 \
-  --pair diffusion_ps@16:cmaes@16 | tee $out/heldout.md
-seen=$data/train_eval_$sha
-mkdir -p $seen
-for ((i = 0; i < 8; i++)); do cp -rn "$train/chain16_s0_00$i-cmaes-s0" $seen/; done
-$dd dataset generate --out $seen --scenes 8 --seed 0 --methods diffusion_ps --budget 64 \
-  --options "$ps" --quiet
-.venv/bin/python bench/paired_bags.py $seen $out/training_scenes.json \
-  --pair diffusion_ps@16:cmaes@$calls --pair diffusion_ps@64:cmaes@$calls \
-  | tee $out/training_scenes.md
-mkdir -p $out/tasks/runs
-# the task priors' and CMA-ES's records as the cost-vs-calls study has them now (a task prior
-# shipped since replaces its old records here)
-cp docs/figures/cost_vs_calls/runs/{contain,ramp}-{diffusion_ps,cmaes}-c0*.json $out/tasks/runs/
-o="{\"ps_scene\": {\"weights\": \"$prior\"}}"
-# records of another scene prior than the shipped one are scored again
-for f in $out/tasks/runs/*-ps_scene-*.json; do
-  if [ -f "$f" ] && ! grep -q "sha256:$sha" "$f"; then rm "$f"; fi
-done
-$dd study cost-vs-calls --out $out/tasks --variants contain ramp --quiet \
-  --methods ps_scene=diffusion_ps --options "$o" > /dev/null
-$dd study cost-vs-calls --out $out/tasks --variants contain ramp --report --quiet \
-  --methods diffusion_ps ps_scene=diffusion_ps cmaes --options "$o" > /dev/null
-for task in contain ramp; do  # against the task prior, then against CMA-ES at 4x the calls
-  {
-    .venv/bin/python bench/paired_runs.py $out/tasks --variant $task ps_scene:diffusion_ps
-    for c in 16 64; do
-      .venv/bin/python bench/paired_runs.py $out/tasks --variant $task ps_scene:cmaes \
-        --calls $c --baseline-calls $((4 * c)) | grep '^ps_scene - cmaes, best'
-    done
-  } | tee $out/tasks/$task.txt
-done
-rm $out/tasks/runs/{contain,ramp}-{diffusion_ps,cmaes}-c0*.json  # copies of the study's records
+twice $dd dataset generate --out $data/heldout --scenes 16 --seed 4242 --methods cmaes \
+  --budget 256 --options "$cmaes" --quiet
+copy_runs $data/heldout_$sha $data/heldout/*-cmaes-s0
+score_prior chain16 $data/heldout_$sha "$prior" 4242 16 $out/heldout \
+  diffusion_ps@16:cmaes@64 diffusion_ps@64:cmaes@256 diffusion_ps@16:cmaes@16
+cat $out/heldout.md
+mapfile -t seen < <(for ((i = 0; i < 8; i++)); do echo "$train/chain16_s0_00$i-cmaes-s0"; done)
+copy_runs $data/train_eval_$sha "${seen[@]}"
+score_prior chain16 $data/train_eval_$sha "$prior" 0 8 $out/training_scenes \
+  diffusion_ps@16:cmaes@$calls diffusion_ps@64:cmaes@$calls
+cat $out/training_scenes.md
+score_tasks "$prior" $out/tasks contain ramp

@@ -10,14 +10,15 @@
 #    designs (percentile <= 0.0025, 35 %), no validation split (chain16's learning-curve point
 #    at 1024 scenes of 64 calls).
 # 3. One round on its own runs (chain16's bench/scene_prior_round.sh): its diffusion_ps (64
-#    calls) on the first 512 training scenes (data/scenes_shift/train64_ps), then 2000
-#    top-weighted steps from it on the campaign beside those runs, seed 1: the shipped file.
+#    calls) on the first SCENES (default 1024, chain16's) training scenes
+#    (data/scenes_shift/train64_ps), then 2000 top-weighted steps from it on the campaign
+#    beside those runs, seed 1 (data/scenes_shift/prior_round<SCENES>.pt): the shipped file.
 # 4. Held-out scenes, drawn as chain16's are (the same seeds give the same scenes, shift on):
-#    16 of seed 4242 and 32 of seed 5353, CMA-ES to 256 calls, and both priors' diffusion_ps
-#    to 64 (folders named after each prior's sha256), paired by scene (bench/paired_bags.py).
-#    No choice here looks at them: the recipe is chain16's.
-# 5. Contain with shift: the shipped prior's diffusion_ps on the cost-vs-calls study's 8 goals
-#    beside the task prior's and CMA-ES's records there, paired by goal against both.
+#    16 of seed 4242 and 32 of seed 5353, CMA-ES to 256 calls, and the base's and the round's
+#    diffusion_ps to 64 (folders named after each prior's sha256), paired by scene
+#    (bench/paired_bags.py).
+# 5. Contain with shift: the round's diffusion_ps on the cost-vs-calls study's 8 goals beside
+#    the task prior's and CMA-ES's records there, paired by goal against both.
 # Every campaign runs on two processes (they split the folder). Resumable: campaigns skip
 # complete bags, trained priors are kept, scored runs are records.
 #
@@ -33,6 +34,7 @@ base=$data/prior_base.pt
 cmaes='{"cmaes": {"population": 16, "sigma0": 0.3}}'
 ps() { echo "{\"diffusion_ps\": {\"weights\": \"$1\"}}"; }
 source bench/twice.sh  # twice CMD: a campaign command on two processes
+source bench/scene_scoring.sh  # copy_runs, score_prior, score_tasks
 gen() { $dd dataset generate --family $fam --quiet --out "$@"; }
 bags_of() {  # DIR METHOD N: the bags of the first N training scenes' runs
   for ((i = 0; i < $3; i++)); do echo "$1/${fam}_s0_$(printf %03d $i)-$2-s0"; done
@@ -44,34 +46,31 @@ if [ ! -f $base ]; then  # the prior before its round (scored beside it below)
   $dd train prior --bags "${bags[@]}" --family $fam --steps 10000 --val-goals 0 \
     --top-percentile 0.0025 --top-share 0.35 --run-dir $data/run --out $base --quiet
 fi
-if [ ! -f "$prior" ]; then
-  twice gen $data/train64_ps --scenes 512 --seed 0 --methods diffusion_ps --budget 64 \
-    --options "$(ps $base)"
-  mapfile -t bags < <(bags_of $data/train64 cmaes 1024; bags_of $data/train64_ps diffusion_ps 512)
+n=${SCENES:-1024}
+round=$data/prior_round$n.pt
+twice gen $data/train64_ps --scenes "$n" --seed 0 --methods diffusion_ps --budget 64 \
+  --options "$(ps $base)"
+if [ ! -f $round ]; then
+  mapfile -t bags < <(bags_of $data/train64 cmaes 1024; bags_of $data/train64_ps diffusion_ps $n)
   $dd train prior --bags "${bags[@]}" --init-from $base --seed 1 --steps 2000 --batch 256 \
     --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 --quiet \
-    --out $data/prior_round512.pt
-  cp $data/prior_round512.pt "$prior"
+    --out $round
 fi
+[ -f "$prior" ] || cp $round "$prior"
 records=()
-for p in $base "$prior"; do
+for p in $base $round; do
   sha=$(sha256sum "$p" | cut -c1-8)
   for draw in 4242:16 5353:32; do
-    seed=${draw%:*} n=${draw#*:}
-    twice gen $data/heldout_s$seed --scenes "$n" --seed "$seed" --methods cmaes --budget 256 \
+    seed=${draw%:*} k=${draw#*:}
+    twice gen $data/heldout_s$seed --scenes "$k" --seed "$seed" --methods cmaes --budget 256 \
       --options "$cmaes"
-    eval=$data/heldout_s${seed}_$sha
-    mkdir -p "$eval"
-    for b in $data/heldout_s$seed/*-cmaes-s0; do cp -rn "$b" "$eval"/; done
-    twice gen "$eval" --scenes "$n" --seed "$seed" --methods diffusion_ps --budget 64 \
-      --options "$(ps "$p")"
-    .venv/bin/python bench/paired_bags.py "$eval" $out/heldout_s${seed}_$sha.json \
-      --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 \
-      --pair diffusion_ps@16:cmaes@16 > $out/heldout_s${seed}_$sha.md
+    copy_runs $data/heldout_s${seed}_$sha $data/heldout_s$seed/*-cmaes-s0
+    score_prior $fam $data/heldout_s${seed}_$sha "$p" "$seed" "$k" $out/heldout_s${seed}_$sha \
+      diffusion_ps@16:cmaes@64 diffusion_ps@64:cmaes@256 diffusion_ps@16:cmaes@16
     records+=("$out/heldout_s${seed}_$sha.json")
   done
 done
-# base 4242, base 5353, shipped 4242, shipped 5353
+# base 4242, base 5353, round 4242, round 5353
 .venv/bin/python - "${records[@]}" <<'PY' | tee $out/heldout.md
 import json, sys
 import numpy as np
@@ -95,22 +94,4 @@ for a, b in (('diffusion_ps@16', 'cmaes@64'), ('diffusion_ps@64', 'cmaes@256'),
     print(f'| @{a.split("@")[1]} minus {b.replace("cmaes", "CMA-ES")} | '
           + ' | '.join(cell(np.array(c)) for c in cols) + ' |')
 PY
-sha=$(sha256sum "$prior" | cut -c1-8)
-mkdir -p $out/tasks/runs
-cp docs/figures/cost_vs_calls/runs/contain_shift-{diffusion_ps,cmaes}-c0*.json $out/tasks/runs/
-for f in $out/tasks/runs/*-ps_scene-*.json; do  # records of another scene prior: scored again
-  if [ -f "$f" ] && ! grep -q "sha256:$sha" "$f"; then rm "$f"; fi
-done
-o="{\"ps_scene\": {\"weights\": \"$prior\"}}"
-$dd study cost-vs-calls --out $out/tasks --variants contain_shift --quiet \
-  --methods ps_scene=diffusion_ps --options "$o" > /dev/null
-$dd study cost-vs-calls --out $out/tasks --variants contain_shift --report --quiet \
-  --methods diffusion_ps ps_scene=diffusion_ps cmaes --options "$o" > /dev/null
-{  # against the task prior, then against CMA-ES at 4x the calls
-  .venv/bin/python bench/paired_runs.py $out/tasks --variant contain_shift ps_scene:diffusion_ps
-  for c in 16 64; do
-    .venv/bin/python bench/paired_runs.py $out/tasks --variant contain_shift ps_scene:cmaes \
-      --calls $c --baseline-calls $((4 * c)) | grep '^ps_scene - cmaes, best'
-  done
-} | tee $out/tasks/contain_shift.txt
-rm $out/tasks/runs/contain_shift-{diffusion_ps,cmaes}-c0*.json  # copies of the study's records
+score_tasks $round $out/tasks contain_shift
