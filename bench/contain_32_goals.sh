@@ -10,8 +10,11 @@
 #   *_30k   the same trained 30000 steps (bench/contain_prior_selection.sh writes it)
 #   *_ft2   the shipped recipe before its top-weighted fine-tuning round (bench/reproduce_prior.sh
 #           writes data/prior/prior_contain_ft2.pt)
-#   *_top   the shipped recipe before its last round, the one beside CMA-ES runs
+#   *_top   the shipped recipe before its two rounds beside CMA-ES runs
 #           (bench/reproduce_prior.sh writes data/prior/prior_contain_top.pt)
+# The prior before the last of those rounds, `*_beside`, is scored by
+# bench/contain_cmaes_data.sh --eval, the shipped one's first form, `*_corner`, by
+# bench/contain_corner_data.sh.
 # A label whose file is not here is run where it is and reported from its records alone.
 # Eight goals cannot tell a difference of 0.005 from 0; 32 can. Resumable: records in
 # docs/figures/contain_32_goals/runs/ are reused, rerun after a kill; two processes split the
