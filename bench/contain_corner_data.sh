@@ -2,9 +2,10 @@
 # Does data where the prior is weak move Contain's prior there?
 # (docs/decisions/cmaes-training-data.md)
 #
-# On the 32 evaluation goals, diffusion_refine's shortfall against the searches sits at goals
-# with x >= 0.59 (docs/figures/contain_32_goals/per_goal.md); 6 of the prior's 24 training
-# goals lie there, and their best training design averages -0.302 against -0.379 elsewhere.
+# On the 32 evaluation goals, the shortfall of the prior before's diffusion_refine against the
+# searches sat at goals with x >= 0.59 (docs/figures/contain_32_goals/per_goal_beside.md,
+# written below); 6 of its 24 training goals lie there, and their best training design
+# averages -0.302 against -0.379 elsewhere.
 # 1. A corner campaign: 16 goals drawn with seed 11 from the box x in [0.59, 0.65] (y over
 #    the whole range; none is a training or evaluation goal), each with CMA-ES (population 16,
 #    sigma0 0.3, from the flat tool) and the prior shipped before's diffusion_refine
@@ -17,7 +18,7 @@
 #    bench/reproduce_prior.sh makes with the same commands as the shipped prior_contain.pt.
 # 3. Scored as the shipped prior was chosen: diffusion_ps to 64 calls on the 16 selection
 #    goals of seed 777 (docs/figures/contain_prior_selection/, against diffusion_ps_beside:
-#    the prior before), then on the 32 evaluation goals diffusion_ps to 64 and
+#    the prior before; bench/contain_cmaes_data.sh's priors are reported beside it), then on the 32 evaluation goals diffusion_ps to 64 and
 #    diffusion_refine to 256 (docs/figures/contain_32_goals/, labels *_corner), paired by goal
 #    against the prior before's and against CMA-ES after 1000 calls.
 # Resumable: campaigns skip complete bags, the prior is kept, scored runs are records.
@@ -51,9 +52,14 @@ if [ ! -f $prior ]; then
     --ema 0.99 --top-percentile 0.0025 --top-share 0.35 --quiet --out $prior
 fi
 w="{\"weights\": \"$prior\"}"
+labels=(diffusion_ps_corner=diffusion_ps) options="\"diffusion_ps_corner\": $w"
+for v in beside cmaes control; do  # bench/contain_cmaes_data.sh's priors, where they are here
+  f=docs/figures/cmaes_data/priors/prior_contain_$v.pt
+  [ -f $f ] || continue
+  labels+=(diffusion_ps_$v=diffusion_ps) options+=", \"diffusion_ps_$v\": {\"weights\": \"$f\"}"
+done
 $dd study cost-vs-calls --out docs/figures/contain_prior_selection --variants contain --goals 16 \
-  --goal-seed 777 --quiet --methods diffusion_ps_corner=diffusion_ps \
-  --options "{\"diffusion_ps_corner\": $w}" > /dev/null
+  --goal-seed 777 --quiet --methods "${labels[@]}" --options "{$options}" > /dev/null
 .venv/bin/python bench/paired_runs.py docs/figures/contain_prior_selection \
   diffusion_ps_corner:diffusion_ps_beside
 $dd study cost-vs-calls --out docs/figures/contain_32_goals --variants contain --goals 32 \
@@ -66,3 +72,8 @@ $dd study cost-vs-calls --out docs/figures/contain_32_goals --variants contain -
   diffusion_refine_corner:diffusion_refine diffusion_refine_corner:cmaes
 .venv/bin/python bench/peer_claims.py docs/figures/contain_32_goals \
   --prior diffusion_refine_corner | grep -v '^|'
+# the 32-goal tables as their own study writes them (the call above wrote them for its labels)
+bash bench/contain_32_goals.sh > /dev/null
+# where the prior before fell short, goal by goal (the reason for the corner campaign)
+.venv/bin/python bench/peer_claims.py docs/figures/contain_32_goals \
+  --prior diffusion_refine_beside --per-goal docs/figures/contain_32_goals/per_goal_beside.md > /dev/null

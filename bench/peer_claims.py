@@ -85,7 +85,8 @@ def shortfall_rows(by: dict, prior: str, goals: list[int]) -> list[str]:
 
     Columns: goal index, goal c (``-`` for a task without one), the prior's best after 16, 64
     and 256 calls, each search's best after its full budget, the search that is best on the
-    goal, and the prior's best after 256 calls minus that search's (positive: short of it).
+    goal, and the prior's best after its most calls (of 16, 64 and 256) minus that search's
+    (positive: short of it).
     """
     searches = [s for s in SEARCHES if s in by]
     rows = []
@@ -96,10 +97,11 @@ def shortfall_rows(by: dict, prior: str, goals: list[int]) -> list[str]:
         winner = min(theirs, key=theirs.get)
         c = run.get('goal')
         where = '-' if c is None else '(' + ', '.join(f'{x:.3f}' for x in c) + ')'
-        cells = [f'{x:+.3f}' for x in mine] + [
+        cells = [f'{x:+.3f}' if np.isfinite(x) else '-' for x in mine] + [
             f'{theirs[s]:+.3f}' if s in theirs else '-' for s in searches]
-        rows.append((mine[-1] - theirs[winner], f'| {g} | {where} | ' + ' | '.join(cells)
-                     + f' | {winner} | {mine[-1] - theirs[winner]:+.3f} |'))
+        last = next((x for x in reversed(mine) if np.isfinite(x)), float('nan'))
+        rows.append((last - theirs[winner], f'| {g} | {where} | ' + ' | '.join(cells)
+                     + f' | {winner} | {last - theirs[winner]:+.3f} |'))
     head = (f'| goal | c | {prior} @16 | @64 | @256 | '
             + ' | '.join(f'{s} (full)' for s in searches)
             + ' | best search | @256 minus it |')

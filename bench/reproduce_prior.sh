@@ -86,12 +86,13 @@ for task in "${tasks[@]}"; do
     mv "$prior" "$out/prior_${task}_top.pt"
   fi
   if [ "$task" = contain ] || [ "$task" = contain_shift ]; then
-    from=$out/prior_${task}_top.pt seed=4 prior=$out/prior_${task}_beside.pt
-    [ "$task" = contain_shift ] && from=$prior seed=1 prior=$weights/prior_$task.pt
+    from=$out/prior_${task}_top.pt seed=4 next=$out/prior_${task}_beside.pt
+    [ "$task" = contain_shift ] && from=$prior seed=1 next=$weights/prior_$task.pt
     $dd dataset generate --out "$out/bags" --tasks "$task" "${runs[@]}" "${cmaes[@]}" --quiet
     $dd train prior --bags "${campaign[@]}" "$out"/bags/"$task"-c*-cmaes-s0/ \
       --init-from "$from" --seed "$seed" --steps 2000 --batch 256 --lr 3e-4 \
-      --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 --quiet --out "$prior"
+      --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 --quiet --out "$next"
+    prior=$next
   fi
   # Contain's round is then made again beside runs where that prior is weakest, the goals with
   # x >= 0.59 (16 goals of seed 11 drawn there, none a training or evaluation goal): CMA-ES

@@ -41,14 +41,15 @@ source bench/twice.sh  # twice CMD: a campaign command on two processes
 source bench/scene_scoring.sh  # copy_runs, score_prior, score_tasks
 twice $dd dataset generate --out $train --scenes "$scenes" --seed 0 --methods cmaes \
   --budget "$calls" --options "$cmaes" --quiet
+# the held-out scenes' CMA-ES runs (the curve and the round score their priors against them)
+twice $dd dataset generate --out $data/heldout --scenes 16 --seed 4242 --methods cmaes \
+  --budget 256 --options "$cmaes" --quiet
 if [ ! -f "$prior" ]; then
   CALLS=$calls SIZES=$scenes bash bench/scene_prior_curve.sh
   SCENES=$scenes bash bench/scene_prior_round.sh
   cp $data/curve/prior_scene_chain16_${scenes}_c${calls}_round$scenes.pt "$prior"
 fi
 sha=$(sha256sum "$prior" | cut -c1-8)
-twice $dd dataset generate --out $data/heldout --scenes 16 --seed 4242 --methods cmaes \
-  --budget 256 --options "$cmaes" --quiet
 copy_runs $data/heldout_$sha $data/heldout/*-cmaes-s0
 score_prior chain16 $data/heldout_$sha "$prior" 4242 16 $out/heldout \
   diffusion_ps@16:cmaes@64 diffusion_ps@64:cmaes@256 diffusion_ps@16:cmaes@16

@@ -5,7 +5,7 @@
 # training scene; on those scenes its own diffusion_ps beats them after 64 calls, so its runs
 # hold better designs than its data. This is the loop the prior trainer runs for a task, over
 # the family (bench/scene_prior.sh ships its result):
-# 1. That prior's diffusion_ps (64 calls) on the first SCENES (default 512) of its
+# 1. That prior's diffusion_ps (64 calls) on the first SCENES (default 1024: all) of its
 #    1024 training scenes of seed 0 (data/scenes/train64_ps; about 10 s a scene on one core,
 #    two processes split the folder, as they do every campaign below).
 # 2. One top-weighted round from that prior on its whole CMA-ES campaign
@@ -21,7 +21,7 @@
 #    chose every point of the learning curve.
 # Resumable: campaigns skip complete bags, the prior is kept, scored runs are bags.
 #
-# Usage: [SCENES=512] bash bench/scene_prior_round.sh
+# Usage: [SCENES=1024] bash bench/scene_prior_round.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 dd=.venv/bin/diffdesign
@@ -33,7 +33,7 @@ if [ ! -f $base ]; then
   exit 2
 fi
 runs=$data/train64_ps
-n=${SCENES:-512}
+n=${SCENES:-1024}
 prior=$data/curve/prior_scene_chain16_1024_c64_round$n.pt
 ps="{\"diffusion_ps\": {\"weights\": \"$base\"}}"
 source bench/twice.sh  # twice CMD: a campaign command on two processes
@@ -60,8 +60,9 @@ confirm=$data/confirm
 gen() { $dd dataset generate --out "$1" --scenes 32 --seed 5353 --budget "$2" --quiet "${@:3}"; }
 twice gen $confirm 256 --methods cmaes --options "$cmaes"
 pairs=()
-others=()  # a round on other than 512 scenes is compared with the 512-scene round too
-[ "$n" = 512 ] || others=($data/curve/prior_scene_chain16_1024_c64_round512.pt)
+others=()  # a round on other than 512 scenes is compared with the 512-scene round, if made
+r512=$data/curve/prior_scene_chain16_1024_c64_round512.pt
+[ "$n" = 512 ] || [ ! -f $r512 ] || others=($r512)
 for p in $base $prior "${others[@]}"; do
   sha=$(sha256sum "$p" | cut -c1-8)
   copy_runs ${confirm}_$sha $confirm/*-cmaes-s0

@@ -12,13 +12,14 @@
 # 3. One round on its own runs (chain16's bench/scene_prior_round.sh): its diffusion_ps (64
 #    calls) on the first SCENES (default 1024, chain16's) training scenes
 #    (data/scenes_shift/train64_ps), then 2000 top-weighted steps from it on the campaign
-#    beside those runs, seed 1 (data/scenes_shift/prior_round<SCENES>.pt): the shipped file.
+#    beside those runs, seed 1 (data/scenes_shift/prior_round<SCENES>.pt): the shipped file
+#    (made when the shipped file is missing).
 # 4. Held-out scenes, drawn as chain16's are (the same seeds give the same scenes, shift on):
-#    16 of seed 4242 and 32 of seed 5353, CMA-ES to 256 calls, and the base's and the round's
-#    diffusion_ps to 64 (folders named after each prior's sha256), paired by scene
+#    16 of seed 4242 and 32 of seed 5353, CMA-ES to 256 calls, and the base's and the shipped
+#    prior's diffusion_ps to 64 (folders named after each prior's sha256), paired by scene
 #    (bench/paired_bags.py).
-# 5. Contain with shift: the round's diffusion_ps on the cost-vs-calls study's 8 goals beside
-#    the task prior's and CMA-ES's records there, paired by goal against both.
+# 5. Contain with shift: the shipped prior's diffusion_ps on the cost-vs-calls study's 8 goals
+#    beside the task prior's and CMA-ES's records there, paired by goal against both.
 # Every campaign runs on two processes (they split the folder). Resumable: campaigns skip
 # complete bags, trained priors are kept, scored runs are records.
 #
@@ -46,19 +47,22 @@ if [ ! -f $base ]; then  # the prior before its round (scored beside it below)
   $dd train prior --bags "${bags[@]}" --family $fam --steps 10000 --val-goals 0 \
     --top-percentile 0.0025 --top-share 0.35 --run-dir $data/run --out $base --quiet
 fi
-n=${SCENES:-1024}
-round=$data/prior_round$n.pt
-twice gen $data/train64_ps --scenes "$n" --seed 0 --methods diffusion_ps --budget 64 \
-  --options "$(ps $base)"
-if [ ! -f $round ]; then
-  mapfile -t bags < <(bags_of $data/train64 cmaes 1024; bags_of $data/train64_ps diffusion_ps $n)
-  $dd train prior --bags "${bags[@]}" --init-from $base --seed 1 --steps 2000 --batch 256 \
-    --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 --quiet \
-    --out $round
+if [ ! -f "$prior" ]; then
+  n=${SCENES:-1024}
+  round=$data/prior_round$n.pt
+  twice gen $data/train64_ps --scenes "$n" --seed 0 --methods diffusion_ps --budget 64 \
+    --options "$(ps $base)"
+  if [ ! -f $round ]; then
+    mapfile -t bags < <(bags_of $data/train64 cmaes 1024
+                        bags_of $data/train64_ps diffusion_ps "$n")
+    $dd train prior --bags "${bags[@]}" --init-from $base --seed 1 --steps 2000 --batch 256 \
+      --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 --quiet \
+      --out $round
+  fi
+  cp $round "$prior"
 fi
-[ -f "$prior" ] || cp $round "$prior"
 records=()
-for p in $base $round; do
+for p in $base "$prior"; do
   sha=$(sha256sum "$p" | cut -c1-8)
   for draw in 4242:16 5353:32; do
     seed=${draw%:*} k=${draw#*:}
@@ -70,7 +74,7 @@ for p in $base $round; do
     records+=("$out/heldout_s${seed}_$sha.json")
   done
 done
-# base 4242, base 5353, round 4242, round 5353
+# base 4242, base 5353, shipped 4242, shipped 5353
 .venv/bin/python - "${records[@]}" <<'PY' | tee $out/heldout.md
 import json, sys
 import numpy as np
@@ -94,4 +98,4 @@ for a, b in (('diffusion_ps@16', 'cmaes@64'), ('diffusion_ps@64', 'cmaes@256'),
     print(f'| @{a.split("@")[1]} minus {b.replace("cmaes", "CMA-ES")} | '
           + ' | '.join(cell(np.array(c)) for c in cols) + ' |')
 PY
-score_tasks $round $out/tasks contain_shift
+score_tasks "$prior" $out/tasks contain_shift
