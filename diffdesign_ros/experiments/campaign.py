@@ -99,22 +99,6 @@ class CampaignConfig:
                 raise ValueError('goal_box draws goals c of tasks; generated scenes have none')
 
 
-def _goals(task, cfg: CampaignConfig, rng: np.random.Generator) -> list[tuple[float, float]]:
-    """Draw ``cfg.goals_per_task`` goals c of ``task``: from its goal range or ``cfg.goal_box``.
-
-    Raises ValueError for a goal box outside the task's goal range.
-    """
-    if cfg.goal_box is None:
-        return task.draw_goals(cfg.goals_per_task, rng)
-    (xl, xh), (yl, yh) = task.goal_range
-    (bxl, bxh), (byl, byh) = cfg.goal_box
-    if not (xl <= bxl and bxh <= xh and yl <= byl and byh <= yh):
-        raise ValueError(f'goal_box {cfg.goal_box} is not inside the goal range '
-                         f'{task.goal_range} of task {task.name!r}')
-    return [(float(x), float(y)) for x, y in
-            rng.uniform([bxl, byl], [bxh, byh], size=(cfg.goals_per_task, 2))]
-
-
 @dataclass(frozen=True)
 class PlannedRun:
     """One run of the campaign: its id and spec."""
@@ -137,7 +121,8 @@ def plan_campaign(cfg: CampaignConfig) -> list[PlannedRun]:
         task, definition = defined.get(task_name, (None, ''))
         task = task or load_task(task_name)
         if task.goal_range is not None:
-            goals = [(round(x, 6), round(y, 6)) for x, y in _goals(task, cfg, rng)]
+            goals = [(round(x, 6), round(y, 6)) for x, y in
+                     task.draw_goals(cfg.goals_per_task, rng, cfg.goal_box)]
         else:
             goals = [None]
         for gi, goal in enumerate(goals):

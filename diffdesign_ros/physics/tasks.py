@@ -291,16 +291,25 @@ class Task:
         (xl, xh), (yl, yh) = self.goal_range
         return xl <= self.goal[0] <= xh and yl <= self.goal[1] <= yh
 
-    def draw_goals(self, n: int, rng: np.random.Generator) -> list[tuple[float, float]]:
+    def draw_goals(self, n: int, rng: np.random.Generator,
+                   box=None) -> list[tuple[float, float]]:
         """Draw ``n`` goals c uniformly from the in-distribution ``goal_range`` with ``rng``.
 
-        One ``rng.uniform`` call of shape ``[n, 2]``, so a generator shared by several draws
-        (the dataset campaign's, over its tasks) gives each draw the numbers after the last.
-        Raises ValueError for a task without a goal range.
+        ``box`` (``((x_lo, x_hi), (y_lo, y_hi))`` inside ``goal_range``) draws from that part
+        of the range instead. One ``rng.uniform`` call of shape ``[n, 2]``, so a generator
+        shared by several draws (the dataset campaign's, over its tasks) gives each draw the
+        numbers after the last. Raises ValueError for a task without a goal range, or a box
+        outside it.
         """
         if self.goal_range is None:
             raise ValueError(f'task {self.name!r} has no goal range to draw goals c from')
         (xl, xh), (yl, yh) = self.goal_range
+        if box is not None:
+            (bxl, bxh), (byl, byh) = box
+            if not (xl <= bxl and bxh <= xh and yl <= byl and byh <= yh):
+                raise ValueError(f'goal_box {box} is not inside the goal range '
+                                 f'{self.goal_range} of task {self.name!r}')
+            (xl, xh), (yl, yh) = box
         return [(float(x), float(y)) for x, y in rng.uniform([xl, yl], [xh, yh], size=(n, 2))]
 
     def goal_points(self) -> np.ndarray:
