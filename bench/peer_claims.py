@@ -2,12 +2,14 @@
 
 For each task of a cost-vs-calls study it prints, paired by goal (mean +- standard error, and
 on how many goals the prior's method is lower), ``PRIOR`` after 64 and after 256 calls minus
-each search (``cmaes``, ``bo``, ``cem``, ``random``) after its full budget, and minus the best
-of those searches on each goal; and the calls CMA-ES needs to reach ``PRIOR``'s 64-call level
-(median over goals, an unreached goal counting as never; the goals it never reaches). With
-``--per-goal FILE`` it also writes where the prior's method falls short, goal by goal: the
-prior's samples (its best after 16 calls) and its best after 64 and 256 calls beside every
-search's best after its full budget, sorted by the shortfall at 256. Reads
+each search (``cmaes``, ``bo``, ``cem``, ``random``) after its full budget, minus the
+strongest of them (the search measured on every goal whose paired difference is largest: the
+peer a user would pick), and minus the best of those searches on each goal (an oracle that
+runs all of them, their budgets summed); and the calls CMA-ES needs to reach ``PRIOR``'s
+64-call level (median over goals, an unreached goal counting as never; the goals it never
+reaches). With ``--per-goal FILE`` it also writes where the prior's method falls short, goal by
+goal: the prior's samples (its best after 16 calls) and its best after 64 and 256 calls beside
+every search's best after its full budget, sorted by the shortfall at 256. Reads
 ``<study>/runs/*.json``; runs nothing.
 
 Usage:
@@ -68,6 +70,10 @@ def task_claims(by: dict, prior: str, at: tuple[int, ...]) -> dict:
             if on:
                 row[s] = paired([mine[g] for g in on], [by[s][g]['best'][-1] for g in on])
         row['best of them'] = paired(list(mine.values()), best_of)
+        full = [s for s in searches if set(goals) <= set(by[s])]  # BO joins where it covers all
+        if full:
+            peer = max(full, key=lambda s: row[s]['mean'])
+            row['strongest peer'] = {**row[peer], 'peer': peer}
         out['diff'][calls] = row
     if 'cmaes' in by:
         level = {g: best_at(by[prior][g], 64) for g in goals}
@@ -160,18 +166,21 @@ def main(argv: list[str] | None = None) -> int:
 def markdown(blob: dict, prior: str) -> str:
     """Return the claims of every task as one Markdown table."""
     def cell(d: dict | None) -> str:
-        return '-' if d is None else f'{d["mean"]:+.3f} +- {d["se"]:.3f} ({d["lower"]}/{d["n"]})'
+        if d is None:
+            return '-'
+        peer = f', {d["peer"]}' if 'peer' in d else ''
+        return f'{d["mean"]:+.3f} +- {d["se"]:.3f} ({d["lower"]}/{d["n"]}{peer})'
 
     lines = [f'| task | goals | {prior}@64 minus the best search | @256 minus the best search | '
-             f'@64 minus CMA-ES@1000 | @256 minus CMA-ES@1000 | CMA-ES calls to @64 (median; '
-             'never) |', '| --- | ---: | ---: | ---: | ---: | ---: | ---: |']
+             '@64 minus the strongest peer | @256 minus the strongest peer | CMA-ES calls to '
+             '@64 (median; never) |', '| --- | ---: | ---: | ---: | ---: | ---: | ---: |']
     for v, c in blob.items():
         d64, d256 = c['diff'].get(64, {}), c['diff'].get(256, {})
         reach = c.get('cmaes_calls_to_prior64')
         r = '-' if reach is None else '{} ({})'.format(*reach_summary(reach))
         lines.append(f'| {v} | {c["goals"]} | {cell(d64.get("best of them"))} | '
-                     f'{cell(d256.get("best of them"))} | {cell(d64.get("cmaes"))} | '
-                     f'{cell(d256.get("cmaes"))} | {r} |')
+                     f'{cell(d256.get("best of them"))} | {cell(d64.get("strongest peer"))} | '
+                     f'{cell(d256.get("strongest peer"))} | {r} |')
     return '\n'.join(lines)
 
 
