@@ -12,9 +12,10 @@
 #    shipped Contain prior's last round (percentile <= 0.0025, 35 %): the learning curve's
 #    point at 1024 scenes of 64 calls (bench/scene_prior_curve.sh). Then one more round on its
 #    own runs (SCENES=1024 bench/scene_prior_round.sh: its diffusion_ps on every training
-#    scene, fine-tuned on the campaign beside them): the shipped file. A round on 512 of them
-#    scores the same on the held-out scenes and 0.025 worse on Ramp
-#    (docs/decisions/scene-prior.md).
+#    scene, fine-tuned on the campaign beside them; a round on 512 of them scores the same on
+#    the held-out scenes and 0.025 worse on Ramp), made again with the CMA-ES runs of the
+#    members that have task priors (Contain's 40 goals, Ramp's 16 runs) beside the rest
+#    (bench/scene_prior_members.sh): the shipped file (docs/decisions/scene-prior.md).
 # 3. Held-out scenes: 16 scenes drawn with seed 4242 (a separate draw; no training scene
 #    repeats), CMA-ES to 256 calls (data/scenes/heldout) and the prior's diffusion_ps to 64 on
 #    each, in a folder named after the prior's sha256 (a prior trained again is scored again);
@@ -47,7 +48,7 @@ twice $dd dataset generate --out $data/heldout --scenes 16 --seed 4242 --methods
 if [ ! -f "$prior" ]; then
   CALLS=$calls SIZES=$scenes bash bench/scene_prior_curve.sh
   SCENES=$scenes bash bench/scene_prior_round.sh
-  cp $data/curve/prior_scene_chain16_${scenes}_c${calls}_round$scenes.pt "$prior"
+  cp "$(bash bench/scene_prior_members.sh)" "$prior"
 fi
 sha=$(sha256sum "$prior" | cut -c1-8)
 copy_runs $data/heldout_$sha $data/heldout/*-cmaes-s0

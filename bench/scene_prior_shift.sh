@@ -12,8 +12,10 @@
 # 3. One round on its own runs (chain16's bench/scene_prior_round.sh): its diffusion_ps (64
 #    calls) on the first SCENES (default 1024, chain16's) training scenes
 #    (data/scenes_shift/train64_ps), then 2000 top-weighted steps from it on the campaign
-#    beside those runs, seed 1 (data/scenes_shift/prior_round<SCENES>.pt): the shipped file
-#    (made when the shipped file is missing).
+#    beside those runs, seed 1 (data/scenes_shift/prior_round<SCENES>.pt), made again beside
+#    the 16 CMA-ES runs of Contain with shift's task-prior campaign as chain16's round is
+#    (FAMILY=chain16_shift bench/scene_prior_members.sh): the shipped file (made when the
+#    shipped file is missing).
 # 4. Held-out scenes, drawn as chain16's are (the same seeds give the same scenes, shift on):
 #    16 of seed 4242 and 32 of seed 5353, CMA-ES to 256 calls, and the base's and the shipped
 #    prior's diffusion_ps to 64 (folders named after each prior's sha256), paired by scene
@@ -59,7 +61,7 @@ if [ ! -f "$prior" ]; then
       --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 --quiet \
       --out $round
   fi
-  cp $round "$prior"
+  cp "$(FAMILY=$fam bash bench/scene_prior_members.sh)" "$prior"
 fi
 records=()
 for p in $base "$prior"; do
