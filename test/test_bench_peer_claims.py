@@ -1,0 +1,45 @@
+"""The claim against the peers (bench/peer_claims.py): the strongest peer and the oracle."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / 'bench'
+
+
+@pytest.fixture(scope='module')
+def claims():
+    spec = importlib.util.spec_from_file_location('peer_claims', BENCH / 'peer_claims.py')
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _run(final: float, calls: int = 1000) -> dict:
+    """Return a run whose best is 0 after its first 16 calls and ``final`` at ``calls``."""
+    return {'calls': [16, calls], 'best': [0.0, final], 'goal': None}
+
+
+def test_the_strongest_peer_covers_every_goal_and_the_oracle_takes_each_goals_best(claims):
+    prior = {g: {'calls': [16, 64, 256], 'best': [-0.4, -0.5, -0.6], 'goal': None}
+             for g in range(4)}
+    by = {'diffusion_refine': prior,
+          'cmaes': {g: _run(e) for g, e in enumerate([-0.55, -0.45, -0.45, -0.45])},
+          'cem': {g: _run(-0.4, 500) for g in range(4)},
+          'random': {g: _run(-0.52, 500) for g in range(4)},
+          'bo': {1: _run(-0.9, 500)}}  # one goal only: the oracle's there, never the peer
+    c = claims.task_claims(by, 'diffusion_refine', (64, 256))
+    assert c['goals'] == 4 and c['goals_of']['bo'] == 1
+    at64 = c['diff'][64]
+    assert at64['cmaes']['mean'] == pytest.approx(-0.025)
+    assert at64['random']['mean'] == pytest.approx(0.02)
+    assert at64['bo']['n'] == 1
+    # random search has the largest paired difference among the searches on all four goals
+    assert at64['strongest peer']['peer'] == 'random'
+    assert at64['strongest peer']['mean'] == pytest.approx(0.02)
+    # the per-goal oracle: the best of every search that ran the goal, BO on goal 1
+    assert at64['best of them']['mean'] == pytest.approx((0.05 + 0.4 + 0.02 + 0.02) / 4)
+    assert c['diff'][256]['strongest peer']['mean'] == pytest.approx(-0.08)
+    table = claims.markdown({'ramp': c}, 'diffusion_refine')
+    assert '(0/4, random)' in table and '@256 minus the strongest peer' in table
