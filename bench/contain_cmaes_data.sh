@@ -1,20 +1,22 @@
 #!/usr/bin/env bash
 # Does CMA-ES data move Contain's prior? (docs/decisions/cmaes-training-data.md)
 #
-# The shipped Contain prior learns CEM and random search runs whose best design a goal averages
-# -0.360 on its 24 training goals; CMA-ES after 1000 calls reaches -0.390 on held-out goals.
+# Contain's prior before its CMA-ES round (data/prior/prior_contain_top.pt, which
+# bench/reproduce_prior.sh keeps) learns CEM and random search runs whose best design a goal
+# averages -0.360 on its 24 training goals; CMA-ES after 1000 calls reaches -0.390 on held-out
+# goals.
 # 1. CMA-ES (population 16, sigma0 0.3, from the flat tool, 1000 calls) on the same 24 training
 #    goals (seed-0 draw, as bench/reproduce_prior.sh draws them), recorded to bags, beside
-#    the shipped prior's own campaign (CEM 192 calls and random search 1024 a goal), which
-#    `bash bench/reproduce_prior.sh data/prior contain` makes with the prior shipped before.
-# 2. The prior shipped before, fine-tuned one more round by the recipe of its last round
-#    (2000 steps, batches weighted toward each goal's best 0.25 % of designs, 35 %; seed 4) on
+#    that prior's own campaign (CEM 192 calls and random search 1024 a goal), which
+#    `bash bench/reproduce_prior.sh data/prior contain` makes.
+# 2. That prior fine-tuned one more round by the recipe of its last round (2000 steps, batches
+#    weighted toward each goal's best 0.25 % of designs, 35 %; seed 4) on
 #      cmaes    the CMA-ES runs alone,
 #      beside   the campaign and the CMA-ES runs (each goal's best designs are the best of both),
 #      control  the campaign alone (what one more round gives without new data).
-# 3. Scored as the shipped prior was chosen: diffusion_ps for 64 calls on the 16 selection goals
+# 3. Scored as Contain's priors are chosen: diffusion_ps for 64 calls on the 16 selection goals
 #    of seed 777 (docs/figures/contain_prior_selection/, labels diffusion_ps_<variant>, beside
-#    the prior shipped before, diffusion_ps_top, and random search's 1000 calls).
+#    that prior, diffusion_ps_top, and random search's 1000 calls).
 # With --eval, also on the 32 evaluation goals (docs/figures/contain_32_goals/: diffusion_ps to
 # 64 calls, and diffusion_refine to 256 for cmaes and beside, beside CMA-ES to 1000).
 # With --shift, the `beside` round for Contain with shift instead: CMA-ES on its 16 training
