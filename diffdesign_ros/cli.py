@@ -616,7 +616,9 @@ def cmd_study(args: argparse.Namespace) -> int:
                           ef.HELDOUT_SEED if args.goal_seed is None else args.goal_seed)
     out = Path(args.out or ('docs/figures/cost_vs_calls' if every else 'out/efficiency'))
     result = ef.run_study(cfg, out, progress=not args.quiet, report_only=args.report)
-    _print_study({**result, 'paths': ef.save(result['runs'], out)})
+    # a call that runs adds its labels to the folder's report; --report writes exactly its own
+    runs = result['runs'] if args.report else ef.with_reported(result['runs'], out)
+    _print_study({**result, 'paths': ef.save(runs, out)})
     return 0
 
 
@@ -683,7 +685,9 @@ def _add_study_parser(sub) -> None:
                        'and without shift; seed 4242, never training goals), on the ground '
                        'truth, best energy against simulator calls: <out>/efficiency.{json,md,'
                        'png}. Each finished run is kept in <out>/runs/ and reused, so a killed '
-                       'study resumes; --report runs nothing. cost-vs-calls: the same over '
+                       'study resumes; a study that runs adds its runs to the report in '
+                       '<out> (the runs of other labels stay), --report runs nothing and '
+                       'reports exactly the runs of its --methods. cost-vs-calls: the same over '
                        'every task (the tasks without a goal c: --goals runs of seeds 0..n-1) '
                        'and with Adam on ground-truth gradients (64 calls unless --budget '
                        'says), default out docs/figures/cost_vs_calls. retrain-loop: a prior '
@@ -736,7 +740,8 @@ def _add_study_parser(sub) -> None:
     p.add_argument('--calls', type=int,
                    help='calls per run: retrain-loop (default 64), ps-vs-gauss (256)')
     p.add_argument('--out', help='output folder (default out/efficiency, out/retrain_loop)')
-    p.add_argument('--report', action='store_true', help='run nothing; report finished runs')
+    p.add_argument('--report', action='store_true',
+                   help='run nothing; report the finished runs of --methods (only those)')
     p.add_argument('--quiet', action='store_true')
     p.set_defaults(func=cmd_study)
 

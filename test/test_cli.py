@@ -105,3 +105,29 @@ def test_simulate_writes_energies_of_the_flat_tool(tmp_path):
     with np.load(out) as data:
         assert data['energies'].shape == (len(data['designs']),)
         assert np.isfinite(data['energies']).all()
+
+
+def test_a_study_that_runs_adds_its_labels_to_the_folders_report(tmp_path):
+    import json
+
+    out = tmp_path / 'study'
+    study = ('study', 'cost-vs-calls', '--out', str(out), '--variants', 'ramp', '--goals', '1',
+             '--quiet')
+
+    def labels():
+        runs = json.loads((out / 'efficiency.json').read_text())['runs']
+        return sorted((r['label'], r['goal_index']) for r in runs)
+
+    for method in ('random', 'cem'):  # two calls, one label each, into one folder
+        proc = diffdesign(*study, '--methods', method, '--budget', f'{method}=16', timeout=600)
+        assert proc.returncode == 0, proc.stderr
+    assert labels() == [('cem', 0), ('random', 0)]
+    assert '| ramp | random | 1 |' in (out / 'efficiency.md').read_text()
+    # --report writes exactly its --methods
+    proc = diffdesign(*study, '--methods', 'cem', '--budget', 'cem=16', '--report')
+    assert proc.returncode == 0, proc.stderr
+    assert labels() == [('cem', 0)]
+    # a report that is not one stops a study call with one line naming it
+    (out / 'efficiency.json').write_text('{"runs": 3}')
+    proc = diffdesign(*study, '--methods', 'cem', '--budget', 'cem=16')
+    assert proc.returncode == 2 and 'efficiency.json' in error_line(proc)

@@ -252,6 +252,36 @@ def _record_of_absent_prior(path: Path, cfg: StudyConfig, variant: str, label: s
     return {**_settings_but_prior(cfg, variant, label, goal), 'prior': stored['prior']}
 
 
+def with_reported(runs: list[dict], out: str | Path) -> list[dict]:
+    """Return ``runs`` and the other runs of the folder's report.
+
+    A study call that runs some labels adds them to the folder's report instead of replacing
+    it: every run of ``<out>/efficiency.json`` (variant, label, goal) that is not among
+    ``runs`` is kept, read again from its record in ``<out>/runs/`` (a run whose record was
+    removed is dropped). ValueError if the report or a record cannot be read.
+    """
+    path = Path(out) / 'efficiency.json'
+    if not path.is_file():
+        return list(runs)
+    try:
+        reported = [(r['variant'], r['label'], int(r['goal_index']))
+                    for r in json.loads(path.read_text())['runs']]
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f'{path}: not a study report ({exc}); remove it') from None
+    mine = {(r['variant'], r['label'], int(r['goal_index'])) for r in runs}
+    kept = []
+    for variant, label, gi in reported:
+        record = Path(out) / 'runs' / f'{run_id_of(variant, label, gi)}.json'
+        if (variant, label, gi) in mine or not record.is_file():
+            continue
+        try:
+            blob = json.loads(record.read_text())
+            kept.append({**blob['settings'], 'goal_index': gi, **blob['run']})
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise ValueError(f'{record}: not a run record ({exc}); remove it') from None
+    return kept + list(runs)
+
+
 def best_at(run: dict, calls: int) -> float:
     """Best energy of a run after at most ``calls`` calls (NaN before its first batch)."""
     k = int(np.searchsorted(np.asarray(run['calls']), calls, side='right')) - 1
