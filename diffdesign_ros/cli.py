@@ -615,9 +615,12 @@ def cmd_study(args: argparse.Namespace) -> int:
     cfg = ef.study_config(methods, budgets, args.options, variants, args.goals,
                           ef.HELDOUT_SEED if args.goal_seed is None else args.goal_seed)
     out = Path(args.out or ('docs/figures/cost_vs_calls' if every else 'out/efficiency'))
+    # a call that runs adds its labels to the folder's report (read now: a bad report stops
+    # the call before its first run); --report writes exactly the runs of its own labels
+    reported = [] if args.report else ef.reported_runs(out)
     result = ef.run_study(cfg, out, progress=not args.quiet, report_only=args.report)
-    # a call that runs adds its labels to the folder's report; --report writes exactly its own
-    runs = result['runs'] if args.report else ef.with_reported(result['runs'], out)
+    runs = result['runs'] if args.report else ef.with_reported(cfg, result['runs'], out,
+                                                                reported)
     _print_study({**result, 'paths': ef.save(runs, out)})
     return 0
 
@@ -686,8 +689,9 @@ def _add_study_parser(sub) -> None:
                        'truth, best energy against simulator calls: <out>/efficiency.{json,md,'
                        'png}. Each finished run is kept in <out>/runs/ and reused, so a killed '
                        'study resumes; a study that runs adds its runs to the report in '
-                       '<out> (the runs of other labels stay), --report runs nothing and '
-                       'reports exactly the runs of its --methods. cost-vs-calls: the same over '
+                       '<out> (the runs of the labels and tasks it does not run stay), '
+                       '--report runs nothing and reports exactly the runs of its --methods. '
+                       'cost-vs-calls: the same over '
                        'every task (the tasks without a goal c: --goals runs of seeds 0..n-1) '
                        'and with Adam on ground-truth gradients (64 calls unless --budget '
                        'says), default out docs/figures/cost_vs_calls. retrain-loop: a prior '

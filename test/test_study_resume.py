@@ -119,3 +119,28 @@ def test_a_report_without_the_prior_file_uses_its_records_and_names_them(tmp_pat
     more = ef.study_config(['variant=diffusion_ps'], ['variant=16'], opts, ['contain'], 2)
     assert ef.run_study(more, tmp_path / 'study', progress=False,
                         report_only=True)['missing'] == [ef.run_id_of('contain', 'variant', 1)]
+
+
+def test_a_study_call_keeps_the_reports_other_labels_and_replaces_its_own(tmp_path):
+    import json
+
+    out = tmp_path / 'study'
+    both = ef.study_config(['random', 'cem'], ['random=16', 'cem=16'], None, ['ramp'], 2)
+    ef.save(ef.run_study(both, out, simulator=Bowl(), progress=False)['runs'], out)
+    reported = ef.reported_runs(out)
+    assert sorted(reported) == [('ramp', m, g) for m in ('cem', 'random') for g in (0, 1)]
+    # CEM again on one goal: its row is this call's runs, random search's stay from the report
+    cem = ef.study_config(['cem'], ['cem=16'], None, ['ramp'], 1)
+    runs = ef.run_study(cem, out, simulator=Bowl(), progress=False)['runs']
+    merged = ef.with_reported(cem, runs, out, reported)
+    assert [(r['label'], r['goal_index']) for r in merged] == [
+        ('cem', 0), ('random', 0), ('random', 1)]
+    kept = json.loads((out / 'runs' / 'ramp-random-c01.json').read_text())
+    assert merged[2]['best'] == kept['run']['best'] and merged[2]['budget'] == 16
+    (out / 'runs' / 'ramp-random-c01.json').unlink()  # a removed record leaves the report
+    assert [r['goal_index'] for r in ef.with_reported(cem, [], out, reported)] == [0]
+    for bad in ({'runs': [{'variant': 'ramp', 'label': 'cem'}]},  # an older report
+                {'runs': [{'variant': 'ramp', 'label': 'cem', 'goal_index': True}]}, [3]):
+        (out / 'efficiency.json').write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match='not a study report'):
+            ef.reported_runs(out)

@@ -16,6 +16,7 @@ processes on one ``out`` split the work.
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -252,34 +253,50 @@ def _record_of_absent_prior(path: Path, cfg: StudyConfig, variant: str, label: s
     return {**_settings_but_prior(cfg, variant, label, goal), 'prior': stored['prior']}
 
 
-def with_reported(runs: list[dict], out: str | Path) -> list[dict]:
-    """Return ``runs`` and the other runs of the folder's report.
+def reported_runs(out: str | Path) -> list[tuple[str, str, int]]:
+    """Return the (variant, label, goal index) of every run in ``<out>/efficiency.json``.
 
-    A study call that runs some labels adds them to the folder's report instead of replacing
-    it: every run of ``<out>/efficiency.json`` (variant, label, goal) that is not among
-    ``runs`` is kept, read again from its record in ``<out>/runs/`` (a run whose record was
-    removed is dropped). ValueError if the report or a record cannot be read.
+    An empty list without a report; ValueError for a file that is not a study report (a
+    study that runs reads it before its first run, so a bad file stops it at once).
     """
     path = Path(out) / 'efficiency.json'
     if not path.is_file():
-        return list(runs)
+        return []
     try:
-        reported = [(r['variant'], r['label'], int(r['goal_index']))
-                    for r in json.loads(path.read_text())['runs']]
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        keys = [(r['variant'], r['label'], r['goal_index'])
+                for r in json.loads(path.read_text())['runs']]
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
         raise ValueError(f'{path}: not a study report ({exc}); remove it') from None
-    mine = {(r['variant'], r['label'], int(r['goal_index'])) for r in runs}
+    if not all(isinstance(v, str) and isinstance(m, str) and type(g) is int and g >= 0
+               for v, m, g in keys):
+        raise ValueError(f'{path}: not a study report (a run without a task, label or goal '
+                         'index); remove it')
+    return list(dict.fromkeys(keys))  # each run once, in the report's order
+
+
+def with_reported(cfg: StudyConfig, runs: list[dict], out: str | Path,
+                  reported: list[tuple[str, str, int]]) -> list[dict]:
+    """Return ``runs`` and the runs of the folder's report of other (task, label)s.
+
+    A study call that runs some labels adds them to the folder's report instead of replacing
+    it. ``reported`` is :func:`reported_runs` of ``out`` read before the call; a reported run
+    is kept if ``cfg`` does not plan its (variant, label) (the call's own labels are its runs,
+    whatever the report held of them), read again from its record in ``<out>/runs/`` (dropped
+    if the record was removed). Sorted by (variant, label, goal index). ValueError if a record
+    cannot be read.
+    """
+    planned = {(v, m) for v in cfg.variants for m in cfg.methods if cfg.runs_on(v, m)}
     kept = []
     for variant, label, gi in reported:
         record = Path(out) / 'runs' / f'{run_id_of(variant, label, gi)}.json'
-        if (variant, label, gi) in mine or not record.is_file():
+        if (variant, label) in planned or not record.is_file():
             continue
         try:
             blob = json.loads(record.read_text())
             kept.append({**blob['settings'], 'goal_index': gi, **blob['run']})
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
             raise ValueError(f'{record}: not a run record ({exc}); remove it') from None
-    return kept + list(runs)
+    return sorted(kept + list(runs), key=lambda r: (r['variant'], r['label'], r['goal_index']))
 
 
 def best_at(run: dict, calls: int) -> float:
@@ -500,6 +517,17 @@ def gains(runs: list[dict], at: int = GAIN_AT) -> dict:
     return out
 
 
+def _write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to a temporary file beside ``path``, then rename it over ``path``.
+
+    A second study process on the same folder reads the report before it runs: it never
+    sees a half-written file.
+    """
+    tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp')
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def save(runs: list[dict], out: str | Path) -> dict[str, Path]:
     """Write ``efficiency.json``, ``.md`` (tables) and ``.png`` (curves) into ``out``."""
     out = Path(out)
@@ -535,12 +563,12 @@ def save(runs: list[dict], out: str | Path) -> dict[str, Path]:
         v, m = key.split('/', 1)
         lines.append(f'| {v} | {m} | {len(g)} | {np.mean(g):.3f} +- {np.std(g):.3f} | '
                      f'{sum(x < FAIL_MARGIN for x in g)}/{len(g)} |')
-    (out / 'efficiency.md').write_text('\n'.join(lines) + '\n')
+    _write_atomic(out / 'efficiency.md', '\n'.join(lines) + '\n')
     blob = {'summary': summarise(runs, CHECKPOINTS), 'calls_to_reference': reach,
             'calls_to_prior': prior_reach,
             'gains': gain, 'fail_margin': FAIL_MARGIN,
             'reference_levels': {f'{v}/c{g:02d}': e for (v, g), e in levels.items()},
             'runs': runs}
-    (out / 'efficiency.json').write_text(json.dumps(blob, indent=1))
+    _write_atomic(out / 'efficiency.json', json.dumps(blob, indent=1))
     return {'json': out / 'efficiency.json', 'md': out / 'efficiency.md',
             'png': plot(runs, out / 'efficiency.png', CHECKPOINTS)}
