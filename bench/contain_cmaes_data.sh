@@ -34,7 +34,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 dd=.venv/bin/diffdesign
 cmaes=(--methods cmaes --budget 1000 --options '{"cmaes": {"population": 16, "sigma0": 0.3}}')
-# the recipe of the shipped prior's last round: 2000 steps, batches toward each goal's best
+# the recipe of that prior's last round: 2000 steps, batches toward each goal's best
 round=(--steps 2000 --batch 256 --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025
        --top-share 0.35 --quiet)
 campaign_of() {  # the CEM and random-search bags of a task's campaign, goal by goal
@@ -67,8 +67,8 @@ fi
 cmaes_bags=data/cmaes_data/bags_contain
 priors=docs/figures/cmaes_data/priors
 mkdir -p $priors
-# the prior these rounds start from: Contain's shipped recipe before its CMA-ES round, which
-# bench/reproduce_prior.sh keeps (the shipped file already has that round), with its campaign
+# the prior these rounds start from: Contain's recipe before its CMA-ES round, which
+# bench/reproduce_prior.sh keeps (the shipped file has had that round and one more since)
 before=data/prior/prior_contain_top.pt
 if [ ! -f $before ]; then
   echo "$before is missing: run bash bench/reproduce_prior.sh data/prior contain first" >&2

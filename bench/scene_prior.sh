@@ -48,7 +48,8 @@ twice $dd dataset generate --out $data/heldout --scenes 16 --seed 4242 --methods
 if [ ! -f "$prior" ]; then
   CALLS=$calls SIZES=$scenes bash bench/scene_prior_curve.sh
   SCENES=$scenes bash bench/scene_prior_round.sh
-  cp "$(bash bench/scene_prior_members.sh)" "$prior"
+  made=$(bash bench/scene_prior_members.sh)  # set -e stops here on its failure
+  cp "$made" "$prior"
 fi
 sha=$(sha256sum "$prior" | cut -c1-8)
 copy_runs $data/heldout_$sha $data/heldout/*-cmaes-s0

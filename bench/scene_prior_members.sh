@@ -1,18 +1,22 @@
 #!/usr/bin/env bash
-# A scene prior's round beside the CMA-ES runs of the family's members that have task priors
-# (docs/decisions/scene-prior.md): the shipped prior_scene_chain16.pt.
+# A scene prior's round beside CMA-ES runs on the family's members that have task priors
+# (docs/decisions/scene-prior.md): the shipped prior_scene_chain16.pt and
+# prior_scene_chain16_shift.pt.
 #
 # Contain (every goal c) and Ramp are chain16 members, Contain with shift a chain16_shift one.
 # They are corners of their family (no walls, the longest tool, the fluid near the anchor), and
 # few of the family campaign's 1024 scenes are like them: chain16's round on the family alone
 # (bench/scene_prior_round.sh, sha256 662983b6) trails their task priors by 0.038 (Contain)
 # and 0.036 (Ramp) after 64 calls, and CMA-ES after 256 by 0.010 on Contain.
-# 1. The CMA-ES runs (population 16, sigma0 0.3, from the flat tool, 1000 calls) that the task
-#    priors' campaigns hold, by the same commands (a complete bag is skipped):
-#      contain: its 24 training goals (seed 0, data/prior/bags) and its 16 corner goals (seed
-#        11, x in [0.59, 0.65], data/prior/bags_contain_corner), as bench/reproduce_prior.sh;
-#      ramp: 16 runs of seeds 100-115 (data/cmaes_data/bags_ramp), as bench/cmaes_data.sh;
-#      contain_shift: its 16 training goals (seed 0, data/prior/bags), as reproduce_prior.sh.
+# 1. CMA-ES runs (population 16, sigma0 0.3, from the flat tool, 1000 calls) on the members,
+#    by the commands that made them (a complete bag is skipped):
+#      contain: the 24 training goals (seed 0, data/prior/bags) and 16 corner goals (seed 11,
+#        x in [0.59, 0.65], data/prior/bags_contain_corner) of its task prior's campaign
+#        (bench/reproduce_prior.sh);
+#      ramp: 16 runs of seeds 100-115 (data/cmaes_data/bags_ramp) of bench/cmaes_data.sh (its
+#        task prior learns none: they add nothing there);
+#      contain_shift: the 16 training goals (seed 0, data/prior/bags) of its task prior's
+#        campaign (bench/reproduce_prior.sh).
 #    None is a goal or seed the cost-vs-calls study scores (its Contain goals are of seed 4242,
 #    its Ramp runs of seeds 0-7).
 # 2. The family's round (from its 1024 x 64 prior, 2000 top-weighted steps, seed 1, on the
@@ -21,45 +25,58 @@
 # 3. Scored as the round was: diffusion_ps to 64 calls on the 48 held-out scenes (16 of seed
 #    4242, 32 of seed 5353) against CMA-ES to 256 there, and on the cost-vs-calls study's goals
 #    of the members (docs/figures/scene_prior/[shift/]members_<MEMBERS>/); then paired by scene
-#    with the round without them on the 48 (heldout48.md there).
-# Resumable: campaigns skip complete bags, the prior is kept, scored runs are bags and records.
+#    with the round without them on the 48 (heldout48.md there; the round is scored first
+#    where its records are missing).
+# Resumable: campaigns skip complete bags, the prior is kept, scored runs are bags (in folders
+# named after the prior's sha256) and records.
 #
-# Usage: [FAMILY=chain16|chain16_shift] [MEMBERS="contain ramp"] bash bench/scene_prior_members.sh
-#        (MEMBERS default: contain ramp for chain16, contain_shift for chain16_shift; prints
-#        the prior's path last)
+# Usage: [FAMILY=chain16|chain16_shift] [MEMBERS="contain ramp"] \
+#          bash bench/scene_prior_members.sh
+#        (MEMBERS default: "contain ramp" for chain16, contain_shift for chain16_shift; prints
+#        the prior's path last, and nothing else on stdout)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 dd=.venv/bin/diffdesign
 fam=${FAMILY:-chain16}
 case $fam in
   chain16)
-    data=data/scenes members=${MEMBERS:-contain ramp} out=docs/figures/scene_prior
+    data=data/scenes allowed="contain ramp" out=docs/figures/scene_prior
     base=$data/curve/prior_scene_chain16_1024_c64.pt  # the learning curve's 1024 x 64 prior
     round=$data/curve/prior_scene_chain16_1024_c64_round1024.pt  # the round without them
     prior=$data/curve/prior_scene_chain16_1024_c64_round1024
     held=($data/heldout $data/confirm) tasks=(contain ramp)
-    was=$(sha256sum $round 2> /dev/null | cut -c1-8)
-    before=($out/curve/heldout_1024_c64_round1024.json $out/curve/confirm_$was.json)
     ;;
   chain16_shift)
-    data=data/scenes_shift members=${MEMBERS:-contain_shift} out=docs/figures/scene_prior/shift
+    data=data/scenes_shift allowed=contain_shift out=docs/figures/scene_prior/shift
     base=$data/prior_base.pt round=$data/prior_round1024.pt prior=$data/prior_round1024
     held=($data/heldout_s4242 $data/heldout_s5353) tasks=(contain_shift)
-    was=$(sha256sum $round 2> /dev/null | cut -c1-8)
-    before=($out/heldout_s4242_$was.json $out/heldout_s5353_$was.json)
     ;;
   *) echo "FAMILY: chain16 or chain16_shift, got $fam" >&2; exit 2 ;;
 esac
-tag=${members// /_}
-out=$out/members_$tag
-prior=${prior}_$tag.pt
-for need in $base $round; do
-  if [ ! -f $need ]; then
-    echo "$need is missing: run bench/scene_prior_round.sh (chain16; SCENES=1024) or" \
-      "bench/scene_prior_shift.sh first" >&2
+members=${MEMBERS:-$allowed}
+for m in $members; do
+  if [[ " $allowed " != *" $m "* ]] || [ "$(tr ' ' '\n' <<< "$members" | grep -cx "$m")" != 1 ]
+  then
+    echo "MEMBERS: each of $allowed at most once for $fam, got \"$members\"" >&2
     exit 2
   fi
 done
+for need in $base $round "${held[@]}"; do
+  if [ ! -e $need ]; then
+    echo "$need is missing: run SCENES=1024 bash bench/scene_prior_round.sh (chain16) or the" \
+      "campaigns of bench/scene_prior_shift.sh first" >&2
+    exit 2
+  fi
+done
+was=$(sha256sum $round | cut -c1-8)
+if [ $fam = chain16 ]; then  # bench/scene_prior_round.sh scored the round there
+  before=($out/curve/heldout_1024_c64_round1024 $out/curve/confirm_$was)
+else
+  before=($out/heldout_s4242_$was $out/heldout_s5353_$was)
+fi
+tag=${members// /_}
+out=$out/members_$tag
+prior=${prior}_$tag.pt
 cmaes=(--methods cmaes --budget 1000 --options '{"cmaes": {"population": 16, "sigma0": 0.3}}')
 runs=()
 for m in $members; do
@@ -69,7 +86,8 @@ for m in $members; do
         > /dev/null
       $dd dataset generate --out data/prior/bags_contain_corner --tasks contain --goals 16 \
         --seed 11 --goal-box 0.59 0.65 0.15 0.25 "${cmaes[@]}" --quiet > /dev/null
-      runs+=(data/prior/bags/contain-c*-cmaes-s0 data/prior/bags_contain_corner/contain-c*-cmaes-s0)
+      runs+=(data/prior/bags/contain-c*-cmaes-s0
+             data/prior/bags_contain_corner/contain-c*-cmaes-s0)
       ;;
     contain_shift)
       $dd dataset generate --out data/prior/bags --tasks contain_shift --goals 16 "${cmaes[@]}" \
@@ -81,7 +99,6 @@ for m in $members; do
         --first-seed 100 "${cmaes[@]}" --quiet > /dev/null
       runs+=(data/cmaes_data/bags_ramp/ramp-c000-cmaes-s1*)
       ;;
-    *) echo "MEMBERS: contain, ramp or contain_shift, got $m" >&2; exit 2 ;;
   esac
 done
 mkdir -p $out
@@ -97,19 +114,29 @@ if [ ! -f $prior ]; then
     --batch 256 --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 \
     --quiet --out $prior > /dev/null
 fi
-# folders of this script's own (a run records its prior's path: scene_prior.sh scores the
-# shipped copy of the same file in heldout_<sha256>)
-copy_runs $data/members_${tag}_heldout ${held[0]}/*-cmaes-s0
-score_prior $fam $data/members_${tag}_heldout $prior 4242 16 $out/heldout \
-  diffusion_ps@16:cmaes@64 diffusion_ps@64:cmaes@256
-copy_runs $data/members_${tag}_confirm ${held[1]}/*-cmaes-s0
-score_prior $fam $data/members_${tag}_confirm $prior 5353 32 $out/confirm \
-  diffusion_ps@16:cmaes@64 diffusion_ps@64:cmaes@256
+pairs=(diffusion_ps@16:cmaes@64 diffusion_ps@64:cmaes@256)
+# folders of this script's own, named after the prior scored there (a run records its
+# prior's path: scene_prior.sh scores the shipped copy of the same file in heldout_<sha256>)
+names=(heldout confirm) i=0
+for draw in 4242:16 5353:32; do
+  seed=${draw%:*} k=${draw#*:}
+  if [ ! -f "${before[$i]}.json" ]; then  # the round without the members, where not scored
+    copy_runs $data/members_round_s${seed}_$was ${held[$i]}/*-cmaes-s0
+    score_prior $fam $data/members_round_s${seed}_$was $round "$seed" "$k" "${before[$i]}" \
+      "${pairs[@]}"
+  fi
+  sha=$(sha256sum $prior | cut -c1-8)
+  copy_runs $data/members_${tag}_s${seed}_$sha ${held[$i]}/*-cmaes-s0
+  score_prior $fam $data/members_${tag}_s${seed}_$sha $prior "$seed" "$k" "$out/${names[$i]}" \
+    "${pairs[@]}"
+  i=$((i + 1))
+done
 score_tasks $prior $out/tasks "${tasks[@]}" > /dev/null
 # the .txt tables and efficiency.md hold the figures; the JSON and the plot repeat the
 # cost-vs-calls study's records beside the ps_scene runs kept in tasks/runs
 rm -f $out/tasks/efficiency.json $out/tasks/efficiency.png
-.venv/bin/python - "${before[@]}" $out/heldout.json $out/confirm.json <<'PY' > $out/heldout48.md
+.venv/bin/python - "${before[0]}.json" "${before[1]}.json" $out/heldout.json $out/confirm.json \
+  <<'PY' > $out/heldout48.md
 import json, sys
 import numpy as np
 old = {**json.load(open(sys.argv[1]))['runs'], **json.load(open(sys.argv[2]))['runs']}

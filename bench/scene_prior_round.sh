@@ -14,11 +14,12 @@
 # 3. Scored as the learning curve scores a prior (bench/scene_prior_curve.sh): diffusion_ps to
 #    64 calls on the 16 held-out scenes of seed 4242, paired with CMA-ES to 256 there
 #    (docs/figures/scene_prior/curve/heldout_1024_c64_round<SCENES>.md).
-# 4. Confirmed on a draw no decision has seen: 32 scenes of seed 5353, CMA-ES to 256 calls and
+# 4. Confirmed on a draw no decision had seen then: 32 scenes of seed 5353, CMA-ES to 256 calls and
 #    both priors' diffusion_ps to 64 (data/scenes/confirm_<sha>), paired by scene
 #    (docs/figures/scene_prior/curve/confirm_round<SCENES>.md; a round on other than 512
 #    scenes is paired with the 512-scene round there too): the 16 held-out scenes of seed 4242
-#    chose every point of the learning curve.
+#    chose every point of the learning curve (bench/scene_prior_members.sh has since chosen
+#    between its variants on both draws).
 # Resumable: campaigns skip complete bags, the prior is kept, scored runs are bags.
 #
 # Usage: [SCENES=1024] bash bench/scene_prior_round.sh

@@ -49,6 +49,10 @@ if [ ! -f $base ]; then  # the prior before its round (scored beside it below)
   $dd train prior --bags "${bags[@]}" --family $fam --steps 10000 --val-goals 0 \
     --top-percentile 0.0025 --top-share 0.35 --run-dir $data/run --out $base --quiet
 fi
+for draw in 4242:16 5353:32; do  # the held-out scenes' CMA-ES runs (every prior is scored there)
+  twice gen $data/heldout_s${draw%:*} --scenes "${draw#*:}" --seed "${draw%:*}" --methods cmaes \
+    --budget 256 --options "$cmaes"
+done
 if [ ! -f "$prior" ]; then
   n=${SCENES:-1024}
   round=$data/prior_round$n.pt
@@ -61,15 +65,14 @@ if [ ! -f "$prior" ]; then
       --lr 3e-4 --lr-final 3e-5 --ema 0.99 --top-percentile 0.0025 --top-share 0.35 --quiet \
       --out $round
   fi
-  cp "$(FAMILY=$fam bash bench/scene_prior_members.sh)" "$prior"
+  made=$(FAMILY=$fam bash bench/scene_prior_members.sh)  # set -e stops here on its failure
+  cp "$made" "$prior"
 fi
 records=()
 for p in $base "$prior"; do
   sha=$(sha256sum "$p" | cut -c1-8)
   for draw in 4242:16 5353:32; do
     seed=${draw%:*} k=${draw#*:}
-    twice gen $data/heldout_s$seed --scenes "$k" --seed "$seed" --methods cmaes --budget 256 \
-      --options "$cmaes"
     copy_runs $data/heldout_s${seed}_$sha $data/heldout_s$seed/*-cmaes-s0
     score_prior $fam $data/heldout_s${seed}_$sha "$p" "$seed" "$k" $out/heldout_s${seed}_$sha \
       diffusion_ps@16:cmaes@64 diffusion_ps@64:cmaes@256 diffusion_ps@16:cmaes@16
