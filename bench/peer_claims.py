@@ -60,6 +60,7 @@ def task_claims(by: dict, prior: str, at: tuple[int, ...]) -> dict:
         s: max(r['calls'][-1] for r in by[s].values()) for s in searches}, 'diff': {},
         'goals_of': {s: len(set(goals) & set(by[s])) for s in searches}}
     best_of = [min(by[s][g]['best'][-1] for s in searches if g in by[s]) for g in goals]
+    full = [s for s in searches if set(goals) <= set(by[s])]  # the peers: BO where it covers all
     for calls in at:
         if any(by[prior][g]['calls'][-1] < calls for g in goals):
             continue
@@ -70,7 +71,6 @@ def task_claims(by: dict, prior: str, at: tuple[int, ...]) -> dict:
             if on:
                 row[s] = paired([mine[g] for g in on], [by[s][g]['best'][-1] for g in on])
         row['best of them'] = paired(list(mine.values()), best_of)
-        full = [s for s in searches if set(goals) <= set(by[s])]  # BO joins where it covers all
         if full:
             peer = max(full, key=lambda s: row[s]['mean'])
             row['strongest peer'] = {**row[peer], 'peer': peer}

@@ -117,7 +117,7 @@ fi
 pairs=(diffusion_ps@16:cmaes@64 diffusion_ps@64:cmaes@256)
 # folders of this script's own, named after the prior scored there (a run records its
 # prior's path: scene_prior.sh scores the shipped copy of the same file in heldout_<sha256>)
-names=(heldout confirm) i=0
+names=(heldout confirm) i=0 sha=$(sha256sum $prior | cut -c1-8)
 for draw in 4242:16 5353:32; do
   seed=${draw%:*} k=${draw#*:}
   if [ ! -f "${before[$i]}.json" ]; then  # the round without the members, where not scored
@@ -125,7 +125,6 @@ for draw in 4242:16 5353:32; do
     score_prior $fam $data/members_round_s${seed}_$was $round "$seed" "$k" "${before[$i]}" \
       "${pairs[@]}"
   fi
-  sha=$(sha256sum $prior | cut -c1-8)
   copy_runs $data/members_${tag}_s${seed}_$sha ${held[$i]}/*-cmaes-s0
   score_prior $fam $data/members_${tag}_s${seed}_$sha $prior "$seed" "$k" "$out/${names[$i]}" \
     "${pairs[@]}"

@@ -16,7 +16,6 @@ processes on one ``out`` split the work.
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +26,7 @@ from diffdesign_ros.experiments.baselines import BaselineConfig
 from diffdesign_ros.experiments.baselines import heldout_goals as baseline_goals
 from diffdesign_ros.experiments.claims import claim, claim_path
 from diffdesign_ros.experiments.in_process import evaluators
-from diffdesign_ros.experiments.records import file_hash, load_record, save_record
+from diffdesign_ros.experiments.records import file_hash, load_record, save_record, write_atomic
 from diffdesign_ros.experiments.reports import save_figure
 from diffdesign_ros.optim.run import RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
@@ -517,17 +516,6 @@ def gains(runs: list[dict], at: int = GAIN_AT) -> dict:
     return out
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to a temporary file beside ``path``, then rename it over ``path``.
-
-    A second study process on the same folder reads the report before it runs: it never
-    sees a half-written file.
-    """
-    tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp')
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def save(runs: list[dict], out: str | Path) -> dict[str, Path]:
     """Write ``efficiency.json``, ``.md`` (tables) and ``.png`` (curves) into ``out``."""
     out = Path(out)
@@ -563,12 +551,12 @@ def save(runs: list[dict], out: str | Path) -> dict[str, Path]:
         v, m = key.split('/', 1)
         lines.append(f'| {v} | {m} | {len(g)} | {np.mean(g):.3f} +- {np.std(g):.3f} | '
                      f'{sum(x < FAIL_MARGIN for x in g)}/{len(g)} |')
-    _write_atomic(out / 'efficiency.md', '\n'.join(lines) + '\n')
+    write_atomic(out / 'efficiency.md', '\n'.join(lines) + '\n')
     blob = {'summary': summarise(runs, CHECKPOINTS), 'calls_to_reference': reach,
             'calls_to_prior': prior_reach,
             'gains': gain, 'fail_margin': FAIL_MARGIN,
             'reference_levels': {f'{v}/c{g:02d}': e for (v, g), e in levels.items()},
             'runs': runs}
-    _write_atomic(out / 'efficiency.json', json.dumps(blob, indent=1))
+    write_atomic(out / 'efficiency.json', json.dumps(blob, indent=1))
     return {'json': out / 'efficiency.json', 'md': out / 'efficiency.md',
             'png': plot(runs, out / 'efficiency.png', CHECKPOINTS)}

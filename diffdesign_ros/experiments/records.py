@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 
 
@@ -70,9 +71,18 @@ def runs_by_label(study: str | Path, variant: str = '') -> dict[str, dict[int, d
     return by
 
 
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to a temporary file beside ``path``, then rename it over ``path``.
+
+    A reader (another study process on the same folder) never sees a half-written file; the
+    temporary name carries the writer's pid, so two writers never share it.
+    """
+    tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp')
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def save_record(path: Path, settings: dict, run: dict) -> None:
-    """Write the run and its settings to ``path`` atomically (temporary file, rename)."""
+    """Write the run and its settings to ``path`` atomically (:func:`write_atomic`)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix('.tmp')
-    tmp.write_text(json.dumps({'settings': settings, 'run': run}, indent=1))
-    tmp.replace(path)
+    write_atomic(path, json.dumps({'settings': settings, 'run': run}, indent=1))
