@@ -88,3 +88,16 @@ def test_a_studys_records_are_read_by_label_with_their_goals(tmp_path):
         runs_by_label(tmp_path)
     with pytest.raises(ValueError, match='no run records'):
         runs_by_label(tmp_path, 'obstacle')
+
+
+def test_records_of_two_goal_seeds_in_one_folder_are_not_paired(tmp_path):
+    from diffdesign_ros.experiments.records import runs_by_label, save_record
+
+    run = {'calls': [16], 'best': [-0.3], 'best_design': [0.0] * 16}
+    for label, goal in (('random', [0.4, 0.2]), ('cmaes', [0.6, 0.1])):
+        save_record(tmp_path / 'runs' / f'contain-{label}-c00.json',
+                    {'variant': 'contain', 'label': label, 'goal': goal}, run)
+    with pytest.raises(ValueError, match='contain goal 0: .* one --goal-seed'):
+        runs_by_label(tmp_path, 'contain')
+    with pytest.raises(ValueError, match='one --goal-seed'):
+        runs_by_label(tmp_path)

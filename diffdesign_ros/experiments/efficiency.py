@@ -26,7 +26,13 @@ from diffdesign_ros.experiments.baselines import BaselineConfig
 from diffdesign_ros.experiments.baselines import heldout_goals as baseline_goals
 from diffdesign_ros.experiments.claims import claim, claim_path
 from diffdesign_ros.experiments.in_process import evaluators
-from diffdesign_ros.experiments.records import file_hash, load_record, save_record, write_atomic
+from diffdesign_ros.experiments.records import (
+    check_one_goal_per_index,
+    file_hash,
+    load_record,
+    save_record,
+    write_atomic,
+)
 from diffdesign_ros.experiments.reports import save_figure
 from diffdesign_ros.optim.run import RunSpec, run_optimization
 from diffdesign_ros.physics.tasks import load_task
@@ -517,7 +523,12 @@ def gains(runs: list[dict], at: int = GAIN_AT) -> dict:
 
 
 def save(runs: list[dict], out: str | Path) -> dict[str, Path]:
-    """Write ``efficiency.json``, ``.md`` (tables) and ``.png`` (curves) into ``out``."""
+    """Write ``efficiency.json``, ``.md`` (tables) and ``.png`` (curves) into ``out``.
+
+    ValueError (nothing written) if two runs of one task and goal index ran different goals
+    (:func:`.records.check_one_goal_per_index`): the tables pair labels by goal index.
+    """
+    check_one_goal_per_index(runs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     levels = reference_levels(runs)

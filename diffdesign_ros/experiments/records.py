@@ -65,10 +65,33 @@ def runs_by_label(study: str | Path, variant: str = '') -> dict[str, dict[int, d
     mixed = sorted(k for k, v in seen.items() if len(v) > 1)
     if mixed:
         raise ValueError(f'labels {mixed} ran on several variants: name one with --variant')
+    check_one_goal_per_index(
+        {'variant': variant or next(iter(seen[label])), 'label': label, 'goal_index': gi,
+         'goal': run['goal']} for label, runs in by.items() for gi, run in runs.items())
     if not by:
         raise ValueError(f'{study}/runs holds no run records' + (
             f' of variant {variant}' if variant else ''))
     return by
+
+
+def check_one_goal_per_index(runs) -> None:
+    """Raise ValueError where two runs of one task and goal index ran different goals.
+
+    A study pairs its labels' runs by goal index. Records of one folder made under different
+    ``--goal-seed``s share their indices but not their goals, and pairing them would compare
+    different goals; this refuses such a folder instead. ``runs``: an iterable of dicts with
+    ``variant``, ``label``, ``goal_index`` and ``goal`` (a list, or None for a task without a
+    goal c, whose runs are told apart by their seed, the goal index).
+    """
+    first: dict[tuple[str, int], tuple[str, object]] = {}
+    for r in runs:
+        key = (r['variant'], r['goal_index'])
+        label, goal = first.setdefault(key, (r['label'], r['goal']))
+        if goal != r['goal']:
+            raise ValueError(
+                f'{key[0]} goal {key[1]}: label {label!r} ran the goal {goal}, label '
+                f'{r["label"]!r} the goal {r["goal"]}; runs are paired by goal index, so one '
+                'folder holds the runs of one --goal-seed: use another --out')
 
 
 def write_atomic(path: Path, text: str) -> None:
