@@ -60,4 +60,4 @@ $dd study cost-vs-calls --out $out --report --quiet --methods "${methods[@]}" ad
   adam1000=0 contain/adam1000=1000 contain_shift/adam1000=1000 diffusion_refine=256
 # The claim against the peers, and where the prior falls short goal by goal (runs nothing).
 .venv/bin/python bench/peer_claims.py $out --json $out/peer_claims.json \
-  --per-goal $out/per_goal.md > /dev/null
+  --per-goal $out/per_goal.md --versus bo:cmaes --versus diffusion_refine:bo > /dev/null

@@ -9,13 +9,16 @@ runs all of them, their budgets summed); and the calls CMA-ES needs to reach ``P
 64-call level (median over goals, an unreached goal counting as never; the goals it never
 reaches). With ``--per-goal FILE`` it also writes where the prior's method falls short, goal by
 goal: the prior's samples (its best after 16 calls) and its best after 64 and 256 calls beside
-every search's best after its full budget, sorted by the shortfall at 256. Reads
+every search's best after its full budget, sorted by the shortfall at 256. With ``--versus
+A:B`` it also prints label A's best after its full budget minus B's, paired on the goals both
+ran (a search measured on some goals only, such as BO, against another). Reads
 ``<study>/runs/*.json``; runs nothing.
 
 Usage:
     python bench/peer_claims.py docs/figures/cost_vs_calls
     python bench/peer_claims.py docs/figures/contain_32_goals --prior diffusion_refine --json x
     python bench/peer_claims.py docs/figures/contain_32_goals --per-goal per_goal.md
+    python bench/peer_claims.py docs/figures/cost_vs_calls --versus bo:cmaes
 """
 
 from __future__ import annotations
@@ -86,6 +89,26 @@ def task_claims(by: dict, prior: str, at: tuple[int, ...]) -> dict:
     return out
 
 
+def versus(by_task: dict, a: str, b: str) -> dict:
+    """Return ``a``'s best after its full budget minus ``b``'s, paired by goal where both ran.
+
+    ``by_task``: task -> :func:`runs_by_label`'s label -> goal -> run. One :func:`paired`
+    figure a task, and ``'all'`` over every task's goals together (a paired difference is
+    taken within its goal, so the tasks' different energy scales do not enter it).
+    """
+    diffs: dict[str, tuple[list, list]] = {}
+    for task, by in by_task.items():
+        goals = sorted(set(by.get(a, {})) & set(by.get(b, {})))
+        if goals:
+            diffs[task] = ([by[a][g]['best'][-1] for g in goals],
+                           [by[b][g]['best'][-1] for g in goals])
+    out = {task: paired(*d) for task, d in diffs.items()}
+    if out:
+        out['all'] = paired(sum((d[0] for d in diffs.values()), []),
+                            sum((d[1] for d in diffs.values()), []))
+    return out
+
+
 def shortfall_rows(by: dict, prior: str, goals: list[int]) -> list[str]:
     """Return Markdown rows, one a goal: the prior's bests beside each search's, worst first.
 
@@ -125,15 +148,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--markdown', action='store_true', help='print one table (BENCHMARKS.md)')
     p.add_argument('--per-goal', type=Path, metavar='FILE',
                    help='write the per-goal tables (where the prior falls short) here')
+    p.add_argument('--versus', metavar='A:B', action='append', default=[],
+                   help='also print label A minus label B after their full budgets, paired '
+                   'on the goals both ran, per task and over all (e.g. bo:cmaes); repeatable')
     args = p.parse_args(argv)
+    pairs = [tuple(v.split(':')) for v in args.versus]
+    if any(len(x) != 2 or not all(x) for x in pairs):
+        p.error(f'--versus takes A:B (two labels), got {args.versus}')
     variants = sorted({json.loads(f.read_text())['settings']['variant']
                        for f in (args.study / 'runs').glob('*.json')})
     if not variants:
         print(f'peer_claims: no run records in {args.study}/runs', file=sys.stderr)
         return 2
-    blob, where = {}, []
+    blob, where, by_task = {}, [], {}
     for v in variants:
-        by = runs_by_label(args.study, v)
+        by = by_task[v] = runs_by_label(args.study, v)
         if args.prior not in by:
             continue
         c = task_claims(by, args.prior, tuple(args.calls))
@@ -153,6 +182,15 @@ def main(argv: list[str] | None = None) -> int:
             per_goal = ' '.join('-' if x is None else str(x) for x in reach)
             print(f'  cmaes calls to reach {args.prior}@64: median {median}, never {never} '
                   f'({per_goal})')
+    for a, b in pairs:
+        d = versus(by_task, a, b)
+        if not d:
+            print(f'peer_claims: no goal has runs of both {a} and {b}', file=sys.stderr)
+            return 2
+        print(f'== {a} minus {b} (full budgets, paired by goal): ' + '; '.join(
+            f'{t} {x["mean"]:+.3f} +- {x["se"]:.3f} ({x["lower"]}/{x["n"]})'
+            for t, x in d.items()))
+        blob.setdefault('versus', {})[f'{a}:{b}'] = d
     if args.json:
         Path(args.json).write_text(json.dumps(blob, indent=1))
     if args.per_goal:
@@ -175,6 +213,8 @@ def markdown(blob: dict, prior: str) -> str:
              '@64 minus the strongest peer | @256 minus the strongest peer | CMA-ES calls to '
              '@64 (median; never) |', '| --- | ---: | ---: | ---: | ---: | ---: | ---: |']
     for v, c in blob.items():
+        if v == 'versus':
+            continue
         d64, d256 = c['diff'].get(64, {}), c['diff'].get(256, {})
         reach = c.get('cmaes_calls_to_prior64')
         r = '-' if reach is None else '{} ({})'.format(*reach_summary(reach))

@@ -43,3 +43,16 @@ def test_the_strongest_peer_covers_every_goal_and_the_oracle_takes_each_goals_be
     assert c['diff'][256]['strongest peer']['mean'] == pytest.approx(-0.08)
     table = claims.markdown({'ramp': c}, 'diffusion_refine')
     assert '(0/4, random)' in table and '@256 minus the strongest peer' in table
+
+
+def test_versus_pairs_two_labels_on_the_goals_both_ran_and_pools_the_tasks(claims):
+    by_task = {'contain': {'bo': {0: _run(-0.5, 500), 1: _run(-0.3, 500)},
+                           'cmaes': {g: _run(e) for g, e in enumerate([-0.4, -0.4, -0.9])}},
+               'ramp': {'bo': {3: _run(-0.2, 500)}, 'cmaes': {3: _run(-0.1)}},
+               'obstacle': {'cmaes': {0: _run(-0.1)}}}  # no BO there: no row
+    d = claims.versus(by_task, 'bo', 'cmaes')
+    assert sorted(d) == ['all', 'contain', 'ramp']
+    assert d['contain']['n'] == 2 and d['contain']['mean'] == pytest.approx(0.0)
+    assert d['contain']['lower'] == 1 and d['ramp']['mean'] == pytest.approx(-0.1)
+    assert d['all']['n'] == 3 and d['all']['mean'] == pytest.approx(-0.1 / 3)
+    assert claims.versus(by_task, 'bo', 'cem') == {}
