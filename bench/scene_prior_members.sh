@@ -134,23 +134,11 @@ score_tasks $prior $out/tasks "${tasks[@]}" > /dev/null
 # the .txt tables and efficiency.md hold the figures; the JSON and the plot repeat the
 # cost-vs-calls study's records beside the ps_scene runs kept in tasks/runs
 rm -f $out/tasks/efficiency.json $out/tasks/efficiency.png
-.venv/bin/python - "${before[0]}.json" "${before[1]}.json" $out/heldout.json $out/confirm.json \
-  <<'PY' > $out/heldout48.md
-import json, sys
-import numpy as np
-old = {**json.load(open(sys.argv[1]))['runs'], **json.load(open(sys.argv[2]))['runs']}
-new = {**json.load(open(sys.argv[3]))['runs'], **json.load(open(sys.argv[4]))['runs']}
-assert old.keys() == new.keys() and len(old) == 48, 'the 48 held-out scenes on both sides'
-print('| on the 48 held-out scenes | the round | with the members\' runs | with - without '
-      '(paired) |')
-print('| --- | ---: | ---: | ---: |')
-for a, b in (('diffusion_ps@16', 'cmaes@64'), ('diffusion_ps@64', 'cmaes@256')):
-    o = np.array([old[s][a] - old[s][b] for s in old])
-    n = np.array([new[s][a] - new[s][b] for s in old])
-    cells = [f'{x.mean():+.3f} +- {x.std(ddof=1) / np.sqrt(len(x)):.3f} '
-             f'({(x <= 0).sum()}/{len(x)})' for x in (o, n, n - o)]
-    print(f'| {a} - {b} | ' + ' | '.join(cells) + ' |')
-PY
+.venv/bin/python bench/paired_gaps.py --title 'on the 48 held-out scenes' \
+  --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 \
+  --column "the round=${before[0]}.json,${before[1]}.json" \
+  --column "with the members' runs=$out/heldout.json,$out/confirm.json" \
+  --diff "with - without (paired)=with the members' runs:the round" > $out/heldout48.md
 cat $out/heldout48.md >&2
 for t in "${tasks[@]}"; do cat $out/tasks/$t.txt >&2; done
 echo $prior

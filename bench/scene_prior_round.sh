@@ -60,29 +60,21 @@ cmaes='{"cmaes": {"population": 16, "sigma0": 0.3}}'
 confirm=$data/confirm
 gen() { $dd dataset generate --out "$1" --scenes 32 --seed 5353 --budget "$2" --quiet "${@:3}"; }
 twice gen $confirm 256 --methods cmaes --options "$cmaes"
-pairs=()
 others=()  # a round on other than 512 scenes is compared with the 512-scene round, if made
 r512=$data/curve/prior_scene_chain16_1024_c64_round512.pt
 [ "$n" = 512 ] || [ ! -f $r512 ] || others=($r512)
+columns=()
 for p in $base $prior "${others[@]}"; do
   sha=$(sha256sum "$p" | cut -c1-8)
   copy_runs ${confirm}_$sha $confirm/*-cmaes-s0
   score_prior chain16 ${confirm}_$sha "$p" 5353 32 $out/confirm_$sha diffusion_ps@16:cmaes@64 \
     diffusion_ps@64:cmaes@256
-  pairs+=($out/confirm_$sha.json)
+  columns+=("$out/confirm_$sha.json")
 done
-.venv/bin/python - "${pairs[@]}" <<'PY' | tee $out/confirm_round$n.md
-import json, sys
-import numpy as np
-old, new, *more = (json.load(open(f))['runs'] for f in sys.argv[1:])
-head = ['before', 'round', 'round - before (paired)'] + ['round - round512 (paired)'] * len(more)
-print('| on 32 scenes of seed 5353 | ' + ' | '.join(head) + ' |')
-print('| --- |' + ' ---: |' * len(head))
-for a, b in (('diffusion_ps@16', 'cmaes@64'), ('diffusion_ps@64', 'cmaes@256')):
-    o = np.array([old[s][a] - old[s][b] for s in old])
-    n = np.array([new[s][a] - new[s][b] for s in old])
-    cols = [o, n, n - o] + [n - np.array([m[s][a] - m[s][b] for s in old]) for m in more]
-    cells = [f'{x.mean():+.3f} +- {x.std(ddof=1) / np.sqrt(len(x)):.3f} '
-             f'({(x <= 0).sum()}/{len(x)})' for x in cols]
-    print(f'| {a} - {b} | ' + ' | '.join(cells) + ' |')
-PY
+table=(--column "before=${columns[0]}" --column "round=${columns[1]}"
+       --diff "round - before (paired)=round:before")
+[ ${#columns[@]} = 2 ] || table+=(--column "round512=${columns[2]}"
+                                  --diff "round - round512 (paired)=round:round512")
+.venv/bin/python bench/paired_gaps.py --title 'on 32 scenes of seed 5353' \
+  --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 "${table[@]}" \
+  | tee $out/confirm_round$n.md

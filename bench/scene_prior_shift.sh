@@ -79,28 +79,12 @@ for p in $base "$prior"; do
     records+=("$out/heldout_s${seed}_$sha.json")
   done
 done
-# base 4242, base 5353, shipped 4242, shipped 5353
-.venv/bin/python - "${records[@]}" <<'PY' | tee $out/heldout.md
-import json, sys
-import numpy as np
-old4, old5, new4, new5 = (json.load(open(f))['runs'] for f in sys.argv[1:5])
-old, new = {**old4, **old5}, {**new4, **new5}  # by scene
-
-
-def cell(d):
-    return f'{d.mean():+.3f} +- {d.std(ddof=1) / np.sqrt(len(d)):.3f} ({(d <= 0).sum()}/{len(d)})'
-
-
-print(f'| chain16_shift prior diffusion_ps | 16 scenes (4242) | 32 scenes (5353) | all {len(new)} '
-      f'| all {len(old)}, before its round | round - before |')
-print('| --- | ---: | ---: | ---: | ---: | ---: |')
-for a, b in (('diffusion_ps@16', 'cmaes@64'), ('diffusion_ps@64', 'cmaes@256'),
-             ('diffusion_ps@16', 'cmaes@16')):
-    gap = {s: r[a] - r[b] for s, r in new.items()}
-    before = {s: r[a] - r[b] for s, r in old.items()}
-    cols = [[gap[s] for s in new4], [gap[s] for s in new5], list(gap.values()),
-            list(before.values()), [gap[s] - before[s] for s in new]]
-    print(f'| @{a.split("@")[1]} minus {b.replace("cmaes", "CMA-ES")} | '
-          + ' | '.join(cell(np.array(c)) for c in cols) + ' |')
-PY
+# the records: base 4242, base 5353, shipped 4242, shipped 5353
+old4=${records[0]} old5=${records[1]} new4=${records[2]} new5=${records[3]}
+.venv/bin/python bench/paired_gaps.py --title "the shipped $fam prior" \
+  --pair diffusion_ps@16:cmaes@64 --pair diffusion_ps@64:cmaes@256 \
+  --pair diffusion_ps@16:cmaes@16 --column "16 scenes (4242)=$new4" \
+  --column "32 scenes (5353)=$new5" --column "all 48=$new4,$new5" \
+  --column "all 48, its base prior=$old4,$old5" \
+  --diff "shipped - base (paired)=all 48:all 48, its base prior" | tee $out/heldout.md
 score_tasks "$prior" $out/tasks contain_shift
