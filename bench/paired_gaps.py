@@ -28,8 +28,11 @@ def merged_runs(paths: list[Path]) -> dict[str, dict[str, float]]:
     """Return the runs of several records by scene; ValueError if a scene is in two or none."""
     runs: dict[str, dict[str, float]] = {}
     for path in paths:
-        blob = json.loads(path.read_text())
-        for scene, bests in blob['runs'].items():
+        try:
+            scored = json.loads(path.read_text())['runs'].items()
+        except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
+            raise ValueError(f'{path}: not a record of bench/paired_bags.py ({exc!r})') from None
+        for scene, bests in scored:
             if scene in runs:
                 raise ValueError(f'scene {scene!r} is in two records of one column ({path})')
             runs[scene] = bests
@@ -39,12 +42,12 @@ def merged_runs(paths: list[Path]) -> dict[str, dict[str, float]]:
 
 
 def gaps(runs: dict[str, dict[str, float]], a: str, b: str) -> dict[str, float]:
-    """Return ``a - b`` on every scene (KeyError names a label a record does not hold)."""
-    try:
-        return {s: r[a] - r[b] for s, r in runs.items()}
-    except KeyError as exc:
-        raise ValueError(f'a record has no {exc.args[0]!r} (it holds '
-                         f'{sorted(next(iter(runs.values())))})') from None
+    """Return ``a - b`` on every scene; ValueError names a scene that lacks ``a`` or ``b``."""
+    for scene, r in runs.items():
+        if a not in r or b not in r:
+            raise ValueError(f'scene {scene!r} has no {a if a not in r else b!r} (it holds '
+                             f'{sorted(r)})')
+    return {s: r[a] - r[b] for s, r in runs.items()}
 
 
 def cell(values) -> str:

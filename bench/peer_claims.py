@@ -139,12 +139,17 @@ def shortfall_rows(by: dict, prior: str, goals: list[int]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Print the figures of every task of the study; exit 2 without records."""
+    """Print the figures of every task of the study; exit 2 without records.
+
+    Also exit 2, before any output, for a ``--versus`` label no task holds, or two labels
+    that share no goal.
+    """
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('study', type=Path, help='study folder (holding runs/)')
     p.add_argument('--prior', default='diffusion_refine', help='the prior method\'s label')
     p.add_argument('--calls', type=int, nargs='+', default=[64, 256])
-    p.add_argument('--json', help='write the figures here too')
+    p.add_argument('--json', help="write the figures here too: {'tasks': {task: figures}, "
+                   "'versus': {'A:B': {task or 'all': paired}}}")
     p.add_argument('--markdown', action='store_true', help='print one table (BENCHMARKS.md)')
     p.add_argument('--per-goal', type=Path, metavar='FILE',
                    help='write the per-goal tables (where the prior falls short) here')
@@ -160,9 +165,19 @@ def main(argv: list[str] | None = None) -> int:
     if not variants:
         print(f'peer_claims: no run records in {args.study}/runs', file=sys.stderr)
         return 2
-    blob, where, by_task = {}, [], {}
+    by_task = {v: runs_by_label(args.study, v) for v in variants}
+    for a, b in pairs:
+        unknown = [x for x in (a, b) if not any(x in by for by in by_task.values())]
+        if unknown:
+            print(f'peer_claims: --versus {a}:{b}: no run of {" or ".join(unknown)} in '
+                  f'{args.study}/runs', file=sys.stderr)
+            return 2
+        if not versus(by_task, a, b):
+            print(f'peer_claims: --versus {a}:{b}: no goal has runs of both', file=sys.stderr)
+            return 2
+    blob, where, against = {}, [], {}
     for v in variants:
-        by = by_task[v] = runs_by_label(args.study, v)
+        by = by_task[v]
         if args.prior not in by:
             continue
         c = task_claims(by, args.prior, tuple(args.calls))
@@ -184,15 +199,12 @@ def main(argv: list[str] | None = None) -> int:
                   f'({per_goal})')
     for a, b in pairs:
         d = versus(by_task, a, b)
-        if not d:
-            print(f'peer_claims: no goal has runs of both {a} and {b}', file=sys.stderr)
-            return 2
         print(f'== {a} minus {b} (full budgets, paired by goal): ' + '; '.join(
             f'{t} {x["mean"]:+.3f} +- {x["se"]:.3f} ({x["lower"]}/{x["n"]})'
             for t, x in d.items()))
-        blob.setdefault('versus', {})[f'{a}:{b}'] = d
+        against[f'{a}:{b}'] = d
     if args.json:
-        Path(args.json).write_text(json.dumps(blob, indent=1))
+        Path(args.json).write_text(json.dumps({'tasks': blob, 'versus': against}, indent=1))
     if args.per_goal:
         args.per_goal.write_text(f'# Where {args.prior} falls short, goal by goal\n'
                                  + '\n'.join(where) + '\n')
@@ -213,8 +225,6 @@ def markdown(blob: dict, prior: str) -> str:
              '@64 minus the strongest peer | @256 minus the strongest peer | CMA-ES calls to '
              '@64 (median; never) |', '| --- | ---: | ---: | ---: | ---: | ---: | ---: |']
     for v, c in blob.items():
-        if v == 'versus':
-            continue
         d64, d256 = c['diff'].get(64, {}), c['diff'].get(256, {})
         reach = c.get('cmaes_calls_to_prior64')
         r = '-' if reach is None else '{} ({})'.format(*reach_summary(reach))

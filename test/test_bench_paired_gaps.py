@@ -54,7 +54,10 @@ def test_records_that_cannot_be_paired_are_refused(gaps, tmp_path, capsys):
     assert 'in two records' in capsys.readouterr().err
     assert gaps.main(['--title', 't', '--pair', 'diffusion_ps@64:cmaes@256',
                       '--column', f'a={a}']) == 2
-    assert "no 'diffusion_ps@64'" in capsys.readouterr().err
+    assert "scene 's0' has no 'diffusion_ps@64'" in capsys.readouterr().err
+    (tmp_path / 'other.json').write_text(json.dumps({'runs': [1, 2]}))
+    assert gaps.main(common + ['--column', f'a={tmp_path / "other.json"}']) == 2
+    assert 'other.json: not a record of bench/paired_bags.py' in capsys.readouterr().err
     with pytest.raises(SystemExit):
         gaps.main(common + ['--column', f'a={tmp_path / "absent.json"}'])
     assert 'no record at' in capsys.readouterr().err

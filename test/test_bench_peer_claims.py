@@ -56,3 +56,26 @@ def test_versus_pairs_two_labels_on_the_goals_both_ran_and_pools_the_tasks(claim
     assert d['contain']['lower'] == 1 and d['ramp']['mean'] == pytest.approx(-0.1)
     assert d['all']['n'] == 3 and d['all']['mean'] == pytest.approx(-0.1 / 3)
     assert claims.versus(by_task, 'bo', 'cem') == {}
+
+
+def test_versus_on_the_command_line_checks_its_labels_before_any_output(claims, tmp_path,
+                                                                        capsys):
+    import json
+
+    from diffdesign_ros.experiments.records import save_record
+
+    for label, gi, calls, best in (('diffusion_refine', 0, [16, 64, 256], [-0.4, -0.5, -0.6]),
+                                   ('cmaes', 0, [16, 1000], [0.0, -0.55]),
+                                   ('bo', 0, [16, 500], [0.0, -0.45])):
+        save_record(tmp_path / 'runs' / f'ramp-{label}-c{gi:02d}.json',
+                    {'variant': 'ramp', 'label': label, 'goal': None},
+                    {'calls': calls, 'best': best})
+    out = tmp_path / 'claims.json'
+    assert claims.main([str(tmp_path), '--versus', 'bo:nope', '--json', str(out)]) == 2
+    printed = capsys.readouterr()
+    assert 'no run of nope' in printed.err and printed.out == '' and not out.exists()
+    assert claims.main([str(tmp_path), '--versus', 'bo:cmaes', '--json', str(out)]) == 0
+    assert '== bo minus cmaes' in capsys.readouterr().out
+    blob = json.loads(out.read_text())
+    assert sorted(blob) == ['tasks', 'versus'] and sorted(blob['tasks']) == ['ramp']
+    assert blob['versus']['bo:cmaes']['all']['mean'] == pytest.approx(0.1)

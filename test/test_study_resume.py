@@ -146,16 +146,24 @@ def test_a_study_call_keeps_the_reports_other_labels_and_replaces_its_own(tmp_pa
             ef.reported_runs(out)
 
 
-def test_a_report_refuses_labels_that_ran_other_goals_under_one_goal_index(tmp_path):
+def test_a_study_refuses_labels_that_ran_other_goals_under_one_goal_index(tmp_path):
     out = tmp_path / 'study'
     held = ef.study_config(['random'], ['random=16'], None, ['contain'], 2)
-    ef.save(ef.run_study(held, out, simulator=Bowl(), progress=False)['runs'], out)
+    first = ef.run_study(held, out, simulator=Bowl(), progress=False)['runs']
+    ef.save(first, out)
     before = (out / 'efficiency.md').read_text()
     # CEM into the same folder on the goals of another --goal-seed: index 0 is another goal
     other = ef.study_config(['cem'], ['cem=16'], None, ['contain'], 2, seed=7)
-    reported = ef.reported_runs(out)
-    runs = ef.run_study(other, out, simulator=Bowl(), progress=False)['runs']
-    with pytest.raises(ValueError, match="contain goal 0: label 'cem' ran the goal .* one "
-                                         '--goal-seed'):
-        ef.save(ef.with_reported(other, runs, out, reported), out)
-    assert (out / 'efficiency.md').read_text() == before  # nothing written
+    sim = Bowl()
+    with pytest.raises(ValueError, match="contain goal 0: label 'cem' ran the goal .*, label "
+                                         "'random' the goal .* one --goal-seed"):
+        ef.run_study(other, out, simulator=sim, progress=False)
+    assert sim.calls == 0 and not list((out / 'runs').glob('contain-cem-*'))  # before any run
+    # the report of runs made apart is refused too, and nothing is written
+    apart = ef.run_study(other, tmp_path / 'apart', simulator=Bowl(), progress=False)['runs']
+    with pytest.raises(ValueError, match='one --goal-seed'):
+        ef.save(first + apart, out)
+    assert (out / 'efficiency.md').read_text() == before
+    # the same goal index on two tasks is two goals, not a conflict
+    ramp = ef.study_config(['cem'], ['cem=16'], None, ['ramp'], 2, seed=7)
+    assert len(ef.run_study(ramp, out, simulator=Bowl(), progress=False)['runs']) == 2

@@ -30,6 +30,7 @@ from diffdesign_ros.experiments.records import (
     check_one_goal_per_index,
     file_hash,
     load_record,
+    recorded_goals,
     save_record,
     write_atomic,
 )
@@ -192,13 +193,18 @@ def run_study(cfg: StudyConfig, out: str | Path, *, simulator=None, progress: bo
     """Run (or, with ``report_only``, only collect) every (variant, method, goal) run.
 
     Returns ``{'runs': [...], 'missing': [...], 'busy': [...]}``; each run holds its settings,
-    the calls after every batch and the best energy so far there.
+    the calls after every batch and the best energy so far there. ValueError before any run
+    if a planned run's goal is not the goal the folder's records ran under its goal index
+    (another ``seed``; :func:`.records.check_one_goal_per_index`).
     """
     cfg.validate()
     runs_dir = Path(out) / 'runs'
     jobs = [(v, m, gi, g) for v in cfg.variants
             for gi, g in enumerate(heldout_goals(v, cfg.n_goals, cfg.seed)) for m in cfg.methods
             if cfg.runs_on(v, m)]
+    check_one_goal_per_index(
+        [{'variant': v, 'label': m, 'goal_index': gi, 'goal': None if g is None else list(g)}
+         for v, m, gi, g in jobs] + recorded_goals(runs_dir))
     if simulator is None and not report_only:
         from diffdesign_ros.physics.simulator import GroundTruthSimulator  # noqa: PLC0415
 

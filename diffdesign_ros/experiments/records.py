@@ -49,8 +49,9 @@ def runs_by_label(study: str | Path, variant: str = '') -> dict[str, dict[int, d
     """Return label -> goal index -> run of a study's records (``<study>/runs/*.json``).
 
     Each run is the record's ``run`` with its ``goal`` added (None for a task without one).
-    ``variant`` '' takes every record; ValueError if that mixes variants under one label, or
-    if no record is there.
+    ``variant`` '' takes every record; ValueError if that mixes variants under one label, if
+    two labels ran different goals under one goal index (:func:`check_one_goal_per_index`),
+    or if no record is there.
     """
     by: dict[str, dict[int, dict]] = {}
     seen: dict[str, set] = {}
@@ -90,8 +91,27 @@ def check_one_goal_per_index(runs) -> None:
         if goal != r['goal']:
             raise ValueError(
                 f'{key[0]} goal {key[1]}: label {label!r} ran the goal {goal}, label '
-                f'{r["label"]!r} the goal {r["goal"]}; runs are paired by goal index, so one '
-                'folder holds the runs of one --goal-seed: use another --out')
+                f'{r["label"]!r} the goal {r["goal"]}; runs are paired by goal index, so a '
+                'folder holds the runs of one --goal-seed: run another seed into another '
+                'folder, or remove the records of one of them')
+
+
+def recorded_goals(runs_dir: str | Path) -> list[dict]:
+    """Return ``variant``, ``label``, ``goal_index`` and ``goal`` of every record in a folder.
+
+    The input of :func:`check_one_goal_per_index` for the records a study already holds
+    (``<variant>-<label>-cNN.json``); files that are not labelled run records are left out.
+    """
+    out = []
+    for path in sorted(Path(runs_dir).glob('*-c[0-9]*.json')):
+        try:
+            settings = json.loads(path.read_text())['settings']
+            gi = int(path.stem.rsplit('-c', 1)[1])
+            out.append({'variant': settings['variant'], 'label': settings['label'],
+                        'goal_index': gi, 'goal': settings.get('goal')})
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            continue  # not a study's run record: load_record names it if a run needs it
+    return out
 
 
 def write_atomic(path: Path, text: str) -> None:
