@@ -13,9 +13,12 @@
 # The peers and the prior handed to a local search: `refine` (diffusion_refine to 256 calls on
 # every task), `cmaes` (CMA-ES from the flat tool, sigma0 0.3, to 1000 calls on every task) and
 # `bo` (BoTorch, q-LogNEI batches of 16, to 500 calls; its GP refit costs seconds a batch).
+# Processes on one folder split its runs (each run is claimed while it runs): `bo-reverse`
+# takes the tasks in the opposite order, so `bo` and `bo-reverse` side by side use two cores.
 #
-# Usage: bash bench/cost_vs_calls.sh [contain|others|adam-others|adam-long|refine|cmaes|bo|report]
-#        (default: all but adam-long, refine, cmaes and bo)
+# Usage: bash bench/cost_vs_calls.sh
+#          [contain|others|adam-others|adam-long|refine|cmaes|bo|bo-reverse|report]
+#        (default: all but adam-long, refine, cmaes, bo and bo-reverse)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 dd=.venv/bin/diffdesign
@@ -27,6 +30,11 @@ others=(ramp obstacle bimodal multitool)
 short=()
 for t in "${others[@]}"; do short+=("$t/cem=500" "$t/random=500"); done
 part=${1:-all}
+case $part in
+  all | contain | others | adam-others | adam-long | refine | cmaes | bo | bo-reverse | report) ;;
+  *) echo "usage: bash bench/cost_vs_calls.sh [PART]; PART: all contain others adam-others" \
+       "adam-long refine cmaes bo bo-reverse report (got '$part')" >&2; exit 2 ;;
+esac
 if [ "$part" = contain ] || [ "$part" = all ]; then
   $dd study cost-vs-calls --out $out --variants contain contain_shift --quiet \
     --methods "${methods[@]}" adam --options "$options" > /dev/null
@@ -53,6 +61,10 @@ if [ "$part" = cmaes ]; then
 fi
 if [ "$part" = bo ]; then
   $dd study cost-vs-calls --out $out --variants "${every[@]}" --quiet --methods bo > /dev/null
+fi
+if [ "$part" = bo-reverse ]; then
+  $dd study cost-vs-calls --out $out --variants multitool bimodal obstacle ramp contain_shift \
+    contain --quiet --methods bo > /dev/null
 fi
 # The report of every finished run (runs nothing).
 $dd study cost-vs-calls --out $out --report --quiet --methods "${methods[@]}" adam \
