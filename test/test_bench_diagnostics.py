@@ -1,24 +1,14 @@
 """The diagnostics of the prior's gap: perturbed re-evaluation and nearest-goal transfer."""
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-BENCH = Path(__file__).resolve().parents[1] / 'bench'
-
-
-def _script(name):
-    spec = importlib.util.spec_from_file_location(name, BENCH / f'{name}.py')
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from benchscripts import load
 
 
 @pytest.fixture(scope='module')
 def robustness():
-    return _script('best_design_robustness')
+    return load('best_design_robustness')
 
 
 def test_an_unmoved_lattice_is_the_ground_truth_and_a_moved_one_stays_in_the_domain(
@@ -54,7 +44,7 @@ def test_design_jitters_are_seeded_in_unit_coordinates_and_within_the_bounds(rob
 def test_the_nearest_goals_give_their_best_designs_in_order():
     from diffdesign_ros.bags.dataset import Dataset
 
-    transfer = _script('nearest_goal_transfer')
+    transfer = load('nearest_goal_transfer')
     rng = np.random.default_rng(0)
     goals = np.repeat([[0.3, 0.2], [0.6, 0.2]], 5, axis=0)
     energies = rng.permutation(10).astype(float)

@@ -1,20 +1,15 @@
 """The scene-prior scripts' table of paired gaps (bench/paired_gaps.py)."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
-
-BENCH = Path(__file__).resolve().parents[1] / 'bench'
+from benchscripts import load
 
 
 @pytest.fixture(scope='module')
 def gaps():
-    spec = importlib.util.spec_from_file_location('paired_gaps', BENCH / 'paired_gaps.py')
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load('paired_gaps')
 
 
 def _record(path: Path, bests: dict) -> Path:

@@ -1,19 +1,13 @@
 """The claim against the peers (bench/peer_claims.py): the strongest peer and the oracle."""
 
-import importlib.util
-from pathlib import Path
 
 import pytest
-
-BENCH = Path(__file__).resolve().parents[1] / 'bench'
+from benchscripts import load
 
 
 @pytest.fixture(scope='module')
 def claims():
-    spec = importlib.util.spec_from_file_location('peer_claims', BENCH / 'peer_claims.py')
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load('peer_claims')
 
 
 def _run(final: float, calls: int = 1000) -> dict:
