@@ -166,16 +166,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f'peer_claims: no run records in {args.study}/runs', file=sys.stderr)
         return 2
     by_task = {v: runs_by_label(args.study, v) for v in variants}
+    against = {}
     for a, b in pairs:
         unknown = [x for x in (a, b) if not any(x in by for by in by_task.values())]
         if unknown:
             print(f'peer_claims: --versus {a}:{b}: no run of {" or ".join(unknown)} in '
                   f'{args.study}/runs', file=sys.stderr)
             return 2
-        if not versus(by_task, a, b):
+        against[f'{a}:{b}'] = versus(by_task, a, b)
+        if not against[f'{a}:{b}']:
             print(f'peer_claims: --versus {a}:{b}: no goal has runs of both', file=sys.stderr)
             return 2
-    blob, where, against = {}, [], {}
+    blob, where = {}, []
     for v in variants:
         by = by_task[v]
         if args.prior not in by:
@@ -197,12 +199,11 @@ def main(argv: list[str] | None = None) -> int:
             per_goal = ' '.join('-' if x is None else str(x) for x in reach)
             print(f'  cmaes calls to reach {args.prior}@64: median {median}, never {never} '
                   f'({per_goal})')
-    for a, b in pairs:
-        d = versus(by_task, a, b)
+    for pair, d in against.items():
+        a, b = pair.split(':')
         print(f'== {a} minus {b} (full budgets, paired by goal): ' + '; '.join(
             f'{t} {x["mean"]:+.3f} +- {x["se"]:.3f} ({x["lower"]}/{x["n"]})'
             for t, x in d.items()))
-        against[f'{a}:{b}'] = d
     if args.json:
         Path(args.json).write_text(json.dumps({'tasks': blob, 'versus': against}, indent=1))
     if args.per_goal:

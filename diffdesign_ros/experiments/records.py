@@ -45,6 +45,11 @@ def load_record(path: Path, settings: dict) -> dict | None:
     return run
 
 
+def goal_index_of(path: Path) -> int:
+    """Return the goal index a record's name ``<variant>-<label>-cNN.json`` carries."""
+    return int(path.stem.rsplit('-c', 1)[1])
+
+
 def runs_by_label(study: str | Path, variant: str = '') -> dict[str, dict[int, dict]]:
     """Return label -> goal index -> run of a study's records (``<study>/runs/*.json``).
 
@@ -60,7 +65,7 @@ def runs_by_label(study: str | Path, variant: str = '') -> dict[str, dict[int, d
         settings, run = blob['settings'], blob['run']
         if variant and settings['variant'] != variant:
             continue
-        gi = int(path.stem.rsplit('-c', 1)[1])
+        gi = goal_index_of(path)
         by.setdefault(settings['label'], {})[gi] = {**run, 'goal': settings.get('goal')}
         seen.setdefault(settings['label'], set()).add(settings['variant'])
     mixed = sorted(k for k, v in seen.items() if len(v) > 1)
@@ -106,7 +111,7 @@ def recorded_goals(runs_dir: str | Path) -> list[dict]:
     for path in sorted(Path(runs_dir).glob('*-c[0-9]*.json')):
         try:
             settings = json.loads(path.read_text())['settings']
-            gi = int(path.stem.rsplit('-c', 1)[1])
+            gi = goal_index_of(path)
             out.append({'variant': settings['variant'], 'label': settings['label'],
                         'goal_index': gi, 'goal': settings.get('goal')})
         except (json.JSONDecodeError, KeyError, TypeError, ValueError):
