@@ -46,7 +46,8 @@ def paired(a: list[float], b: list[float]) -> dict:
 def paired_goals(by: dict, prior: str) -> list[int]:
     """Return the goals of ``prior`` that every search measured on all of them covers.
 
-    A search measured on fewer goals (BO) is paired on those and joins the best where it ran.
+    A search measured on fewer goals (one still running) is paired on those and joins the best
+    where it ran.
     """
     searches = [s for s in SEARCHES if s in by]
     core = [s for s in searches if set(by[prior]) <= set(by[s])] or searches
@@ -63,7 +64,7 @@ def task_claims(by: dict, prior: str, at: tuple[int, ...]) -> dict:
         s: max(r['calls'][-1] for r in by[s].values()) for s in searches}, 'diff': {},
         'goals_of': {s: len(set(goals) & set(by[s])) for s in searches}}
     best_of = [min(by[s][g]['best'][-1] for s in searches if g in by[s]) for g in goals]
-    full = [s for s in searches if set(goals) <= set(by[s])]  # the peers: BO where it covers all
+    full = [s for s in searches if set(goals) <= set(by[s])]  # peers: those on every goal
     for calls in at:
         if any(by[prior][g]['calls'][-1] < calls for g in goals):
             continue
