@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Contain without shift on 32 held-out goals (seed 4242; the first 8 are the cost-vs-calls
-# study's): CEM, random search and CMA-ES (the strongest peer) to 1000 calls, the shipped
-# prior's `diffusion` and `diffusion_ps` to 64 and `diffusion_refine` to 256, and the first
-# two with four other priors:
+# study's): CEM, random search and CMA-ES (the strongest peer) to 1000 calls, BO to 500, the
+# shipped prior's `diffusion` and `diffusion_ps` to 64 and `diffusion_refine` to 256, and the
+# first two with four other priors:
 #   *_256   the prior shipped before the deeper data (256 designs a goal, CEM 192 + random
 #           search 64; kept as docs/figures/contain_32_goals/prior_contain_256.pt)
 #   *_base  the shipped recipe before its fine-tuning rounds (10000 steps, 4 goals held
@@ -18,13 +18,14 @@
 # A label whose file is not here is run where it is and reported from its records alone.
 # Eight goals cannot tell a difference of 0.005 from 0; 32 can. Resumable: records in
 # docs/figures/contain_32_goals/runs/ are reused, rerun after a kill; two processes split the
-# runs. About 45 min on 2 cores.
+# runs. About 45 min on 2 cores, and BO's 24 goals (the first 8 are cost_vs_calls' records)
+# about 3 hours more.
 #
 # Usage: bash bench/contain_32_goals.sh [--report]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 old='{"weights": "docs/figures/contain_32_goals/prior_contain_256.pt"}'
-labels=(cem random cmaes diffusion diffusion_ps diffusion_refine diffusion_256=diffusion
+labels=(cem random cmaes bo diffusion diffusion_ps diffusion_refine diffusion_256=diffusion
         diffusion_ps_256=diffusion_ps)
 options="\"diffusion_256\": $old, \"diffusion_ps_256\": $old"
 for pair in base:data/prior/prior_contain_base.pt 30k:data/selftrain/len/prior_s30000_v4.pt \
