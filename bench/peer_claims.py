@@ -174,8 +174,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f'peer_claims: --versus {a}:{b}: no run of {" or ".join(unknown)} in '
                   f'{args.study}/runs', file=sys.stderr)
             return 2
-        against[f'{a}:{b}'] = versus(by_task, a, b)
-        if not against[f'{a}:{b}']:
+        against[a, b] = versus(by_task, a, b)
+        if not against[a, b]:
             print(f'peer_claims: --versus {a}:{b}: no goal has runs of both', file=sys.stderr)
             return 2
     blob, where = {}, []
@@ -200,13 +200,14 @@ def main(argv: list[str] | None = None) -> int:
             per_goal = ' '.join('-' if x is None else str(x) for x in reach)
             print(f'  cmaes calls to reach {args.prior}@64: median {median}, never {never} '
                   f'({per_goal})')
-    for pair, d in against.items():
-        a, b = pair.split(':')
+    for (a, b), d in against.items():
         print(f'== {a} minus {b} (full budgets, paired by goal): ' + '; '.join(
             f'{t} {x["mean"]:+.3f} +- {x["se"]:.3f} ({x["lower"]}/{x["n"]})'
             for t, x in d.items()))
     if args.json:
-        Path(args.json).write_text(json.dumps({'tasks': blob, 'versus': against}, indent=1))
+        Path(args.json).write_text(json.dumps(
+            {'tasks': blob, 'versus': {f'{a}:{b}': d for (a, b), d in against.items()}},
+            indent=1))
     if args.per_goal:
         args.per_goal.write_text(f'# Where {args.prior} falls short, goal by goal\n'
                                  + '\n'.join(where) + '\n')

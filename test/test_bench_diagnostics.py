@@ -1,6 +1,5 @@
 """The diagnostics of the prior's gap: perturbed re-evaluation and nearest-goal transfer."""
 
-
 import numpy as np
 import pytest
 from benchscripts import load

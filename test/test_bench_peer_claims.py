@@ -1,6 +1,5 @@
 """The claim against the peers (bench/peer_claims.py): the strongest peer and the oracle."""
 
-
 import pytest
 from benchscripts import load
 
