@@ -19,7 +19,7 @@
 # Eight goals cannot tell a difference of 0.005 from 0; 32 can. Resumable: records in
 # docs/figures/contain_32_goals/runs/ are reused, rerun after a kill; two processes split the
 # runs. About 45 min on 2 cores, and BO's 24 goals (the first 8 are cost_vs_calls' records)
-# about 3 hours more.
+# about 2 hours more (9-17 min a run on one core).
 #
 # Usage: bash bench/contain_32_goals.sh [--report]
 set -euo pipefail
