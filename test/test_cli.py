@@ -123,6 +123,10 @@ def test_a_study_that_runs_adds_its_labels_to_the_folders_report(tmp_path):
         assert proc.returncode == 0, proc.stderr
     assert labels() == [('cem', 0), ('random', 0)]
     assert '| ramp | random | 1 |' in (out / 'efficiency.md').read_text()
+    # the report names each run's record rather than holding a second copy of its energies
+    for run in json.loads((out / 'efficiency.json').read_text())['runs']:
+        record = json.loads((out / run['record']).read_text())
+        assert record['settings']['label'] == run['label'] and 'energies' not in run
     # --report writes exactly its --methods
     proc = diffdesign(*study, '--methods', 'cem', '--budget', 'cem=16', '--report')
     assert proc.returncode == 0, proc.stderr

@@ -528,10 +528,22 @@ def gains(runs: list[dict], at: int = GAIN_AT) -> dict:
     return out
 
 
+def report_index(runs: list[dict]) -> list[dict]:
+    """Return the report's index of ``runs``: task, label, goal index and record of each.
+
+    The runs themselves (every energy) are their records in ``<out>/runs/``; the report names
+    them instead of holding a second copy.
+    """
+    return [{'variant': r['variant'], 'label': r['label'], 'goal_index': r['goal_index'],
+             'record': f'runs/{run_id_of(r["variant"], r["label"], r["goal_index"])}.json'}
+            for r in runs]
+
+
 def save(runs: list[dict], out: str | Path) -> dict[str, Path]:
     """Write ``efficiency.json``, ``.md`` (tables) and ``.png`` (curves) into ``out``.
 
-    ValueError (nothing written) if two runs of one task and goal index ran different goals
+    ``efficiency.json`` holds the summaries and :func:`report_index` of ``runs``. ValueError
+    (nothing written) if two runs of one task and goal index ran different goals
     (:func:`.records.check_one_goal_per_index`): the tables pair labels by goal index.
     """
     check_one_goal_per_index(runs)
@@ -573,7 +585,7 @@ def save(runs: list[dict], out: str | Path) -> dict[str, Path]:
             'calls_to_prior': prior_reach,
             'gains': gain, 'fail_margin': FAIL_MARGIN,
             'reference_levels': {f'{v}/c{g:02d}': e for (v, g), e in levels.items()},
-            'runs': runs}
+            'runs': report_index(runs)}
     write_atomic(out / 'efficiency.json', json.dumps(blob, indent=1))
     return {'json': out / 'efficiency.json', 'md': out / 'efficiency.md',
             'png': plot(runs, out / 'efficiency.png', CHECKPOINTS)}
