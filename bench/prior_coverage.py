@@ -18,13 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from diffdesign_ros.diffusion.prior import load_prior
+from diffdesign_ros.experiments.efficiency import run_id_of
+from diffdesign_ros.optim.peers import to_unit
 from diffdesign_ros.physics import load_task
 
 
 def distances(task, designs: np.ndarray, ref) -> np.ndarray:
     """Euclidean distances ``[n]`` in the unit cube from ``designs [n, D]`` to ``ref [D]``."""
-    span = task.upper - task.lower
-    return np.linalg.norm((designs - np.asarray(ref)) / span, axis=1)
+    return np.linalg.norm(to_unit(task, designs) - to_unit(task, ref), axis=1)
 
 
 def main(argv=None) -> int:
@@ -42,7 +43,7 @@ def main(argv=None) -> int:
     for gi in args.goals:
         recs = {}
         for label in (args.search, args.own):
-            path = args.study / 'runs' / f'{args.task}-{label}-c{gi:02d}.json'
+            path = args.study / 'runs' / f'{run_id_of(args.task, label, gi)}.json'
             if not path.is_file():
                 ap.error(f'no record {path}')
             recs[label] = json.loads(path.read_text())
